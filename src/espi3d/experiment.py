@@ -1,0 +1,854 @@
+"""The experiment folder: loading, validation and writing (docs/experiment-format.md).
+
+:func:`load_experiment` is the only way stages read raw data. It validates the whole folder
+up front (metadata, pressure table, file names, image headers, frame sizes and dtypes) and
+raises :class:`~espi3d.errors.ExperimentError` with one line that names the file, the line or
+key, what is wrong and what was expected. Image *pixels* are read lazily through
+:class:`FrameStack`, so opening a 1 GB experiment costs milliseconds; a frame that turns out to
+be unreadable when decoded raises the same kind of one-line error.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ExperimentError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "CameraSpec",
+    "Experiment",
+    "FrameStack",
+    "load_experiment",
+    "write_experiment",
+    "convert_to_stacks",
+]
+
+FORMAT_VERSION = 1
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp")
+FRAME_SUFFIXES = (".png", ".tif", ".tiff")
+_FRAME_RE = re.compile(r"^(\d{5})_(\d+)$")
+
+# --- the schema of experiment.toml ---------------------------------------------------------
+# Each entry: key -> (kind, required). Kinds: "num", "int", "str", "vec3", "numlist", "sign".
+_TOP = {
+    "format_version": ("int", True),
+    "name": ("str", False),
+    "specimen": ("str", False),
+    "description": ("str", False),
+    "espi": ("table", True),
+    "illumination": ("table", True),
+    "cameras": ("cameras", True),
+    "gcp": ("table", False),
+    "multiview": ("table", False),
+    "simulation": ("table", False),
+}
+_ESPI = {
+    "wavelength_nm": ("num", True),
+    "phase_steps": ("int", True),
+    "phase_step_rad": ("num", True),
+    "phase_sign": ("sign", True),
+    "frame_rate_hz": ("num", False),
+}
+_ILLUMINATION = {"direction": ("vec3", False), "source_mm": ("vec3", False)}
+_CAMERA = {
+    "name": ("str", True),
+    "pixel_size_um": ("num", True),
+    "width_px": ("int", True),
+    "height_px": ("int", True),
+    "sensitivity": ("vec3", False),
+}
+_GCP = {"markers_mm": ("markers", True)}
+_MULTIVIEW = {"table_angles_deg": ("numlist", False), "table_axis": ("vec3", False)}
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_value(path: Path, key: str, kind: str, v):
+    expected = {
+        "num": "a finite number",
+        "int": "an integer",
+        "str": "a string",
+        "vec3": "an array of 3 numbers",
+        "numlist": "an array of numbers",
+        "sign": "+1 or -1",
+        "table": "a table",
+    }.get(kind, kind)
+    ok = {
+        "num": _is_num(v),
+        "int": isinstance(v, int) and not isinstance(v, bool),
+        "str": isinstance(v, str),
+        "vec3": isinstance(v, list) and len(v) == 3 and all(_is_num(x) for x in v),
+        "numlist": isinstance(v, list) and all(_is_num(x) for x in v),
+        "sign": v in (1, -1) and not isinstance(v, bool),
+        "table": isinstance(v, dict),
+    }.get(kind, True)
+    if not ok:
+        raise ExperimentError(f"key '{key}' is {v!r}; expected {expected}", path)
+
+
+def _check_table(path: Path, prefix: str, table: dict, schema: dict) -> None:
+    for key in table:
+        if key not in schema:
+            raise ExperimentError(
+                f"unknown key '{prefix}{key}'; allowed here: {', '.join(sorted(schema))}", path
+            )
+    for key, (kind, required) in schema.items():
+        if key not in table:
+            if required:
+                raise ExperimentError(f"missing key '{prefix}{key}'", path)
+            continue
+        if kind in ("cameras", "markers"):
+            continue
+        _check_value(path, prefix + key, kind, table[key])
+
+
+# --- data classes --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CameraSpec:
+    """One ESPI camera as declared in ``experiment.toml``.
+
+    Parameters
+    ----------
+    name : str
+        Folder name under ``multiview/`` and ``espi/``.
+    pixel_size_um : float
+        Sensor pixel pitch, um.
+    width_px, height_px : int
+        Image size, pixels.
+    sensitivity : (3,) ndarray or None
+        Calibrated sensitivity vector (world frame, unitless) overriding the geometric one.
+    """
+
+    name: str
+    pixel_size_um: float
+    width_px: int
+    height_px: int
+    sensitivity: np.ndarray | None = None
+
+
+class FrameStack:
+    """Lazy access to the speckle frames of one camera, shape ``(S, N, H, W)``.
+
+    Backed by per-frame image files, an HDF5 stack (``frames``) or a multi-page TIFF.
+    """
+
+    def __init__(self, camera: str, kind: str, shape, dtype, *, files=None, path=None):
+        self.camera = camera
+        self.kind = kind
+        self.shape = tuple(int(s) for s in shape)
+        self.dtype = np.dtype(dtype)
+        self._files = files
+        self.path = path
+        self._h5 = None
+        self._tif = None
+
+    # context manager
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        if self._h5 is not None:
+            self._h5.close()
+            self._h5 = None
+        if self._tif is not None:
+            self._tif.close()
+            self._tif = None
+
+    @property
+    def n_states(self) -> int:
+        return self.shape[0]
+
+    def _dataset(self):
+        import h5py
+
+        if self._h5 is None:
+            self._h5 = h5py.File(self.path, "r")
+        return self._h5["frames"]
+
+    def _read_file(self, f: Path) -> np.ndarray:
+        img = _read_image(f)
+        if img.shape != self.shape[2:] or img.dtype != self.dtype:
+            raise ExperimentError(
+                f"frame is {img.shape[1]}x{img.shape[0]} {img.dtype}; expected "
+                f"{self.shape[3]}x{self.shape[2]} {self.dtype} like the other frames of camera {self.camera}",
+                f,
+            )
+        return img
+
+    def read_range(self, s0: int, s1: int) -> np.ndarray:
+        """Frames of states ``s0 .. s1-1``, shape ``(s1 - s0, N, H, W)``."""
+        if not (0 <= s0 <= s1 <= self.shape[0]):
+            raise IndexError(f"states {s0}:{s1} out of range 0:{self.shape[0]}")
+        n = self.shape[1]
+        if self.kind == "h5":
+            try:
+                return np.asarray(self._dataset()[s0:s1])
+            except OSError as exc:
+                raise ExperimentError(f"cannot read frames {s0}:{s1}: {exc}", self.path) from None
+        if self.kind == "tiff":
+            import tifffile
+
+            try:
+                if self._tif is None:
+                    self._tif = tifffile.TiffFile(self.path)
+                pages = [self._tif.pages[i].asarray() for i in range(s0 * n, s1 * n)]
+            except Exception as exc:
+                raise ExperimentError(f"cannot read pages of states {s0}:{s1}: {exc}", self.path) from None
+            return np.stack(pages).reshape((s1 - s0, n) + self.shape[2:])
+        out = np.empty((s1 - s0,) + self.shape[1:], dtype=self.dtype)
+        for i, s in enumerate(range(s0, s1)):
+            for h in range(n):
+                out[i, h] = self._read_file(self._files[s][h])
+        return out
+
+    def read(self, state: int) -> np.ndarray:
+        """Frames of one state, shape ``(N, H, W)``."""
+        return self.read_range(state, state + 1)[0]
+
+
+@dataclass
+class Experiment:
+    """A validated experiment folder. Build it with :func:`load_experiment`."""
+
+    root: Path
+    toml: dict
+    wavelength_nm: float
+    phase_steps: int
+    phase_step_rad: float
+    phase_sign: int
+    frame_rate_hz: float | None
+    illumination_direction: np.ndarray | None
+    illumination_source_mm: np.ndarray | None
+    cameras: list[CameraSpec]
+    gcp_mm: dict[str, np.ndarray]
+    table_angles_deg: np.ndarray | None
+    table_axis: np.ndarray
+    states: np.ndarray
+    time_s: np.ndarray
+    iop_mmhg: np.ndarray
+    results_dir: Path
+    _multiview: dict[str, list[Path]]
+    _espi: dict[str, dict]
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    @property
+    def n_states(self) -> int:
+        return int(len(self.states))
+
+    @property
+    def truth_dir(self) -> Path | None:
+        p = self.root / "truth"
+        return p if p.is_dir() else None
+
+    def camera(self, name: str) -> CameraSpec:
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    def multiview_images(self, camera: str) -> list[Path]:
+        """Sorted multi-view images of ``camera``; the last is at the measuring position."""
+        return list(self._multiview[camera])
+
+    def espi_stack(self, camera: str) -> FrameStack:
+        """The speckle frames of ``camera`` as a lazy :class:`FrameStack`."""
+        e = self._espi[camera]
+        return FrameStack(camera, e["kind"], e["shape"], e["dtype"], files=e.get("files"), path=e.get("path"))
+
+    def espi_form(self, camera: str) -> str:
+        """``'files'``, ``'h5'`` or ``'tiff'``: how the frames of ``camera`` are stored."""
+        return self._espi[camera]["kind"]
+
+    def illumination_at(self, points_mm: np.ndarray) -> np.ndarray:
+        """(N, 3) unit propagation directions of the object beam at world points (mm)."""
+        points_mm = np.atleast_2d(np.asarray(points_mm, dtype=np.float64))
+        if self.illumination_direction is not None:
+            return np.broadcast_to(self.illumination_direction, points_mm.shape).copy()
+        d = points_mm - self.illumination_source_mm
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def summary(self) -> dict[str, Any]:
+        """A short JSON-able description (what ``espi3d check`` prints)."""
+        cams = []
+        for c in self.cameras:
+            e = self._espi[c.name]
+            cams.append(
+                {
+                    "name": c.name,
+                    "image_size_px": [c.width_px, c.height_px],
+                    "pixel_size_um": c.pixel_size_um,
+                    "multiview_images": len(self._multiview[c.name]),
+                    "espi_form": e["kind"],
+                    "espi_dtype": str(np.dtype(e["dtype"])),
+                    "calibrated_sensitivity": c.sensitivity is not None,
+                }
+            )
+        return {
+            "root": str(self.root),
+            "name": self.toml.get("name"),
+            "specimen": self.toml.get("specimen"),
+            "wavelength_nm": self.wavelength_nm,
+            "phase_steps": self.phase_steps,
+            "phase_step_rad": self.phase_step_rad,
+            "phase_sign": self.phase_sign,
+            "illumination": (
+                {"direction": self.illumination_direction.tolist()}
+                if self.illumination_direction is not None
+                else {"source_mm": self.illumination_source_mm.tolist()}
+            ),
+            "cameras": cams,
+            "n_states": self.n_states,
+            "duration_s": float(self.time_s[-1] - self.time_s[0]) if self.n_states else 0.0,
+            "iop_mmhg_range": [float(self.iop_mmhg.min()), float(self.iop_mmhg.max())],
+            "markers": sorted(self.gcp_mm),
+            "has_truth": self.truth_dir is not None,
+        }
+
+
+# --- image headers --------------------------------------------------------------------------
+def _png_header(f: Path) -> tuple[int, int, np.dtype]:
+    """(height, width, dtype) from a greyscale PNG's IHDR; checks the IEND trailer."""
+    with open(f, "rb") as fh:
+        head = fh.read(33)
+        if len(head) < 33 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+            raise ExperimentError("not a PNG image (bad signature or header)", f)
+        width = int.from_bytes(head[16:20], "big")
+        height = int.from_bytes(head[20:24], "big")
+        depth, colour = head[24], head[25]
+        fh.seek(-12, 2)
+        tail = fh.read(12)
+    if tail[4:8] != b"IEND":
+        raise ExperimentError("truncated PNG image (no IEND chunk at the end)", f)
+    if colour not in (0, 2, 4, 6):
+        raise ExperimentError(f"unsupported PNG colour type {colour}", f)
+    if depth not in (8, 16):
+        raise ExperimentError(f"PNG bit depth {depth}; expected 8 or 16", f)
+    return height, width, np.dtype(np.uint8 if depth == 8 else np.uint16), colour
+
+
+def _image_header(f: Path) -> tuple[int, int, np.dtype]:
+    """(height, width, dtype) of an image file without decoding its pixels where possible."""
+    suffix = f.suffix.lower()
+    if suffix == ".png":
+        h, w, dt, _ = _png_header(f)
+        return h, w, dt
+    if suffix in (".tif", ".tiff"):
+        import tifffile
+
+        try:
+            with tifffile.TiffFile(f) as tif:
+                page = tif.pages[0]
+                return int(page.shape[0]), int(page.shape[1]), np.dtype(page.dtype)
+        except Exception as exc:
+            raise ExperimentError(f"unreadable TIFF image: {exc}", f) from None
+    img = _read_image(f)
+    return img.shape[0], img.shape[1], img.dtype
+
+
+def _read_image(f: Path) -> np.ndarray:
+    """Decode a greyscale image (colour images are converted to grey)."""
+    import cv2
+
+    try:
+        if f.suffix.lower() in (".tif", ".tiff"):
+            import tifffile
+
+            img = tifffile.imread(f)
+        else:
+            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    except Exception as exc:
+        raise ExperimentError(f"unreadable image: {exc}", f) from None
+    if img is None:
+        raise ExperimentError("unreadable or truncated image", f)
+    if img.ndim == 3:
+        if img.shape[2] == 4:
+            img = img[..., :3]
+        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2GRAY)
+    return img
+
+
+# --- loading ---------------------------------------------------------------------------------
+def _inside(root: Path, p: Path) -> None:
+    try:
+        p.resolve().relative_to(root)
+    except ValueError:
+        raise ExperimentError(
+            f"points outside the experiment folder (to {p.resolve()}); raw data must live inside {root}", p
+        ) from None
+
+
+def _parse_toml(root: Path) -> dict:
+    path = root / "experiment.toml"
+    if not path.is_file():
+        raise ExperimentError("missing experiment.toml (see docs/experiment-format.md)", root)
+    _inside(root, path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ExperimentError(f"invalid TOML: {exc}", path) from None
+    except UnicodeDecodeError:
+        raise ExperimentError("not a text file", path) from None
+    _check_table(path, "", data, _TOP)
+    if data["format_version"] != FORMAT_VERSION:
+        raise ExperimentError(
+            f"format_version is {data['format_version']}; this espi3d reads version {FORMAT_VERSION}", path
+        )
+    _check_table(path, "espi.", data["espi"], _ESPI)
+    _check_table(path, "illumination.", data["illumination"], _ILLUMINATION)
+    ill = data["illumination"]
+    if ("direction" in ill) == ("source_mm" in ill):
+        raise ExperimentError(
+            "[illumination] needs exactly one of 'direction' (collimated) or 'source_mm' (point source)", path
+        )
+    cams = data["cameras"]
+    if not isinstance(cams, list) or not all(isinstance(c, dict) for c in cams):
+        raise ExperimentError("'cameras' must be an array of tables ([[cameras]])", path)
+    for i, c in enumerate(cams):
+        _check_table(path, f"cameras[{i}].", c, _CAMERA)
+    names = [c["name"] for c in cams]
+    if len(set(names)) != len(names):
+        raise ExperimentError(f"camera names repeat: {names}", path)
+    if len(cams) < 3:
+        raise ExperimentError(
+            f"{len(cams)} camera(s) declared; Eq. (2) needs at least 3 linearly independent phase measurements",
+            path,
+        )
+    for n in names:
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", n) or n in (".", ".."):
+            raise ExperimentError(f"camera name {n!r} is not a plain folder name", path)
+    if "gcp" in data:
+        _check_table(path, "gcp.", data["gcp"], _GCP)
+        markers = data["gcp"]["markers_mm"]
+        if not isinstance(markers, dict):
+            raise ExperimentError("'gcp.markers_mm' must be a table of marker id -> [x, y, z]", path)
+        for k, v in markers.items():
+            _check_value(path, f"gcp.markers_mm.{k}", "vec3", v)
+    if "multiview" in data:
+        _check_table(path, "multiview.", data["multiview"], _MULTIVIEW)
+    e = data["espi"]
+    if e["phase_steps"] < 3:
+        raise ExperimentError(f"key 'espi.phase_steps' is {e['phase_steps']}; expected at least 3", path)
+    if e["wavelength_nm"] <= 0:
+        raise ExperimentError(f"key 'espi.wavelength_nm' is {e['wavelength_nm']}; expected > 0", path)
+    for c in cams:
+        if c["width_px"] <= 0 or c["height_px"] <= 0 or c["pixel_size_um"] <= 0:
+            raise ExperimentError(f"camera {c['name']}: sizes must be positive", path)
+    return data
+
+
+def _parse_pressure(root: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    path = root / "pressure.csv"
+    if not path.is_file():
+        raise ExperimentError("missing pressure.csv (header state,time_s,iop_mmhg)", root)
+    _inside(root, path)
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or [c.strip() for c in rows[0]] != ["state", "time_s", "iop_mmhg"]:
+        raise ExperimentError(
+            f"line 1: header is {','.join(rows[0]) if rows else '(empty file)'}; expected state,time_s,iop_mmhg",
+            path,
+        )
+    states, times, iops = [], [], []
+    for ln, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 3:
+            raise ExperimentError(f"line {ln}: {len(row)} fields; expected 3 (state,time_s,iop_mmhg)", path)
+        try:
+            s = int(row[0])
+            t = float(row[1])
+            p = float(row[2])
+        except ValueError:
+            raise ExperimentError(f"line {ln}: {','.join(row)!r} is not an integer state and two numbers", path) from None
+        if not (math.isfinite(t) and math.isfinite(p)):
+            raise ExperimentError(f"line {ln}: non-finite time or pressure", path)
+        if s != len(states):
+            raise ExperimentError(f"line {ln}: state {s}; expected state {len(states)} (states 0..S-1 in order)", path)
+        if times and t < times[-1]:
+            raise ExperimentError(f"line {ln}: time_s {t} goes backwards (previous {times[-1]})", path)
+        states.append(s)
+        times.append(t)
+        iops.append(p)
+    if not states:
+        raise ExperimentError("no states: the table has a header but no rows", path)
+    return np.array(states), np.array(times), np.array(iops)
+
+
+def _list_images(folder: Path, root: Path, suffixes) -> list[Path]:
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+    for f in files:
+        _inside(root, f)
+    return files
+
+
+def _scan_multiview(root: Path, cams: list[CameraSpec]) -> dict[str, list[Path]]:
+    mv = root / "multiview"
+    if not mv.is_dir():
+        raise ExperimentError("missing folder multiview/ (rotary-table images, one folder per camera)", root)
+    out: dict[str, list[Path]] = {}
+    for c in cams:
+        folder = mv / c.name
+        if not folder.is_dir():
+            raise ExperimentError(f"missing folder for camera {c.name} (declared in experiment.toml)", folder)
+        _inside(root, folder)
+        files = _list_images(folder, root, IMAGE_SUFFIXES)
+        if len(files) < 3:
+            raise ExperimentError(f"{len(files)} image(s); expected at least 3 multi-view images", folder)
+        for f in files:
+            h, w, _ = _image_header(f)
+            if (w, h) != (c.width_px, c.height_px):
+                raise ExperimentError(
+                    f"image is {w}x{h}; expected {c.width_px}x{c.height_px} (camera {c.name} in experiment.toml)", f
+                )
+        out[c.name] = files
+    counts = {n: len(v) for n, v in out.items()}
+    if len(set(counts.values())) > 1:
+        raise ExperimentError(
+            f"cameras have different numbers of multi-view images {counts}; image j of every camera is position j",
+            mv,
+        )
+    return out
+
+
+def _scan_espi(root: Path, cams: list[CameraSpec], n_steps: int, n_states: int) -> dict[str, dict]:
+    espi = root / "espi"
+    if not espi.is_dir():
+        raise ExperimentError("missing folder espi/ (speckle frames)", root)
+    out: dict[str, dict] = {}
+    for c in cams:
+        h5 = espi / f"{c.name}.h5"
+        tif = next((p for p in (espi / f"{c.name}.tif", espi / f"{c.name}.tiff") if p.is_file()), None)
+        folder = espi / c.name
+        expected = (n_states, n_steps, c.height_px, c.width_px)
+        if h5.is_file():
+            _inside(root, h5)
+            import h5py
+
+            try:
+                with h5py.File(h5, "r") as f:
+                    if "frames" not in f:
+                        raise ExperimentError("no dataset 'frames' (S, N, H, W)", h5)
+                    ds = f["frames"]
+                    shape, dtype = ds.shape, ds.dtype
+            except OSError as exc:
+                raise ExperimentError(f"unreadable or truncated HDF5 file: {exc}", h5) from None
+            if dtype not in (np.uint8, np.uint16):
+                raise ExperimentError(f"frames are {dtype}; expected uint8 or uint16", h5)
+            _check_stack_shape(h5, shape, expected, c.name)
+            out[c.name] = {"kind": "h5", "path": h5, "shape": shape, "dtype": dtype}
+        elif tif is not None:
+            _inside(root, tif)
+            import tifffile
+
+            try:
+                with tifffile.TiffFile(tif) as t:
+                    n_pages = len(t.pages)
+                    p0 = t.pages[0]
+                    shape = (n_pages // n_steps if n_pages % n_steps == 0 else -1, n_steps) + tuple(p0.shape)
+                    dtype = p0.dtype
+            except Exception as exc:
+                raise ExperimentError(f"unreadable TIFF stack: {exc}", tif) from None
+            if shape[0] < 0:
+                raise ExperimentError(
+                    f"{n_pages} pages is not a whole number of states of {n_steps} steps", tif
+                )
+            _check_stack_shape(tif, shape, expected, c.name)
+            out[c.name] = {"kind": "tiff", "path": tif, "shape": shape, "dtype": dtype}
+        elif folder.is_dir():
+            _inside(root, folder)
+            out[c.name] = _scan_frame_files(root, folder, c, n_steps, n_states)
+        else:
+            raise ExperimentError(
+                f"no speckle frames for camera {c.name}: expected folder espi/{c.name}/ or espi/{c.name}.h5 "
+                f"or espi/{c.name}.tif",
+                espi,
+            )
+    return out
+
+
+def _check_stack_shape(path: Path, shape, expected, cam: str) -> None:
+    names = ("states", "steps", "rows", "columns")
+    for got, exp, what in zip(shape, expected, names):
+        if got != exp:
+            src = "pressure.csv" if what == "states" else "experiment.toml"
+            raise ExperimentError(
+                f"frames have shape {tuple(shape)}: {got} {what}, expected {exp} (from {src}, camera {cam})", path
+            )
+
+
+def _scan_frame_files(root: Path, folder: Path, c: CameraSpec, n_steps: int, n_states: int) -> dict:
+    files = _list_images(folder, root, FRAME_SUFFIXES)
+    grid: dict[tuple[int, int], Path] = {}
+    for f in files:
+        m = _FRAME_RE.match(f.stem)
+        if not m:
+            raise ExperimentError("frame name does not match <SSSSS>_<h> (5-digit state, step 1..N)", f)
+        s, h = int(m.group(1)), int(m.group(2))
+        if h < 1 or h > n_steps:
+            raise ExperimentError(f"phase step {h}; experiment.toml declares steps 1..{n_steps}", f)
+        if s >= n_states:
+            raise ExperimentError(f"extra state {s}: pressure.csv has states 0..{n_states - 1}", f)
+        if (s, h) in grid:
+            raise ExperimentError(f"state {s} step {h} given twice (also {grid[(s, h)].name})", f)
+        grid[(s, h)] = f
+    for s in range(n_states):
+        for h in range(1, n_steps + 1):
+            if (s, h) not in grid:
+                raise ExperimentError(
+                    f"missing frame of state {s} step {h} (expected {s:05d}_{h}.png; "
+                    f"{n_steps} steps per state from experiment.toml, {n_states} states from pressure.csv)",
+                    folder,
+                )
+    shape0 = dtype0 = None
+    for s in range(n_states):
+        for h in range(1, n_steps + 1):
+            f = grid[(s, h)]
+            hh, ww, dt = _image_header(f)
+            if shape0 is None:
+                shape0, dtype0 = (hh, ww), dt
+                if (ww, hh) != (c.width_px, c.height_px):
+                    raise ExperimentError(
+                        f"frame is {ww}x{hh}; expected {c.width_px}x{c.height_px} (camera {c.name} in experiment.toml)",
+                        f,
+                    )
+            elif (hh, ww) != shape0 or dt != dtype0:
+                raise ExperimentError(
+                    f"frame is {ww}x{hh} {dt}; expected {shape0[1]}x{shape0[0]} {dtype0} like "
+                    f"{grid[(0, 1)].name}",
+                    f,
+                )
+    files_grid = [[grid[(s, h)] for h in range(1, n_steps + 1)] for s in range(n_states)]
+    return {
+        "kind": "files",
+        "files": files_grid,
+        "shape": (n_states, n_steps) + shape0,
+        "dtype": dtype0,
+        "path": folder,
+    }
+
+
+def load_experiment(path: str | Path, *, results_dir: str | Path | None = None) -> Experiment:
+    """Open and validate an experiment folder.
+
+    Parameters
+    ----------
+    path : str or Path
+        The experiment folder (docs/experiment-format.md).
+    results_dir : str or Path, optional
+        Where stages write results; default ``<path>/results``.
+
+    Returns
+    -------
+    Experiment
+
+    Raises
+    ------
+    ExperimentError
+        One line naming the file (line or key), what is wrong and what was expected.
+    """
+    root = Path(path)
+    if not root.exists():
+        raise ExperimentError("experiment folder not found", root)
+    if not root.is_dir():
+        raise ExperimentError("not a folder (expected an experiment folder)", root)
+    root = root.resolve()
+    data = _parse_toml(root)
+    e = data["espi"]
+    cams = [
+        CameraSpec(
+            name=c["name"],
+            pixel_size_um=float(c["pixel_size_um"]),
+            width_px=int(c["width_px"]),
+            height_px=int(c["height_px"]),
+            sensitivity=None if "sensitivity" not in c else np.asarray(c["sensitivity"], dtype=np.float64),
+        )
+        for c in data["cameras"]
+    ]
+    states, times, iops = _parse_pressure(root)
+    multiview = _scan_multiview(root, cams)
+    espi = _scan_espi(root, cams, int(e["phase_steps"]), len(states))
+    ill = data["illumination"]
+    direction = source = None
+    if "direction" in ill:
+        direction = np.asarray(ill["direction"], dtype=np.float64)
+        n = np.linalg.norm(direction)
+        if n == 0:
+            raise ExperimentError("key 'illumination.direction' is the zero vector", root / "experiment.toml")
+        direction = direction / n
+    else:
+        source = np.asarray(ill["source_mm"], dtype=np.float64)
+    mv = data.get("multiview", {})
+    angles = None
+    if "table_angles_deg" in mv:
+        angles = np.asarray(mv["table_angles_deg"], dtype=np.float64)
+        n_pos = len(next(iter(multiview.values())))
+        if len(angles) != n_pos:
+            raise ExperimentError(
+                f"key 'multiview.table_angles_deg' has {len(angles)} angles; there are {n_pos} multi-view positions",
+                root / "experiment.toml",
+            )
+    axis = np.asarray(mv.get("table_axis", [0.0, 0.0, 1.0]), dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    gcp = {str(k): np.asarray(v, dtype=np.float64) for k, v in data.get("gcp", {}).get("markers_mm", {}).items()}
+    return Experiment(
+        root=root,
+        toml=data,
+        wavelength_nm=float(e["wavelength_nm"]),
+        phase_steps=int(e["phase_steps"]),
+        phase_step_rad=float(e["phase_step_rad"]),
+        phase_sign=int(e["phase_sign"]),
+        frame_rate_hz=float(e["frame_rate_hz"]) if "frame_rate_hz" in e else None,
+        illumination_direction=direction,
+        illumination_source_mm=source,
+        cameras=cams,
+        gcp_mm=gcp,
+        table_angles_deg=angles,
+        table_axis=axis,
+        states=states,
+        time_s=times,
+        iop_mmhg=iops,
+        results_dir=Path(results_dir) if results_dir is not None else root / "results",
+        _multiview=multiview,
+        _espi=espi,
+    )
+
+
+# --- writing ---------------------------------------------------------------------------------
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _toml_table(lines: list[str], prefix: str, table: dict) -> None:
+    scalars = {k: v for k, v in table.items() if not isinstance(v, dict) and not _is_table_list(v)}
+    for k, v in scalars.items():
+        lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    for k, v in table.items():
+        name = f"{prefix}{_toml_key(k)}"
+        if isinstance(v, dict):
+            lines.append("")
+            lines.append(f"[{name}]")
+            _toml_table(lines, name + ".", v)
+        elif _is_table_list(v):
+            for item in v:
+                lines.append("")
+                lines.append(f"[[{name}]]")
+                _toml_table(lines, name + ".", item)
+
+
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_value(k)
+
+
+def _is_table_list(v) -> bool:
+    return isinstance(v, list) and len(v) > 0 and all(isinstance(x, dict) for x in v)
+
+
+def to_toml(data: dict) -> str:
+    """Serialise the plain structure of ``experiment.toml`` (scalars, arrays, tables)."""
+    lines: list[str] = []
+    _toml_table(lines, "", data)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def write_experiment(root: str | Path, spec: dict) -> Path:
+    """Write ``experiment.toml`` (and ``pressure.csv``) of an experiment folder.
+
+    Parameters
+    ----------
+    root : str or Path
+        The experiment folder (created if needed).
+    spec : dict
+        The TOML structure (see docs/experiment-format.md); ``format_version`` is filled in.
+        An optional ``"pressure"`` entry ``{"time_s": [...], "iop_mmhg": [...]}`` is written
+        to ``pressure.csv`` instead of the TOML.
+
+    Returns
+    -------
+    Path
+        The path of ``experiment.toml``.
+    """
+    from .io import atomic_write_text
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    spec = dict(spec)
+    pressure = spec.pop("pressure", None)
+    spec = {"format_version": FORMAT_VERSION, **{k: v for k, v in spec.items() if k != "format_version"}}
+    text = to_toml(spec)
+    tomllib.loads(text)  # round-trip guard: never write a file we could not read back
+    out = atomic_write_text(root / "experiment.toml", text)
+    if pressure is not None:
+        t = np.asarray(pressure["time_s"], dtype=np.float64)
+        p = np.asarray(pressure["iop_mmhg"], dtype=np.float64)
+        rows = ["state,time_s,iop_mmhg"] + [f"{i},{ti:.6f},{pi:.6f}" for i, (ti, pi) in enumerate(zip(t, p))]
+        atomic_write_text(root / "pressure.csv", "\n".join(rows) + "\n")
+    return out
+
+
+def convert_to_stacks(exp: Experiment, cameras: list[str] | None = None, *, progress=None) -> list[Path]:
+    """Convert per-frame ESPI files into one uncompressed HDF5 stack per camera.
+
+    Writes ``espi/<camera>.h5`` (dataset ``frames`` (S, N, H, W), one chunk per state) atomically
+    beside the frame folder and leaves the frame files untouched. Cameras already stored as a
+    stack are skipped.
+
+    Returns
+    -------
+    list of Path
+        The stacks written.
+    """
+    import h5py
+
+    from .io import atomic_path
+
+    written = []
+    names = cameras or exp.camera_names
+    total = sum(exp.n_states for n in names if exp.espi_form(n) == "files")
+    done = 0
+    for name in names:
+        if exp.espi_form(name) != "files":
+            continue
+        stack = exp.espi_stack(name)
+        target = exp.root / "espi" / f"{name}.h5"
+        with atomic_path(target, suffix=".h5") as tmp:
+            with h5py.File(tmp, "w") as f:
+                ds = f.create_dataset("frames", shape=stack.shape, dtype=stack.dtype, chunks=(1,) + stack.shape[1:])
+                ds.attrs["layout"] = "state, step, row, column"
+                for s in range(stack.n_states):
+                    ds[s] = stack.read(s)
+                    done += 1
+                    if progress:
+                        progress(done / max(total, 1), f"{name}: state {s + 1}/{stack.n_states}")
+        written.append(target)
+    return written
