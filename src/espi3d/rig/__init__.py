@@ -1,0 +1,15 @@
+"""The virtual ESPI-3D rig: simulated inflation tests with ground truth (``espi3d simulate``).
+
+>>> from espi3d.rig import simulate, RigConfig            # doctest: +SKIP
+>>> simulate("sim", RigConfig.preset("sclera", small=True))  # doctest: +SKIP
+
+``true_displacement(rig, points_mm, state)`` evaluates the true displacement (nm) at any
+surface points, where ``rig`` is the experiment folder, ``truth/rig.json`` (path or parsed) or
+the :class:`RigConfig`.
+"""
+
+from .config import SPECIMENS, RigConfig
+from .loading import schedule, true_displacement
+from .writer import simulate
+
+__all__ = ["RigConfig", "SPECIMENS", "simulate", "true_displacement", "schedule"]

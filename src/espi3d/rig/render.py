@@ -1,0 +1,208 @@
+"""Cameras of the virtual rig and the multi-view images (dark-field diffuse lighting).
+
+Every pixel is the mean of ``supersampling**2`` rays cast through a stratified grid of points
+in the pixel (anti-aliasing); each ray hits the specimen, its mount or the target plate, whose
+albedo comes from the 3D paint texture (or the printed pattern and the markers on the plate).
+The rays use the same camera model as the truth (:meth:`espi3d.camera.Camera.pixel_to_ray`), so
+a truth point projects onto the pixel that shows it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..camera import Camera, look_at
+from .config import RigConfig
+from .specimens import MATERIAL_MOUNT, MATERIAL_PAINT, MATERIAL_PLATE, Specimen, cast_rays
+from .texture import paint_albedo
+
+__all__ = ["make_cameras", "rz", "table_angles_deg", "position_camera", "pixel_rays", "render_view",
+           "shade", "surface_albedo"]
+
+_BACKGROUND = 0.02  # radiance of rays that leave the scene (dark room)
+_MARKER_RED = 0.30  # red marker disk seen by a monochrome sensor (a third of the white paint)
+_MARKER_BLACK = 0.03  # black cross
+
+
+def rz(angle_deg: float) -> np.ndarray:
+    """(3, 3) rotation about +Z by ``angle_deg``."""
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def table_angles_deg(cfg: RigConfig) -> np.ndarray:
+    """(P,) table angle of each multi-view position; the last is 0 (the measuring position)."""
+    step = 360.0 / cfg.positions
+    return np.mod(np.arange(1, cfg.positions + 1) * step, 360.0)
+
+
+def make_cameras(cfg: RigConfig, specimen: Specimen) -> list[Camera]:
+    """The cameras at the measuring position (``cam_from_world`` in the world frame)."""
+    if cfg.distance_mm is None:
+        return _make_cameras(cfg, specimen, auto_distance_mm(cfg, specimen))
+    return _make_cameras(cfg, specimen, cfg.distance_mm)
+
+
+def auto_distance_mm(cfg: RigConfig, specimen: Specimen, margin: float = 0.03) -> float:
+    """Shortest camera distance (1 mm steps) at which every marker disk is in every image.
+
+    ``margin`` is the fraction of the image kept free at each border.
+    """
+    markers = np.stack(list(specimen.markers_mm.values()))
+    for dist in np.arange(120.0, 600.0, 1.0):
+        cams = _make_cameras(cfg, specimen, float(dist))
+        ok = True
+        for cam in cams:
+            xy, z = cam.project(markers)
+            r = specimen.marker_radius_mm * cam.intrinsics["fx"] / z
+            lo_x, lo_y = margin * cam.width, margin * cam.height
+            if (np.any(xy[:, 0] - r < lo_x) or np.any(xy[:, 0] + r > cam.width - lo_x)
+                    or np.any(xy[:, 1] - r < lo_y) or np.any(xy[:, 1] + r > cam.height - lo_y)):
+                ok = False
+                break
+        if ok:
+            return float(dist)
+    raise ValueError("no camera distance up to 600 mm frames all markers")
+
+
+def _make_cameras(cfg: RigConfig, specimen: Specimen, distance_mm: float) -> list[Camera]:
+    aim = np.array([0.0, 0.0, specimen.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm])
+    tilt = math.radians(cfg.camera_angle_deg)
+    px_mm = cfg.pixel_size_um * 1e-3
+    cams = []
+    for k in range(cfg.n_cameras):
+        az = math.radians(cfg.camera_azimuths_deg[k])
+        centre = aim + distance_mm * np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
+        R, t = look_at(centre, aim)
+        f = (cfg.focal_length_mm + cfg.focal_spread_mm[k % len(cfg.focal_spread_mm)]) / px_mm
+        ox, oy = cfg.principal_offsets_um[k % len(cfg.principal_offsets_um)]
+        k1, k2, p1, p2 = cfg.distortion[k % len(cfg.distortion)]
+        params = (f, f, cfg.width_px / 2 + ox / cfg.pixel_size_um, cfg.height_px / 2 + oy / cfg.pixel_size_um, k1, k2, p1, p2)
+        cams.append(Camera(f"cam{k + 1}", "OPENCV", cfg.width_px, cfg.height_px, params, R, t))
+    return cams
+
+
+def position_camera(cam: Camera, angle_deg: float) -> Camera:
+    """Camera ``cam`` seen from the specimen frame with the table at ``angle_deg``.
+
+    ``cam_from_world_p = cam_from_world_meas * Rz(angle)``: the table turns the specimen (and
+    the plate) by ``angle`` about +Z, which is the same as turning the camera by ``-angle``.
+    """
+    return Camera(cam.name, cam.model, cam.width, cam.height, cam.params, cam.rotation @ rz(angle_deg), cam.translation_mm)
+
+
+def pixel_rays(cam: Camera, rows: np.ndarray | None = None, supersampling: int = 1) -> np.ndarray:
+    """Unit ray directions in the camera frame through a stratified grid in each pixel.
+
+    Parameters
+    ----------
+    cam : Camera
+    rows : (R,) int ndarray, optional
+        Image rows to cover (all by default).
+    supersampling : int
+        ``s``: ``s x s`` rays per pixel at offsets ``(i + 0.5) / s``; ``1`` gives the pixel centre.
+
+    Returns
+    -------
+    (R, W, s*s, 3) float64 ndarray
+    """
+    rows = np.arange(cam.height) if rows is None else np.asarray(rows)
+    s = int(supersampling)
+    off = (np.arange(s) + 0.5) / s
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    x = np.arange(cam.width)[None, :, None] + ox.reshape(1, 1, -1)
+    y = rows[:, None, None] + oy.reshape(1, 1, -1)
+    x, y = np.broadcast_arrays(x, y)
+    xy = np.stack([x.ravel(), y.ravel()], axis=1)
+    # pixel_to_ray gives world directions; undo the rotation to keep them in the camera frame,
+    # so one set serves every table position.
+    _, d = cam.pixel_to_ray(xy)
+    d = d @ cam.rotation.T
+    return d.reshape(len(rows), cam.width, s * s, 3)
+
+
+def shade(normals: np.ndarray) -> np.ndarray:
+    """Diffuse dark-field lighting (LED ring around the specimen, symmetric about Z).
+
+    Low-angle light: a surface facing up gets 0.55, a surface facing sideways 1.0. The ring is
+    symmetric about the table axis, so a point keeps its shading in every table position.
+    """
+    nz = np.clip(normals[:, 2], -1.0, 1.0)
+    return 0.55 + 0.45 * np.sqrt(1.0 - nz * nz)
+
+
+def surface_albedo(cfg: RigConfig, specimen: Specimen, points: np.ndarray, material: np.ndarray) -> np.ndarray:
+    """Albedo at scene points (specimen frame) of the given materials."""
+    alb = np.empty(len(points))
+    f = cfg.texture_feature_mm
+    m = material == MATERIAL_PAINT
+    if m.any():
+        alb[m] = paint_albedo(points[m], f, cfg.seed)
+    m = material == MATERIAL_MOUNT
+    if m.any():
+        alb[m] = paint_albedo(points[m], 2.5 * f, cfg.seed + 101, low=0.18, high=0.55)
+    m = material == MATERIAL_PLATE
+    if m.any():
+        p = points[m]
+        a = paint_albedo(p, 2.0 * f, cfg.seed + 202, low=0.08, high=0.8, contrast=2.5)
+        r2 = specimen.marker_radius_mm ** 2
+        hw = specimen.cross_half_width_mm
+        for c in specimen.markers_mm.values():
+            dx = p[:, 0] - c[0]
+            dy = p[:, 1] - c[1]
+            disk = dx * dx + dy * dy <= r2
+            cross = disk & ((np.abs(dx) <= hw) | (np.abs(dy) <= hw))
+            a[disk] = _MARKER_RED
+            a[cross] = _MARKER_BLACK
+        alb[m] = a
+    return alb
+
+
+def render_radiance(cfg: RigConfig, specimen: Specimen, cam_p: Camera, dirs_cam: np.ndarray) -> np.ndarray:
+    """Mean radiance (0..1) per pixel of rays ``dirs_cam`` (R, W, S, 3) from camera ``cam_p``."""
+    shape = dirs_cam.shape[:-1]
+    d = dirs_cam.reshape(-1, 3) @ cam_p.rotation  # camera frame -> specimen frame
+    origin = cam_p.center_mm
+    t, idx, normals = cast_rays(specimen, origin, d)
+    hit = idx >= 0
+    rad = np.full(len(d), _BACKGROUND)
+    if hit.any():
+        pts = origin + t[hit, None] * d[hit]
+        mats = np.array([p.material for p in specimen.primitives])[idx[hit]]
+        rad[hit] = surface_albedo(cfg, specimen, pts, mats) * shade(normals[hit])
+    return rad.reshape(shape).mean(axis=-1)
+
+
+def render_view(cfg: RigConfig, specimen: Specimen, cam_p: Camera, rays_cam, rng: np.random.Generator,
+                chunk_rows: int = 64) -> np.ndarray:
+    """One 8-bit multi-view image.
+
+    Parameters
+    ----------
+    cfg : RigConfig
+    specimen : Specimen
+    cam_p : Camera
+        The camera at this table position (see :func:`position_camera`).
+    rays_cam : callable or ndarray
+        ``rays_cam(rows) -> (R, W, S, 3)`` camera-frame ray directions (or the full array).
+    rng : numpy Generator
+        Sensor noise.
+
+    Returns
+    -------
+    (H, W) uint8 ndarray
+    """
+    H = cam_p.height
+    rad = np.empty((H, cam_p.width))
+    for r0 in range(0, H, chunk_rows):
+        rows = np.arange(r0, min(H, r0 + chunk_rows))
+        dirs = rays_cam(rows) if callable(rays_cam) else rays_cam[rows]
+        rad[rows] = render_radiance(cfg, specimen, cam_p, dirs)
+    dn = 255.0 * rad
+    # Shot noise (Poisson, approximated as Gaussian) plus read noise.
+    sigma = np.sqrt(cfg.image_read_noise_dn ** 2 + dn * (255.0 / cfg.image_full_well_e))
+    dn = dn + sigma * rng.standard_normal(dn.shape)
+    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)

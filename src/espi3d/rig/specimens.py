@@ -1,0 +1,425 @@
+"""Analytic specimens of the virtual rig: ray casting, surface sampling and meshing.
+
+A scene is a list of :class:`Primitive` surfaces in the *specimen frame* (the world frame at
+the measuring position, table angle 0): spherical zones, vertical cylinders, horizontal annuli
+and the rectangular target plate. Rays are cast against all of them and the nearest hit wins,
+so a specimen is simply the union of its outer surfaces. Only the outer side of each surface is
+ever seen (the cameras look down on shells that sit on a mount).
+
+Specimens (all with the apex near the origin):
+
+* ``sclera``: a posterior scleral shell, a spherical cap of radius 12 mm and half-angle 68 deg,
+  with an optic-nerve-head stump (a cylinder 1.5 mm in radius, 1.2 mm high) 1.3 mm off the apex.
+* ``cornea``: a corneal cap of radius 7.8 mm (limbus diameter 11.5 mm) meeting a scleral band of
+  radius 12 mm at the limbal ring (a crease), down to 60 deg on the scleral sphere.
+* ``ball``: the 23.90 mm ball bearing, seen down to 20 deg below its equator, in a cup.
+* ``pyramid``: a step pyramid, four stacked cylinders (radii 12, 9, 6, 3 mm, 2.5 mm each).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Primitive", "Specimen", "build_specimen", "cast_rays", "MATERIAL_PAINT", "MATERIAL_MOUNT", "MATERIAL_PLATE"]
+
+MATERIAL_PAINT = 0  # specimen surface, TiO2 paint
+MATERIAL_MOUNT = 1  # chamber and clamp ring
+MATERIAL_PLATE = 2  # target plate with its printed pattern and the markers
+
+_KINDS = ("sphere", "cylinder", "disk", "rect")
+
+
+@dataclass(frozen=True)
+class Primitive:
+    """One outer surface of the scene.
+
+    kind ``sphere``: params (cx, cy, cz, R, zmin, zmax), the zone of the sphere with z in range.
+    kind ``cylinder``: params (ax, ay, r, z0, z1), a vertical cylinder's side.
+    kind ``disk``: params (ax, ay, z, r_in, r_out), a horizontal annulus facing up.
+    kind ``rect``: params (z, hx, hy), a horizontal rectangle centred on the Z axis facing up.
+    """
+
+    kind: str
+    params: tuple[float, ...]
+    material: int
+    specimen: bool
+
+
+@dataclass(frozen=True)
+class Specimen:
+    """A specimen, its mount and the target plate, in the specimen frame (mm)."""
+
+    name: str
+    primitives: tuple[Primitive, ...]
+    plate_z_mm: float  # height of the target plate's top
+    markers_mm: dict  # marker id -> (3,) centre of the marker, on the plate
+    marker_radius_mm: float  # radius of the red disk
+    cross_half_width_mm: float  # half width of the black cross's arms
+    aim_z_mm: float  # default height of the cameras' aim point
+    # Shell model of the displacement field: polar angle theta measured at ``shell_center``
+    # from +Z, clamped edge at ``base_angle_rad``.
+    shell_center_mm: tuple[float, float, float]
+    shell_radius_mm: float
+    base_angle_rad: float
+    features: dict = field(default_factory=dict)  # local high-gradient features (ONH, limbus)
+
+    @property
+    def specimen_primitives(self) -> tuple[Primitive, ...]:
+        return tuple(p for p in self.primitives if p.specimen)
+
+
+def _cap_z(R: float, cz: float, angle_deg: float) -> float:
+    return cz + R * math.cos(math.radians(angle_deg))
+
+
+def build_specimen(name: str) -> Specimen:
+    """The scene of specimen ``name`` (one of ``sclera``, ``cornea``, ``ball``, ``pyramid``)."""
+    marker_xy = 13.0
+    plate_half = 18.0
+    prims: list[Primitive] = []
+    features: dict = {}
+    if name == "sclera":
+        R, cz, half = 12.0, -12.0, 68.0
+        zb = _cap_z(R, cz, half)
+        rb = R * math.sin(math.radians(half))
+        prims.append(Primitive("sphere", (0.0, 0.0, cz, R, zb, cz + R + 1.0), MATERIAL_PAINT, True))
+        # ONH stump: a cut nerve, slightly off the apex (nasal), its axis vertical.
+        ox, oy, orad, oh = 1.3, 0.4, 1.5, 1.2
+        zs = cz + math.sqrt(R * R - (math.hypot(ox, oy) + orad) ** 2)  # lowest sphere point under it
+        ztop = cz + math.sqrt(R * R - ox * ox - oy * oy) + oh
+        prims.append(Primitive("cylinder", (ox, oy, orad, zs - 0.05, ztop), MATERIAL_PAINT, True))
+        prims.append(Primitive("disk", (ox, oy, ztop, 0.0, orad), MATERIAL_PAINT, True))
+        features["onh"] = {"center_xy_mm": [ox, oy], "radius_mm": orad, "top_z_mm": ztop}
+        plate_z = zb - 4.5
+        _mount(prims, rb, zb, plate_z)
+        shell = ((0.0, 0.0, cz), R, math.radians(half))
+    elif name == "cornea":
+        Rc, Rs, rl = 7.8, 12.0, 5.75
+        czc = -Rc
+        zl = czc + math.sqrt(Rc * Rc - rl * rl)
+        czs = zl - math.sqrt(Rs * Rs - rl * rl)
+        band = 60.0
+        zb = _cap_z(Rs, czs, band)
+        rb = Rs * math.sin(math.radians(band))
+        prims.append(Primitive("sphere", (0.0, 0.0, czc, Rc, zl, 1.0), MATERIAL_PAINT, True))
+        prims.append(Primitive("sphere", (0.0, 0.0, czs, Rs, zb, zl), MATERIAL_PAINT, True))
+        features["limbus"] = {"radius_mm": rl, "z_mm": zl, "muscle_azimuth_deg": 200.0}
+        plate_z = zb - 6.0
+        _mount(prims, rb, zb, plate_z)
+        shell = ((0.0, 0.0, czs), Rs, math.radians(band))
+    elif name == "ball":
+        R = 23.90 / 2
+        cz = -R
+        below = 110.0  # polar angle of the cup's rim
+        zb = _cap_z(R, cz, below)
+        rb = R * math.sin(math.radians(below))
+        prims.append(Primitive("sphere", (0.0, 0.0, cz, R, zb, 1.0), MATERIAL_PAINT, True))
+        plate_z = zb - 3.0
+        prims.append(Primitive("cylinder", (0.0, 0.0, rb, plate_z, zb), MATERIAL_MOUNT, False))
+        shell = ((0.0, 0.0, cz), R, math.radians(below))
+        # Farther out: the ball (19 mm above the plate) would hide part of the far marker.
+        marker_xy, plate_half = 15.5, 20.5
+    elif name == "pyramid":
+        radii, step = (12.0, 9.0, 6.0, 3.0), 2.5
+        plate_z = -step * len(radii)
+        for i, r in enumerate(radii):
+            z0 = plate_z + i * step
+            z1 = z0 + step
+            prims.append(Primitive("cylinder", (0.0, 0.0, r, z0, z1), MATERIAL_PAINT, True))
+            r_in = radii[i + 1] if i + 1 < len(radii) else 0.0
+            prims.append(Primitive("disk", (0.0, 0.0, z1, r_in, r), MATERIAL_PAINT, True))
+        shell = ((0.0, 0.0, -14.0), 14.0, math.radians(70.0))
+        marker_xy = 13.5
+    else:
+        raise ValueError(f"unknown specimen {name!r}; allowed: sclera, cornea, ball, pyramid")
+    prims.append(Primitive("rect", (plate_z, plate_half, plate_half), MATERIAL_PLATE, False))
+    markers = {
+        "M1": np.array([-marker_xy, -marker_xy, plate_z]),
+        "M2": np.array([marker_xy, -marker_xy, plate_z]),
+        "M3": np.array([marker_xy, marker_xy, plate_z]),
+        "M4": np.array([-marker_xy, marker_xy, plate_z]),
+    }
+    return Specimen(
+        name=name,
+        primitives=tuple(prims),
+        plate_z_mm=plate_z,
+        markers_mm=markers,
+        marker_radius_mm=2.5,
+        cross_half_width_mm=0.2,
+        aim_z_mm=plate_z + 1.5,  # centres the four markers in the image
+        shell_center_mm=shell[0],
+        shell_radius_mm=shell[1],
+        base_angle_rad=shell[2],
+        features=features,
+    )
+
+
+def _mount(prims: list, rb: float, zb: float, plate_z: float) -> None:
+    """Clamp ring (annulus) at the shell's base and the chamber (cylinder) down to the plate."""
+    rc = rb + 1.0
+    prims.append(Primitive("disk", (0.0, 0.0, zb, rb, rc), MATERIAL_MOUNT, False))
+    prims.append(Primitive("cylinder", (0.0, 0.0, rc, plate_z, zb), MATERIAL_MOUNT, False))
+
+
+# --- ray casting -------------------------------------------------------------------------------
+def _intersect(prim: Primitive, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray parameter ``t`` of the first outer-side hit (inf if none) and the unit normal there."""
+    n = d.shape[0]
+    t = np.full(n, np.inf)
+    p = prim.params
+    eps = 1e-9
+    if prim.kind == "sphere":
+        cx, cy, cz, R, zmin, zmax = p
+        oc = o - np.array([cx, cy, cz])
+        b = d @ oc
+        c = oc @ oc - R * R
+        disc = b * b - c
+        ok = disc >= 0
+        tt = -b - np.sqrt(np.where(ok, disc, 0.0))
+        z = o[2] + tt * d[:, 2]
+        ok &= (tt > eps) & (z >= zmin) & (z <= zmax)
+        t[ok] = tt[ok]
+        normal = (o + t[:, None] * d - np.array([cx, cy, cz])) / R
+    elif prim.kind == "cylinder":
+        ax, ay, r, z0, z1 = p
+        ox, oy = o[0] - ax, o[1] - ay
+        a = d[:, 0] ** 2 + d[:, 1] ** 2
+        b = d[:, 0] * ox + d[:, 1] * oy
+        c = ox * ox + oy * oy - r * r
+        disc = b * b - a * c
+        ok = (disc >= 0) & (a > 1e-15)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = (-b - np.sqrt(np.where(ok, disc, 0.0))) / np.where(a > 1e-15, a, 1.0)
+        z = o[2] + tt * d[:, 2]
+        ok &= (tt > eps) & (z >= z0) & (z <= z1)
+        t[ok] = tt[ok]
+        hit = o + t[:, None] * d
+        normal = np.stack([(hit[:, 0] - ax) / r, (hit[:, 1] - ay) / r, np.zeros(n)], axis=1)
+    elif prim.kind == "disk":
+        ax, ay, z, r_in, r_out = p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = (z - o[2]) / d[:, 2]
+        x = o[0] + tt * d[:, 0] - ax
+        y = o[1] + tt * d[:, 1] - ay
+        rr = x * x + y * y
+        ok = (d[:, 2] < 0) & (tt > eps) & (rr <= r_out * r_out) & (rr >= r_in * r_in)
+        t[ok] = tt[ok]
+        normal = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3))
+    elif prim.kind == "rect":
+        z, hx, hy = p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = (z - o[2]) / d[:, 2]
+        x = o[0] + tt * d[:, 0]
+        y = o[1] + tt * d[:, 1]
+        ok = (d[:, 2] < 0) & (tt > eps) & (np.abs(x) <= hx) & (np.abs(y) <= hy)
+        t[ok] = tt[ok]
+        normal = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3))
+    else:  # pragma: no cover - guarded by Primitive construction in build_specimen
+        raise ValueError(f"unknown primitive kind {prim.kind!r}; allowed: {_KINDS}")
+    return t, normal
+
+
+def cast_rays(specimen: Specimen, origin_mm: np.ndarray, directions: np.ndarray):
+    """Nearest hit of rays from one origin against the scene (specimen frame).
+
+    Parameters
+    ----------
+    specimen : Specimen
+    origin_mm : (3,) ndarray
+        Common ray origin (a camera centre), mm.
+    directions : (N, 3) ndarray
+        Unit ray directions.
+
+    Returns
+    -------
+    t_mm : (N,) ndarray
+        Distance to the hit, inf where the ray meets nothing.
+    index : (N,) int ndarray
+        Index of the primitive hit in ``specimen.primitives``, -1 for none.
+    normals : (N, 3) ndarray
+        Outward unit normals at the hits (0 where nothing is hit).
+    """
+    o = np.asarray(origin_mm, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    best = np.full(d.shape[0], np.inf)
+    index = np.full(d.shape[0], -1, dtype=np.int64)
+    normals = np.zeros_like(d)
+    for k, prim in enumerate(specimen.primitives):
+        t, nrm = _intersect(prim, o, d)
+        closer = t < best
+        best[closer] = t[closer]
+        index[closer] = k
+        normals[closer] = nrm[closer]
+    return best, index, normals
+
+
+# --- surface sampling and meshing --------------------------------------------------------------
+def _hidden(specimen: Specimen, k: int, pts: np.ndarray) -> np.ndarray:
+    """Points of primitive ``k`` that lie inside another specimen part (never visible)."""
+    hidden = np.zeros(len(pts), dtype=bool)
+    onh = specimen.features.get("onh")
+    if onh is None:
+        return hidden
+    prim = specimen.primitives[k]
+    ox, oy = onh["center_xy_mm"]
+    if prim.kind == "sphere":
+        hidden |= (pts[:, 0] - ox) ** 2 + (pts[:, 1] - oy) ** 2 < onh["radius_mm"] ** 2
+    elif prim.kind == "cylinder" and prim.specimen:
+        sph = next(p for p in specimen.primitives if p.kind == "sphere")
+        cx, cy, cz, R = sph.params[:4]
+        hidden |= np.sum((pts - [cx, cy, cz]) ** 2, axis=1) < R * R
+    return hidden
+
+
+def _grid_surface(prim: Primitive, h: float):
+    """Vertices (N,3), normals (N,3) and triangles (M,3) of a primitive, spacing about ``h``."""
+    p = prim.params
+    if prim.kind == "sphere":
+        cx, cy, cz, R, zmin, zmax = p
+        th0 = math.acos(np.clip((min(zmax, cz + R) - cz) / R, -1, 1))
+        th1 = math.acos(np.clip((max(zmin, cz - R) - cz) / R, -1, 1))
+        nth = max(2, int(math.ceil((th1 - th0) * R / h)) + 1)
+        smax = 1.0 if th0 <= math.pi / 2 <= th1 else max(math.sin(th0), math.sin(th1))
+        nph = max(8, int(math.ceil(2 * math.pi * R * smax / h)))
+        th = np.linspace(th0, th1, nth)
+        pole = th0 < 1e-9
+        if pole:  # one vertex at the pole and a fan, not a ring of coincident vertices
+            th = th[1:]
+        ph = np.linspace(0, 2 * math.pi, nph, endpoint=False)
+        T, P = np.meshgrid(th, ph, indexing="ij")
+        n = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
+        faces = _wrap_faces(len(th), nph)
+        if pole:
+            n = np.concatenate([[[0.0, 0.0, 1.0]], n])
+            j = np.arange(nph)
+            fan = np.stack([np.zeros(nph, dtype=np.int64), 1 + j, 1 + (j + 1) % nph], axis=1)
+            faces = np.concatenate([fan, faces + 1])
+        v = n * R + [cx, cy, cz]
+    elif prim.kind == "cylinder":
+        ax, ay, r, z0, z1 = p
+        nz = max(2, int(math.ceil((z1 - z0) / h)) + 1)
+        nph = max(8, int(math.ceil(2 * math.pi * r / h)))
+        z = np.linspace(z1, z0, nz)
+        ph = np.linspace(0, 2 * math.pi, nph, endpoint=False)
+        Z, P = np.meshgrid(z, ph, indexing="ij")
+        n = np.stack([np.cos(P), np.sin(P), np.zeros_like(P)], axis=-1).reshape(-1, 3)
+        v = np.stack([ax + r * np.cos(P), ay + r * np.sin(P), Z], axis=-1).reshape(-1, 3)
+        faces = _wrap_faces(nz, nph)
+    elif prim.kind == "disk":
+        ax, ay, z, r_in, r_out = p
+        nr = max(2, int(math.ceil((r_out - r_in) / h)) + 1)
+        nph = max(8, int(math.ceil(2 * math.pi * r_out / h)))
+        rr = np.linspace(r_in, r_out, nr)
+        centre = r_in < 1e-9
+        if centre:
+            rr = rr[1:]
+        ph = np.linspace(0, 2 * math.pi, nph, endpoint=False)
+        Rr, P = np.meshgrid(rr, ph, indexing="ij")
+        v = np.stack([ax + Rr * np.cos(P), ay + Rr * np.sin(P), np.full_like(P, z)], axis=-1).reshape(-1, 3)
+        faces = _wrap_faces(len(rr), nph)
+        if centre:
+            v = np.concatenate([[[ax, ay, z]], v])
+            j = np.arange(nph)
+            fan = np.stack([np.zeros(nph, dtype=np.int64), 1 + j, 1 + (j + 1) % nph], axis=1)
+            faces = np.concatenate([fan, faces + 1])
+        n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    else:
+        raise ValueError(f"no mesh for primitive kind {prim.kind!r}")
+    return v, n, faces
+
+
+def _wrap_faces(nu: int, nv: int) -> np.ndarray:
+    """Triangles of a (nu, nv) grid that wraps around in v, consistently wound."""
+    i, j = np.meshgrid(np.arange(nu - 1), np.arange(nv), indexing="ij")
+    a = i * nv + j
+    b = i * nv + (j + 1) % nv
+    c = (i + 1) * nv + j
+    d = (i + 1) * nv + (j + 1) % nv
+    return np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+
+
+def specimen_mesh(specimen: Specimen, spacing_mm: float = 0.1):
+    """Triangle mesh of the specimen's visible surface (no mount, no plate).
+
+    Returns
+    -------
+    vertices : (N, 3) ndarray, mm
+    normals : (N, 3) ndarray, outward unit normals
+    faces : (M, 3) int ndarray
+    """
+    vs, ns, fs = [], [], []
+    offset = 0
+    for k, prim in enumerate(specimen.primitives):
+        if not prim.specimen:
+            continue
+        v, n, f = _grid_surface(prim, spacing_mm)
+        keep = ~_hidden(specimen, k, v)
+        remap = np.cumsum(keep) - 1
+        f = f[np.all(keep[f], axis=1)]
+        v, n, f = v[keep], n[keep], remap[f]
+        # Orient each triangle with its normal outward.
+        cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        flip = np.sum(cr * n[f[:, 0]], axis=1) < 0
+        f[flip] = f[flip][:, [0, 2, 1]]
+        vs.append(v)
+        ns.append(n)
+        fs.append(f + offset)
+        offset += len(v)
+    return np.concatenate(vs), np.concatenate(ns), np.concatenate(fs).astype(np.int64)
+
+
+def sample_surface(specimen: Specimen, spacing_mm: float = 0.09):
+    """Quasi-uniform sample of the specimen's visible surface, spacing ``spacing_mm``.
+
+    Points on rings (latitude, height or radius steps of ``spacing_mm``, each ring with points
+    ``spacing_mm`` apart), so no two neighbours are farther than about ``spacing_mm``.
+
+    Returns
+    -------
+    points_mm : (N, 3) ndarray
+    normals : (N, 3) ndarray, outward unit normals
+    """
+    h = spacing_mm
+    pts, nrm = [], []
+    for k, prim in enumerate(specimen.primitives):
+        if not prim.specimen:
+            continue
+        p = prim.params
+        if prim.kind == "sphere":
+            cx, cy, cz, R, zmin, zmax = p
+            th0 = math.acos(np.clip((min(zmax, cz + R) - cz) / R, -1, 1))
+            th1 = math.acos(np.clip((max(zmin, cz - R) - cz) / R, -1, 1))
+            rings = np.linspace(th0, th1, max(2, int(math.ceil((th1 - th0) * R / h)) + 1))
+            for th in rings:
+                m = max(1, int(math.ceil(2 * math.pi * R * math.sin(th) / h)))
+                ph = (np.arange(m) + 0.5 * (len(pts) % 2)) * 2 * math.pi / m
+                n = np.stack([np.full(m, math.sin(th)) * np.cos(ph), math.sin(th) * np.sin(ph), np.full(m, math.cos(th))], 1)
+                pts.append(n * R + [cx, cy, cz])
+                nrm.append(n)
+                _drop_hidden(specimen, k, pts, nrm)
+        elif prim.kind == "cylinder":
+            ax, ay, r, z0, z1 = p
+            m = max(8, int(math.ceil(2 * math.pi * r / h)))
+            for z in np.linspace(z1, z0, max(2, int(math.ceil((z1 - z0) / h)) + 1)):
+                ph = np.arange(m) * 2 * math.pi / m
+                n = np.stack([np.cos(ph), np.sin(ph), np.zeros(m)], 1)
+                pts.append(np.stack([ax + r * np.cos(ph), ay + r * np.sin(ph), np.full(m, z)], 1))
+                nrm.append(n)
+                _drop_hidden(specimen, k, pts, nrm)
+        elif prim.kind == "disk":
+            ax, ay, z, r_in, r_out = p
+            for r in np.linspace(r_in, r_out, max(2, int(math.ceil((r_out - r_in) / h)) + 1)):
+                m = max(1, int(math.ceil(2 * math.pi * r / h)))
+                ph = np.arange(m) * 2 * math.pi / m
+                pts.append(np.stack([ax + r * np.cos(ph), ay + r * np.sin(ph), np.full(m, z)], 1))
+                nrm.append(np.tile([0.0, 0.0, 1.0], (m, 1)))
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def _drop_hidden(specimen, k, pts, nrm):
+    keep = ~_hidden(specimen, k, pts[-1])
+    pts[-1] = pts[-1][keep]
+    nrm[-1] = nrm[-1][keep]
