@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from ..camera import Camera
@@ -122,41 +123,57 @@ class EspiCamera:
         rr = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / (0.5 * (W * W + H * H) / 4)
         self.ref_amp = np.sqrt(cfg.reference_dn * np.exp(-0.35 * rr)).astype(np.float32)
         self.ref_phase = (3.0 * rr + 0.7 * (xx / W)).astype(np.float32)
+        self.ref = np.stack([self.ref_amp * np.exp(1j * (self.ref_phase - h * cfg.phase_step_rad))
+                             for h in range(cfg.phase_steps)]).astype(np.complex64)
         self._fields: dict[int, np.ndarray] = {}
 
     def _field(self, j: int) -> np.ndarray:
         if j not in self._fields:
             rng = np.random.default_rng([self.cfg.seed, 2, self.k, j])
             self._fields[j] = speckle_field((self.cam.height, self.cam.width), self.cfg.speckle_size_px, rng)
-            for old in [x for x in self._fields if x < j - 1]:
-                del self._fields[old]
         return self._fields[j]
 
-    def object_field(self, g: float) -> np.ndarray:
-        """Complex object field at load factor ``g`` (before the displacement phase)."""
-        d = self.cfg.decorrelation_per_um * 1e-3 * abs(g) * self.u_mag_unit
-        if self.cfg.decorrelation_per_um <= 0 or not np.any(d > 0):
-            return self._field(0)
-        j = np.floor(d).astype(np.int64)
-        f = (d - j).astype(np.float32)
-        out = np.empty((self.cam.height, self.cam.width), dtype=np.complex64)
-        for jj in np.unique(j):
-            sel = j == jj
-            a = np.cos(0.5 * math.pi * f[sel])
-            b = np.sin(0.5 * math.pi * f[sel])
-            out[sel] = a * self._field(int(jj))[sel] + b * self._field(int(jj) + 1)[sel]
-        return out
+    def _field_stack(self, g: float) -> np.ndarray:
+        """The independent speckle realisations the object field passes through up to ``g``."""
+        d_max = self.cfg.decorrelation_per_um * 1e-3 * abs(g) * float(self.u_mag_unit.max(initial=0.0))
+        n = int(np.floor(d_max)) + 2
+        for old in [x for x in self._fields if x < int(np.floor(d_max)) - 1]:
+            del self._fields[old]
+        return np.stack([self._field(j) for j in range(n)])
 
     def frames(self, state: int, iop_mmhg: float) -> np.ndarray:
         """(N, H, W) uint8 frames of one state."""
         cfg = self.cfg
         g = float(load_factor(cfg, iop_mmhg))
-        obj = self.obj_amp * self.object_field(g) * np.exp(1j * (g * self.phase_unit)).astype(np.complex64)
+        fields = self._field_stack(g)
         rng = np.random.default_rng([cfg.seed, 3, self.k, state])
+        noise = rng.standard_normal((cfg.phase_steps, self.cam.height, self.cam.width), dtype=np.float32)
         out = np.empty((cfg.phase_steps, self.cam.height, self.cam.width), dtype=np.uint8)
-        for h in range(cfg.phase_steps):
-            ref = self.ref_amp * np.exp(1j * (self.ref_phase - h * cfg.phase_step_rad)).astype(np.complex64)
-            inten = np.abs(ref + obj) ** 2
-            inten += cfg.intensity_noise_dn * rng.standard_normal(inten.shape, dtype=np.float32)
-            out[h] = np.clip(np.rint(inten), 0, 255).astype(np.uint8)
+        _frames_kernel(g, max(cfg.decorrelation_per_um, 0.0) * 1e-3, self.obj_amp, self.phase_unit, self.u_mag_unit,
+                       fields, self.ref, noise, np.float32(cfg.intensity_noise_dn), out)
         return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _frames_kernel(g, dec_per_nm, amp, phase_unit, u_mag, fields, ref, noise, sigma, out):
+    H, W = amp.shape
+    nsteps = ref.shape[0]
+    for r in numba.prange(H):
+        for c in range(W):
+            d = dec_per_nm * abs(g) * u_mag[r, c]
+            j = int(np.floor(d))
+            f = d - j
+            a = np.cos(0.5 * np.pi * f)
+            b = np.sin(0.5 * np.pi * f)
+            o = a * fields[j, r, c] + b * fields[j + 1, r, c]
+            ph = g * phase_unit[r, c]
+            e = amp[r, c] * o * (np.cos(ph) + 1j * np.sin(ph))
+            for h in range(nsteps):
+                z = ref[h, r, c] + e
+                val = z.real * z.real + z.imag * z.imag + sigma * noise[h, r, c]
+                val = np.rint(val)
+                if val < 0.0:
+                    val = 0.0
+                elif val > 255.0:
+                    val = 255.0
+                out[h, r, c] = np.uint8(val)

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from ..camera import Camera, look_at
 from .config import RigConfig
-from .specimens import MATERIAL_MOUNT, MATERIAL_PAINT, MATERIAL_PLATE, Specimen, cast_rays
-from .texture import paint_albedo
+from .specimens import Specimen, cast1, normal1, scene_arrays
+from .texture import paint1
 
 __all__ = ["make_cameras", "rz", "table_angles_deg", "position_camera", "pixel_rays", "render_view",
            "shade", "surface_albedo"]
@@ -94,6 +95,55 @@ def position_camera(cam: Camera, angle_deg: float) -> Camera:
     return Camera(cam.name, cam.model, cam.width, cam.height, cam.params, cam.rotation @ rz(angle_deg), cam.translation_mm)
 
 
+@numba.njit(cache=True, parallel=True)
+def _undistort_opencv(uvd, k1, k2, p1, p2, out):
+    # Newton on COLMAP's OPENCV model (the forward model of espi3d.camera.distort) with the
+    # analytic Jacobian, to machine precision.
+    for i in numba.prange(uvd.shape[0]):
+        ud = uvd[i, 0]
+        vd = uvd[i, 1]
+        u = ud
+        v = vd
+        for _ in range(50):
+            r2 = u * u + v * v
+            rad = 1.0 + r2 * (k1 + r2 * k2)
+            fu = u * rad + 2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u) - ud
+            fv = v * rad + 2.0 * p2 * u * v + p1 * (r2 + 2.0 * v * v) - vd
+            drad = k1 + 2.0 * k2 * r2  # d rad / d r2
+            a = rad + 2.0 * u * u * drad + 2.0 * p1 * v + 6.0 * p2 * u
+            b = 2.0 * u * v * drad + 2.0 * p1 * u + 2.0 * p2 * v
+            c = 2.0 * u * v * drad + 2.0 * p2 * v + 2.0 * p1 * u
+            d = rad + 2.0 * v * v * drad + 2.0 * p2 * u + 6.0 * p1 * v
+            det = a * d - b * c
+            su = (d * fu - b * fv) / det
+            sv = (-c * fu + a * fv) / det
+            u -= su
+            v -= sv
+            if abs(su) < 1e-16 and abs(sv) < 1e-16:
+                break
+        out[i, 0] = u
+        out[i, 1] = v
+
+
+def camera_rays(cam: Camera, xy: np.ndarray) -> np.ndarray:
+    """Unit ray directions in the *camera* frame of pixels ``xy`` (N, 2), COLMAP convention.
+
+    The inverse of :meth:`Camera.project` up to the pose (same model as
+    :meth:`Camera.pixel_to_ray`, solved with an analytic Newton step for OPENCV).
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if cam.model != "OPENCV":
+        _, d = cam.pixel_to_ray(xy)
+        return d @ cam.rotation.T
+    fx, fy, cx, cy, k1, k2, p1, p2 = cam.params
+    uvd = np.stack([(xy[:, 0] - cx) / fx, (xy[:, 1] - cy) / fy], axis=1)
+    uv = np.empty_like(uvd)
+    _undistort_opencv(uvd, k1, k2, p1, p2, uv)
+    rays = np.concatenate([uv, np.ones((len(uv), 1))], axis=1)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return rays
+
+
 def pixel_rays(cam: Camera, rows: np.ndarray | None = None, supersampling: int = 1) -> np.ndarray:
     """Unit ray directions in the camera frame through a stratified grid in each pixel.
 
@@ -108,6 +158,7 @@ def pixel_rays(cam: Camera, rows: np.ndarray | None = None, supersampling: int =
     Returns
     -------
     (R, W, s*s, 3) float64 ndarray
+        In the camera frame, so one set serves every table position.
     """
     rows = np.arange(cam.height) if rows is None else np.asarray(rows)
     s = int(supersampling)
@@ -117,11 +168,7 @@ def pixel_rays(cam: Camera, rows: np.ndarray | None = None, supersampling: int =
     y = rows[:, None, None] + oy.reshape(1, 1, -1)
     x, y = np.broadcast_arrays(x, y)
     xy = np.stack([x.ravel(), y.ravel()], axis=1)
-    # pixel_to_ray gives world directions; undo the rotation to keep them in the camera frame,
-    # so one set serves every table position.
-    _, d = cam.pixel_to_ray(xy)
-    d = d @ cam.rotation.T
-    return d.reshape(len(rows), cam.width, s * s, 3)
+    return camera_rays(cam, xy).reshape(len(rows), cam.width, s * s, 3)
 
 
 def shade(normals: np.ndarray) -> np.ndarray:
@@ -134,50 +181,94 @@ def shade(normals: np.ndarray) -> np.ndarray:
     return 0.55 + 0.45 * np.sqrt(1.0 - nz * nz)
 
 
-def surface_albedo(cfg: RigConfig, specimen: Specimen, points: np.ndarray, material: np.ndarray) -> np.ndarray:
-    """Albedo at scene points (specimen frame) of the given materials."""
-    alb = np.empty(len(points))
+def material_table(cfg: RigConfig) -> np.ndarray:
+    """(3, 5) texture of each material: feature_mm, seed, low, high, contrast."""
     f = cfg.texture_feature_mm
-    m = material == MATERIAL_PAINT
-    if m.any():
-        alb[m] = paint_albedo(points[m], f, cfg.seed)
-    m = material == MATERIAL_MOUNT
-    if m.any():
-        alb[m] = paint_albedo(points[m], 2.5 * f, cfg.seed + 101, low=0.18, high=0.55)
-    m = material == MATERIAL_PLATE
-    if m.any():
-        p = points[m]
-        a = paint_albedo(p, 2.0 * f, cfg.seed + 202, low=0.08, high=0.8, contrast=2.5)
-        r2 = specimen.marker_radius_mm ** 2
-        hw = specimen.cross_half_width_mm
-        for c in specimen.markers_mm.values():
-            dx = p[:, 0] - c[0]
-            dy = p[:, 1] - c[1]
-            disk = dx * dx + dy * dy <= r2
-            cross = disk & ((np.abs(dx) <= hw) | (np.abs(dy) <= hw))
-            a[disk] = _MARKER_RED
-            a[cross] = _MARKER_BLACK
-        alb[m] = a
-    return alb
+    s = cfg.seed
+    return np.array([
+        [f, s & 0x7FFFFFFF, 0.12, 0.92, 1.6],  # paint (paint_albedo defaults)
+        [2.5 * f, (s + 101) & 0x7FFFFFFF, 0.18, 0.55, 1.6],  # mount
+        [2.0 * f, (s + 202) & 0x7FFFFFFF, 0.08, 0.80, 2.5],  # printed plate pattern
+    ], dtype=np.float64)
+
+
+@numba.njit(cache=True, inline="always")
+def _albedo1(mat, x, y, z, mtab, markers, marker_r2, hw):
+    a = paint1(x, y, z, mtab[mat, 0], np.int64(mtab[mat, 1]), mtab[mat, 2], mtab[mat, 3], mtab[mat, 4])
+    if mat == 2:
+        for m in range(markers.shape[0]):
+            dx = x - markers[m, 0]
+            dy = y - markers[m, 1]
+            if dx * dx + dy * dy <= marker_r2:
+                if abs(dx) <= hw or abs(dy) <= hw:
+                    a = _MARKER_BLACK
+                else:
+                    a = _MARKER_RED
+    return a
+
+
+@numba.njit(cache=True, parallel=True)
+def _render_kernel(o, R, dirs, kinds, params, mats, mtab, markers, marker_r2, hw, out):
+    n, ns = dirs.shape[0], dirs.shape[1]
+    for i in numba.prange(n):
+        acc = 0.0
+        for j in range(ns):
+            a0 = np.float64(dirs[i, j, 0])
+            a1 = np.float64(dirs[i, j, 1])
+            a2 = np.float64(dirs[i, j, 2])
+            # camera frame -> specimen frame: d_w = R^T d_c
+            dx = R[0, 0] * a0 + R[1, 0] * a1 + R[2, 0] * a2
+            dy = R[0, 1] * a0 + R[1, 1] * a1 + R[2, 1] * a2
+            dz = R[0, 2] * a0 + R[1, 2] * a1 + R[2, 2] * a2
+            nn = np.sqrt(dx * dx + dy * dy + dz * dz)
+            dx /= nn
+            dy /= nn
+            dz /= nn
+            t, k = cast1(o[0], o[1], o[2], dx, dy, dz, kinds, params)
+            if k < 0:
+                acc += _BACKGROUND
+                continue
+            x = o[0] + t * dx
+            y = o[1] + t * dy
+            z = o[2] + t * dz
+            _, _, nz = normal1(kinds[k], params[k], x, y, z)
+            nz = min(1.0, max(-1.0, nz))
+            sh = 0.55 + 0.45 * np.sqrt(1.0 - nz * nz)  # shade(): dark-field ring light
+            acc += _albedo1(mats[k], x, y, z, mtab, markers, marker_r2, hw) * sh
+        out[i] = acc / ns
+
+
+def surface_albedo(cfg: RigConfig, specimen: Specimen, points: np.ndarray, material: np.ndarray) -> np.ndarray:
+    """Albedo at scene points (specimen frame) of the given materials (as the renderer sees them)."""
+    markers = np.ascontiguousarray(np.stack([m[:2] for m in specimen.markers_mm.values()]))
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    mat = np.ascontiguousarray(material, dtype=np.int64).reshape(-1)
+    return _albedo_many(mat, pts, material_table(cfg), markers, specimen.marker_radius_mm ** 2,
+                        specimen.cross_half_width_mm)
+
+
+@numba.njit(cache=True)
+def _albedo_many(mat, pts, mtab, markers, r2, hw):
+    out = np.empty(pts.shape[0])
+    for i in range(pts.shape[0]):
+        out[i] = _albedo1(mat[i], pts[i, 0], pts[i, 1], pts[i, 2], mtab, markers, r2, hw)
+    return out
 
 
 def render_radiance(cfg: RigConfig, specimen: Specimen, cam_p: Camera, dirs_cam: np.ndarray) -> np.ndarray:
     """Mean radiance (0..1) per pixel of rays ``dirs_cam`` (R, W, S, 3) from camera ``cam_p``."""
-    shape = dirs_cam.shape[:-1]
-    d = dirs_cam.reshape(-1, 3) @ cam_p.rotation  # camera frame -> specimen frame
-    origin = cam_p.center_mm
-    t, idx, normals = cast_rays(specimen, origin, d)
-    hit = idx >= 0
-    rad = np.full(len(d), _BACKGROUND)
-    if hit.any():
-        pts = origin + t[hit, None] * d[hit]
-        mats = np.array([p.material for p in specimen.primitives])[idx[hit]]
-        rad[hit] = surface_albedo(cfg, specimen, pts, mats) * shade(normals[hit])
-    return rad.reshape(shape).mean(axis=-1)
+    R_, W_, S_ = dirs_cam.shape[:3]
+    kinds, params, mats = scene_arrays(specimen)
+    markers = np.ascontiguousarray(np.stack([m[:2] for m in specimen.markers_mm.values()]))
+    out = np.empty(R_ * W_)
+    _render_kernel(np.ascontiguousarray(cam_p.center_mm), np.ascontiguousarray(cam_p.rotation),
+                   np.ascontiguousarray(dirs_cam.reshape(R_ * W_, S_, 3)), kinds, params, mats, material_table(cfg),
+                   markers, specimen.marker_radius_mm ** 2, specimen.cross_half_width_mm, out)
+    return out.reshape(R_, W_)
 
 
 def render_view(cfg: RigConfig, specimen: Specimen, cam_p: Camera, rays_cam, rng: np.random.Generator,
-                chunk_rows: int = 64) -> np.ndarray:
+                chunk_rows: int = 256) -> np.ndarray:
     """One 8-bit multi-view image.
 
     Parameters

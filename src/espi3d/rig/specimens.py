@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 __all__ = ["Primitive", "Specimen", "build_specimen", "cast_rays", "MATERIAL_PAINT", "MATERIAL_MOUNT", "MATERIAL_PLATE"]
@@ -165,61 +166,97 @@ def _mount(prims: list, rb: float, zb: float, plate_z: float) -> None:
 
 
 # --- ray casting -------------------------------------------------------------------------------
-def _intersect(prim: Primitive, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ray parameter ``t`` of the first outer-side hit (inf if none) and the unit normal there."""
-    n = d.shape[0]
-    t = np.full(n, np.inf)
-    p = prim.params
+_KIND_CODE = {k: i for i, k in enumerate(_KINDS)}
+
+
+def scene_arrays(specimen: Specimen) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The primitives as arrays for the compiled ray caster: kinds (K,), params (K, 6), materials (K,)."""
+    kinds = np.array([_KIND_CODE[p.kind] for p in specimen.primitives], dtype=np.int64)
+    params = np.zeros((len(kinds), 6))
+    for i, p in enumerate(specimen.primitives):
+        params[i, : len(p.params)] = p.params
+    mats = np.array([p.material for p in specimen.primitives], dtype=np.int64)
+    return kinds, params, mats
+
+
+@numba.njit(cache=True, inline="always")
+def cast1(ox, oy, oz, dx, dy, dz, kinds, params):
+    """Nearest outer-side hit of one ray: (t, primitive index), (inf, -1) if none."""
+    best = np.inf
+    kbest = -1
     eps = 1e-9
-    if prim.kind == "sphere":
-        cx, cy, cz, R, zmin, zmax = p
-        oc = o - np.array([cx, cy, cz])
-        b = d @ oc
-        c = oc @ oc - R * R
-        disc = b * b - c
-        ok = disc >= 0
-        tt = -b - np.sqrt(np.where(ok, disc, 0.0))
-        z = o[2] + tt * d[:, 2]
-        ok &= (tt > eps) & (z >= zmin) & (z <= zmax)
-        t[ok] = tt[ok]
-        normal = (o + t[:, None] * d - np.array([cx, cy, cz])) / R
-    elif prim.kind == "cylinder":
-        ax, ay, r, z0, z1 = p
-        ox, oy = o[0] - ax, o[1] - ay
-        a = d[:, 0] ** 2 + d[:, 1] ** 2
-        b = d[:, 0] * ox + d[:, 1] * oy
-        c = ox * ox + oy * oy - r * r
-        disc = b * b - a * c
-        ok = (disc >= 0) & (a > 1e-15)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tt = (-b - np.sqrt(np.where(ok, disc, 0.0))) / np.where(a > 1e-15, a, 1.0)
-        z = o[2] + tt * d[:, 2]
-        ok &= (tt > eps) & (z >= z0) & (z <= z1)
-        t[ok] = tt[ok]
-        hit = o + t[:, None] * d
-        normal = np.stack([(hit[:, 0] - ax) / r, (hit[:, 1] - ay) / r, np.zeros(n)], axis=1)
-    elif prim.kind == "disk":
-        ax, ay, z, r_in, r_out = p
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tt = (z - o[2]) / d[:, 2]
-        x = o[0] + tt * d[:, 0] - ax
-        y = o[1] + tt * d[:, 1] - ay
-        rr = x * x + y * y
-        ok = (d[:, 2] < 0) & (tt > eps) & (rr <= r_out * r_out) & (rr >= r_in * r_in)
-        t[ok] = tt[ok]
-        normal = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3))
-    elif prim.kind == "rect":
-        z, hx, hy = p
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tt = (z - o[2]) / d[:, 2]
-        x = o[0] + tt * d[:, 0]
-        y = o[1] + tt * d[:, 1]
-        ok = (d[:, 2] < 0) & (tt > eps) & (np.abs(x) <= hx) & (np.abs(y) <= hy)
-        t[ok] = tt[ok]
-        normal = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n, 3))
-    else:  # pragma: no cover - guarded by Primitive construction in build_specimen
-        raise ValueError(f"unknown primitive kind {prim.kind!r}; allowed: {_KINDS}")
-    return t, normal
+    for k in range(kinds.shape[0]):
+        p = params[k]
+        kind = kinds[k]
+        t = np.inf
+        if kind == 0:  # sphere zone: first root only (the outer side)
+            px, py, pz = ox - p[0], oy - p[1], oz - p[2]
+            b = dx * px + dy * py + dz * pz
+            c = px * px + py * py + pz * pz - p[3] * p[3]
+            disc = b * b - c
+            if disc >= 0.0:
+                tt = -b - np.sqrt(disc)
+                z = oz + tt * dz
+                if tt > eps and z >= p[4] and z <= p[5]:
+                    t = tt
+        elif kind == 1:  # vertical cylinder side
+            px, py = ox - p[0], oy - p[1]
+            a = dx * dx + dy * dy
+            if a > 1e-15:
+                b = dx * px + dy * py
+                c = px * px + py * py - p[2] * p[2]
+                disc = b * b - a * c
+                if disc >= 0.0:
+                    tt = (-b - np.sqrt(disc)) / a
+                    z = oz + tt * dz
+                    if tt > eps and z >= p[3] and z <= p[4]:
+                        t = tt
+        elif kind == 2:  # horizontal annulus facing up
+            if dz < 0.0:
+                tt = (p[2] - oz) / dz
+                x = ox + tt * dx - p[0]
+                y = oy + tt * dy - p[1]
+                rr = x * x + y * y
+                if tt > eps and rr <= p[4] * p[4] and rr >= p[3] * p[3]:
+                    t = tt
+        else:  # rectangle facing up, centred on the Z axis
+            if dz < 0.0:
+                tt = (p[0] - oz) / dz
+                x = ox + tt * dx
+                y = oy + tt * dy
+                if tt > eps and abs(x) <= p[1] and abs(y) <= p[2]:
+                    t = tt
+        if t < best:
+            best = t
+            kbest = k
+    return best, kbest
+
+
+@numba.njit(cache=True, inline="always")
+def normal1(kind, p, x, y, z):
+    """Outward unit normal of primitive ``kind`` with params ``p`` at the point (x, y, z)."""
+    if kind == 0:
+        return (x - p[0]) / p[3], (y - p[1]) / p[3], (z - p[2]) / p[3]
+    if kind == 1:
+        return (x - p[0]) / p[2], (y - p[1]) / p[2], 0.0
+    return 0.0, 0.0, 1.0
+
+
+@numba.njit(cache=True, parallel=True)
+def _cast_many(o, d, kinds, params, t_out, k_out, n_out):
+    for i in numba.prange(d.shape[0]):
+        t, k = cast1(o[0], o[1], o[2], d[i, 0], d[i, 1], d[i, 2], kinds, params)
+        t_out[i] = t
+        k_out[i] = k
+        if k >= 0:
+            nx, ny, nz = normal1(kinds[k], params[k], o[0] + t * d[i, 0], o[1] + t * d[i, 1], o[2] + t * d[i, 2])
+            n_out[i, 0] = nx
+            n_out[i, 1] = ny
+            n_out[i, 2] = nz
+        else:
+            n_out[i, 0] = 0.0
+            n_out[i, 1] = 0.0
+            n_out[i, 2] = 0.0
 
 
 def cast_rays(specimen: Specimen, origin_mm: np.ndarray, directions: np.ndarray):
@@ -242,18 +279,14 @@ def cast_rays(specimen: Specimen, origin_mm: np.ndarray, directions: np.ndarray)
     normals : (N, 3) ndarray
         Outward unit normals at the hits (0 where nothing is hit).
     """
-    o = np.asarray(origin_mm, dtype=np.float64)
-    d = np.asarray(directions, dtype=np.float64)
-    best = np.full(d.shape[0], np.inf)
-    index = np.full(d.shape[0], -1, dtype=np.int64)
-    normals = np.zeros_like(d)
-    for k, prim in enumerate(specimen.primitives):
-        t, nrm = _intersect(prim, o, d)
-        closer = t < best
-        best[closer] = t[closer]
-        index[closer] = k
-        normals[closer] = nrm[closer]
-    return best, index, normals
+    o = np.ascontiguousarray(origin_mm, dtype=np.float64).reshape(3)
+    d = np.ascontiguousarray(directions, dtype=np.float64).reshape(-1, 3)
+    kinds, params, _ = scene_arrays(specimen)
+    t = np.empty(len(d))
+    k = np.empty(len(d), dtype=np.int64)
+    n = np.empty((len(d), 3))
+    _cast_many(o, d, kinds, params, t, k, n)
+    return t, k, n
 
 
 # --- surface sampling and meshing --------------------------------------------------------------

@@ -108,6 +108,28 @@ def value_noise(points_mm: np.ndarray, feature_mm: float, seed: int, weights=(1.
 # octave of quintic value noise has std ~0.16 around its mean 0.5.
 _PAINT_WEIGHTS = (0.6, 0.3, 0.1)
 _PAINT_STD = 0.16 * float(np.sqrt(np.sum(np.square(_PAINT_WEIGHTS))))
+_W0, _W1, _W2 = _PAINT_WEIGHTS
+
+
+@numba.njit(cache=True, inline="always")
+def paint1(x, y, z, feature_mm, seed, low, high, contrast):
+    """Paint albedo at one point (see :func:`paint_albedo`)."""
+    s = 1.0 / feature_mm
+    n = _W0 * _noise1(x * s, y * s, z * s, seed)
+    s *= 0.5
+    n += _W1 * _noise1(x * s + 17.31, y * s - 5.17, z * s + 11.9, seed + 7919)
+    s *= 0.5
+    n += _W2 * _noise1(x * s + 34.62, y * s - 10.34, z * s + 23.8, seed + 2 * 7919)
+    v = (n - 0.5 * (_W0 + _W1 + _W2)) / _PAINT_STD
+    return low + (high - low) * (0.5 + 0.5 * np.tanh(contrast * v))
+
+
+@numba.njit(cache=True, parallel=True)
+def _paint_many(points, feature_mm, seed, low, high, contrast):
+    out = np.empty(points.shape[0])
+    for i in numba.prange(points.shape[0]):
+        out[i] = paint1(points[i, 0], points[i, 1], points[i, 2], feature_mm, seed, low, high, contrast)
+    return out
 
 
 def paint_albedo(points_mm: np.ndarray, feature_mm: float, seed: int, *, low: float = 0.12,
@@ -119,7 +141,7 @@ def paint_albedo(points_mm: np.ndarray, feature_mm: float, seed: int, *, low: fl
     points_mm : (N, 3) ndarray
         Surface points in the frame of the painted body, mm.
     feature_mm : float
-        Size of the finest paint blobs.
+        Size of the finest paint blobs (lattice spacing of the finest of three octaves).
     seed : int
         Paint pattern.
     low, high : float
@@ -131,6 +153,5 @@ def paint_albedo(points_mm: np.ndarray, feature_mm: float, seed: int, *, low: fl
     -------
     (N,) ndarray
     """
-    n = value_noise(points_mm, feature_mm, seed, _PAINT_WEIGHTS)
-    s = (n - 0.5 * sum(_PAINT_WEIGHTS)) / _PAINT_STD
-    return low + (high - low) * (0.5 + 0.5 * np.tanh(contrast * s))
+    pts = np.ascontiguousarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    return _paint_many(pts, float(feature_mm), int(seed) & 0x7FFFFFFF, float(low), float(high), float(contrast))
