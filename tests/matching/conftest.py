@@ -93,6 +93,9 @@ def displacement_field(points: np.ndarray, amplitude_nm: float = 400.0) -> np.nd
     u = n * (1.0 - 0.3 * (th / THETA_MAX) ** 2)[:, None]
     u = u + 0.3 * np.stack([points[:, 0] / R_MM, 0.5 * points[:, 1] / R_MM, np.zeros(len(points))], axis=1)
     u = u + 0.2 * np.stack([-points[:, 1] / R_MM, points[:, 0] / R_MM, np.zeros(len(points))], axis=1)
+    # an off-centre bulge (optic nerve head-like), so the field has no symmetry of the camera layout
+    g = np.exp(-np.sum((points[:, :2] - [4.0, 2.0]) ** 2, axis=1) / (2 * 2.0**2))
+    u = u + 0.8 * g[:, None] * n
     return amplitude_nm * u
 
 

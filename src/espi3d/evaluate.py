@@ -1,0 +1,244 @@
+"""Accuracy of a reconstruction against a simulated experiment's ground truth (``espi3d evaluate``).
+
+The truth displacement at each reconstructed vertex comes from the rig's own field
+(:func:`espi3d.rig.true_displacement`, a smooth field of 3D space) when ``truth/rig.json`` is
+there, otherwise from ``truth/displacement.h5`` by a local linear fit on the 8 nearest truth
+points in their tangent plane (exact for a linear field; the truth spacing is <= 0.1 mm). The
+surface normal of each vertex is that of the nearest truth point.
+
+Definitions (all over the covered vertices, i.e. those with a displacement, and over the
+deformed states 1..S-1 — the reference state 0 is zero by construction and left out):
+
+* ``coverage_pct`` / ``coverage_4_pct`` / ``coverage_3_pct``: *area-weighted* share of the
+  reconstructed mesh (vertex areas, a third of each adjacent triangle) whose vertices have a
+  tuple of >= 3 / >= 4 / exactly 3 cameras (``*_vertex_pct``: the same as vertex shares);
+* ``rms_normal_nm``: RMS of the error along the surface normal (out-of-plane);
+* ``rms_inplane_nm``: RMS length of the error's in-plane (tangential) part, both in-plane
+  components together (``rms_inplane_component_nm`` = that / sqrt 2, per component);
+* ``rms_abs_nm``: RMS of the error of the magnitude, ``|u| - |u_true|``;
+  ``rms_vector_nm``: RMS length of the error vector;
+* ``worst_state_rel_err_pct``: the largest, over states, of the state's ``rms_abs_nm`` in per
+  cent of its mean ``|u_true|``; ``states`` lists per-state figures and whether each meets
+  ``max(2 % of mean |u_true|, 3 nm)``;
+* ``sigma_coverage_pct``: share of error components (x, y, z) within the reported 1 sigma
+  (68.3 % for an honest Gaussian sigma); ``sigma2_coverage_pct`` the same for 2 sigma (95.4 %).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from .errors import StageError
+
+__all__ = ["evaluate", "interpolate_truth"]
+
+log = logging.getLogger(__name__)
+
+
+def interpolate_truth(
+    truth_points: np.ndarray, truth_normals: np.ndarray, truth_u: np.ndarray, points: np.ndarray,
+    *, k: int = 8, max_dist_mm: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Truth displacement at arbitrary surface points by a local linear fit in the tangent plane.
+
+    Parameters
+    ----------
+    truth_points : (T, 3) ndarray
+        Dense truth surface samples, mm.
+    truth_normals : (T, 3) ndarray
+        Their unit normals.
+    truth_u : (S, T, 3) ndarray
+        Their displacement per state, nm.
+    points : (N, 3) ndarray
+        Where to evaluate, mm.
+    k : int, optional
+        Neighbours used in the fit.
+    max_dist_mm : float, optional
+        Points farther than this from every truth point get NaN.
+
+    Returns
+    -------
+    u : (S, N, 3) ndarray
+        Interpolated truth displacement, nm.
+    normals : (N, 3) ndarray
+        Normal of the nearest truth point.
+    dist_mm : (N,) ndarray
+        Distance to the nearest truth point.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(truth_points)
+    dist, idx = tree.query(points, k=k)
+    n = truth_normals[idx[:, 0]]
+    # tangent basis per point
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t1 = np.cross(n, a)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    off = truth_points[idx] - points[:, None, :]  # (N, k, 3)
+    A = np.stack([np.ones(idx.shape), np.einsum("nkj,nj->nk", off, t1), np.einsum("nkj,nj->nk", off, t2)], axis=2)
+    w = 1.0 / (dist + 1e-3)  # closer samples count more; mm
+    AtW = A.transpose(0, 2, 1) * w[:, None, :]
+    M = AtW @ A + 1e-9 * np.eye(3)
+    coef0 = np.linalg.solve(M, np.eye(3)[None].repeat(len(points), 0))[:, 0, :]  # row of M^-1 for the constant
+    wts = np.einsum("nj,njk->nk", coef0, AtW)  # (N, k): the fit's value at the point is sum wts * u
+    u = np.stack([np.einsum("nk,nkc->nc", wts, ts[idx]) for ts in truth_u])
+    far = dist[:, 0] > max_dist_mm
+    u[:, far] = np.nan
+    return u, n, dist[:, 0]
+
+
+def _truth_at(exp, points: np.ndarray, n_states: int):
+    import h5py
+
+    tdir = exp.truth_dir
+    if tdir is None or not (Path(tdir) / "displacement.h5").is_file():
+        raise StageError("no truth/displacement.h5: evaluate needs a simulated experiment", exp.root)
+    tpath = Path(tdir) / "displacement.h5"
+    with h5py.File(tpath, "r") as f:
+        tp = f["points_mm"][...]
+        tn = f["normals"][...]
+        if f["u_nm"].shape[0] != n_states:
+            raise StageError(f"truth has {f['u_nm'].shape[0]} states, the results {n_states}", tpath)
+        from scipy.spatial import cKDTree
+
+        dist, idx = cKDTree(tp).query(points)
+        normals = tn[idx]
+        rig_json = Path(tdir) / "rig.json"
+        method = None
+        u = None
+        if rig_json.is_file():
+            try:
+                from .rig import true_displacement
+
+                u = np.asarray(true_displacement(rig_json, points, np.arange(n_states)), dtype=np.float64)
+                method = "espi3d.rig.true_displacement"
+            except Exception as exc:  # an older rig.json: fall back to the sampled truth
+                log.warning("rig.true_displacement failed (%s); interpolating truth/displacement.h5", exc)
+                u = None
+        if u is None:
+            u, normals, dist = interpolate_truth(tp, tn, f["u_nm"][...].astype(np.float64), points)
+            method = "local linear fit on truth/displacement.h5"
+    return u, normals, dist, method
+
+
+def _rms(x) -> float:
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+
+
+def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5) -> dict:
+    """Compare ``results/displacement.h5`` with the truth of a simulated experiment.
+
+    Parameters
+    ----------
+    exp : Experiment
+        A simulated experiment (with ``truth/``).
+    results_dir : Path, optional
+        Folder holding ``displacement.h5`` (default ``exp.results_dir``).
+    max_dist_mm : float, optional
+        Vertices farther than this from the truth surface are left out of the error figures
+        (their count is reported).
+
+    Returns
+    -------
+    dict
+        The figures defined in the module docstring (JSON-serialisable).
+    """
+    import h5py
+
+    results_dir = Path(results_dir) if results_dir else Path(exp.results_dir)
+    path = results_dir / "displacement.h5"
+    if not path.is_file():
+        raise StageError("no displacement.h5 (run espi3d displacement first)", path)
+    with h5py.File(path, "r") as f:
+        pts = f["points_mm"][...]
+        u = f["u_nm"][...].astype(np.float64)
+        sg = f["sigma_nm"][...].astype(np.float64)
+        tsize = f["tuple_size"][...]
+        areas = f["vertex_area_mm2"][...] if "vertex_area_mm2" in f else None
+        consistency = json.loads(f.attrs.get("consistency_json", "{}"))
+    n_s, n_p, _ = u.shape
+    ut, nrm, dist, method = _truth_at(exp, pts, n_s)
+    near = dist <= max_dist_mm
+
+    from .matching import coverage
+
+    cov = coverage(tsize, areas)
+    covv = coverage(tsize)
+    # deformed states only; covered = has a displacement
+    err = (u - ut)[1:]
+    sgm = sg[1:]
+    ok = np.isfinite(err).all(axis=2) & near[None]
+    en = np.einsum("sni,ni->sn", err, nrm)
+    et = err - en[..., None] * nrm
+    etn = np.linalg.norm(et, axis=2)
+    mag = np.linalg.norm(u[1:], axis=2) - np.linalg.norm(ut[1:], axis=2)
+    vec = np.linalg.norm(err, axis=2)
+    okc = np.broadcast_to(ok[..., None], err.shape) & np.isfinite(sgm)
+    within = np.abs(err) <= sgm
+    within2 = np.abs(err) <= 2 * sgm
+
+    states = []
+    worst = 0.0
+    all_pass = True
+    for s in range(n_s):
+        if s == 0:
+            states.append({"state": 0, "reference": True})
+            continue
+        m = ok[s - 1]
+        mean_true = float(np.mean(np.linalg.norm(ut[s][m], axis=1))) if m.any() else float("nan")
+        rabs = _rms(mag[s - 1][m])
+        rel = 100 * rabs / mean_true if mean_true > 0 else float("nan")
+        limit = max(0.02 * mean_true, 3.0) if np.isfinite(mean_true) else float("nan")
+        passed = bool(rabs <= limit)
+        all_pass &= passed
+        if np.isfinite(rel):
+            worst = max(worst, rel)
+        states.append({
+            "state": s,
+            "covered_vertices": int(m.sum()),
+            "mean_abs_true_nm": mean_true,
+            "rms_abs_nm": rabs,
+            "rms_vector_nm": _rms(vec[s - 1][m]),
+            "rms_normal_nm": _rms(en[s - 1][m]),
+            "rms_inplane_nm": _rms(etn[s - 1][m]),
+            "rel_err_pct": rel,
+            "limit_nm": limit,
+            "pass": passed,
+        })
+    n_sig = int(okc.sum())
+    res = {
+        "results": str(path),
+        "truth_method": method,
+        "states": states,
+        "n_states": int(n_s),
+        "n_vertices": int(n_p),
+        "n_vertices_off_truth": int((~near).sum()),
+        "coverage_weighting": "area",
+        "coverage_pct": cov["coverage_pct"],
+        "coverage_4_pct": cov["coverage_4_pct"],
+        "coverage_3_pct": cov["coverage_3_pct"],
+        "coverage_vertex_pct": covv["coverage_pct"],
+        "coverage_4_vertex_pct": covv["coverage_4_pct"],
+        "coverage_3_vertex_pct": covv["coverage_3_pct"],
+        "rms_normal_nm": _rms(en[ok]),
+        "rms_inplane_nm": _rms(etn[ok]),
+        "rms_inplane_component_nm": _rms(etn[ok]) / np.sqrt(2.0),
+        "rms_abs_nm": _rms(mag[ok]),
+        "rms_vector_nm": _rms(vec[ok]),
+        "rms_xyz_nm": [_rms(err[..., c][ok]) for c in range(3)],
+        "worst_state_rel_err_pct": float(worst),
+        "all_states_within_limit": bool(all_pass),
+        "sigma_coverage_pct": float(100 * within[okc].mean()) if n_sig else float("nan"),
+        "sigma2_coverage_pct": float(100 * within2[okc].mean()) if n_sig else float("nan"),
+        "median_sigma_nm": [float(np.median(sgm[..., c][okc[..., c]])) if n_sig else float("nan") for c in range(3)],
+        "consistency_ok": bool(consistency.get("ok", True)),
+        "consistency_flags": consistency.get("flags", []),
+    }
+    return res
