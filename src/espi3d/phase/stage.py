@@ -1,0 +1,624 @@
+"""The phase stage: speckle frames of every camera -> ``results/phase/<camera>.h5``.
+
+Per camera, the states are streamed in chunks: for each state (or, in ``sliding`` mode, each
+frame) one fused pass forms the complex phase change against the reference
+(:func:`~espi3d.phase.kernels.phasor_difference`), a wrap-respecting filter smooths it, and
+one more pass takes its argument, unwraps it in time and writes the mask
+(:func:`~espi3d.phase.kernels.unwrap_accumulate`). Memory holds one chunk of frames and a few
+(H, W) maps, whatever the number of states.
+
+When the speckle correlation with the reference (``correlation``, below) drops under
+``PhaseConfig.refresh_correlation`` times its value for the first state after the reference, the reference is refreshed: the previous state becomes
+the new reference and the increments are chained from it (the unwrapped phase continues; the
+state is recorded in ``refresh_states``).
+
+Output schema (HELPERS-COMMON.md, kept exactly; extra datasets marked +):
+
+- ``phase_rad`` (S, H, W) float32: unwrapped phase change against state 0 (raw, not multiplied
+  by ``phase_sign``), NaN where invalid; state 0 is 0.
+- ``mask`` (S, H, W) uint8, ``modulation`` (H, W) float32 (B/A of the reference),
+  ``mean_intensity`` (H, W) float32, ``noise_rad`` (S,) float32 (estimated standard deviation
+  of the error of ``phase_rad`` at the state: the filtered map's noise against its reference,
+  and after refreshes also the noise frozen in at each refresh), ``refresh_states`` (R,) int32
+  (each is the state that became the new reference; later states are chained from it).
+- + ``correlation`` (S,) float32: speckle intensity correlation of the state with its
+  reference (correlation coefficient of the high-passed mean intensity on every 4th row;
+  1 = the same speckle, 0 = fully decorrelated; camera noise lowers it a little).
+- + ``lost_fraction`` (S,) float32: fraction of the valid reference pixels invalid at the state.
+- + ``reference_state`` (S,) int32: the reference each state was differenced against.
+- + ``time_s`` (S,) float64; in ``sliding`` mode also ``frame_index`` (S,) int32 (the first
+  frame of each map's window, frames counted state-major).
+- attrs ``camera``, ``wavelength_nm``, ``phase_sign``, ``config_json``, ``complete`` = 1,
+  + ``mode``, ``phase_step_rad``, ``phase_steps``, ``warnings`` (JSON list).
+
+A file is written under a fixed partial name ``.<camera>.h5.part`` with a checkpoint
+``.<camera>.resume.npz`` every ``checkpoint_states`` maps; an interrupted run resumes from the
+last checkpoint, and a finished file is renamed into place atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from ..errors import StageError
+from . import kernels
+from .filtering import FILTER_METHODS, estimate_noise, filter_phasor
+from .retrieval import saturation_level, step_weights
+from .unwrap import SPATIAL_METHODS, unwrap_spatial
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PhaseConfig", "run_phase", "phase_camera", "MODES", "UNWRAP_METHODS"]
+
+MODES = ("classic", "sliding")
+UNWRAP_METHODS = ("temporal",) + SPATIAL_METHODS
+_CORR_WINDOW = 5
+
+
+@dataclass(frozen=True)
+class PhaseConfig:
+    """Options of the phase stage (defaults suit the paper's rig: 4 steps, 8-bit, 1280x1024)."""
+
+    mode: str = "classic"
+    """'classic': one map per state (N frames); 'sliding': one map per frame (N-frame window)."""
+    filter: str = "box"
+    """Wrap-respecting filter of the complex phase change: 'none', 'box', 'gauss' or 'wff'."""
+    window: int = 5
+    """Filter window side, px (WFF: block side)."""
+    passes: int = 1
+    """Repetitions of the box/gauss filter (2 = triangle window, 3 ~ Gaussian)."""
+    wff_threshold: float = 3.0
+    """WFF coefficient threshold, in units of the block's noise level."""
+    weight_power: float = 0.25
+    """Filter weight of a pixel = |c| ** weight_power, |c| = B_cur B_ref (1: amplitude-weighted,
+    best against camera noise; 0: unit phasor, unbiased on steep fringes; 0.25 balances both)."""
+    unwrap: str = "temporal"
+    """'temporal' (along the states, with reference refresh) or spatial per map: 'quality', 'wls'."""
+    min_modulation: float = 0.05
+    """Reference pixels with fringe contrast B/A below this are invalid."""
+    dark_level: float = 2.0
+    """Mean grey level below which a pixel is under-exposed."""
+    saturation: float | None = None
+    """Grey level of saturation; None = the maximum of the frames' integer dtype."""
+    refresh_correlation: float = 0.9
+    """Refresh the reference when the correlation with it drops below this fraction of the
+    correlation of the first map after it (0 = never refresh)."""
+    chunk_states: int = 8
+    """States read and written per chunk."""
+    checkpoint_states: int = 64
+    """Maps between resume checkpoints."""
+    noise_stride: int = 4
+    """Row/column stride of the pixels used for the noise estimate."""
+    workers: int = 1
+    """Processes (one camera each); 2 on a two-core machine."""
+
+    def __post_init__(self):
+        for name, value, allowed in (
+            ("mode", self.mode, MODES),
+            ("filter", self.filter, FILTER_METHODS),
+            ("unwrap", self.unwrap, UNWRAP_METHODS),
+        ):
+            if value not in allowed:
+                raise ValueError(f"PhaseConfig.{name}={value!r} is not one of {allowed}")
+        if self.window < 1 or self.passes < 1 or self.chunk_states < 1 or self.workers < 1:
+            raise ValueError("PhaseConfig.window, passes, chunk_states and workers must be >= 1")
+        if self.filter in ("box", "gauss") and self.window % 2 == 0:
+            raise ValueError(f"PhaseConfig.window must be odd for the {self.filter} filter, got {self.window}")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class _ArrayStack:
+    """A FrameStack over an in-memory (S, N, H, W) array (tests, Python users)."""
+
+    def __init__(self, frames: np.ndarray):
+        self._a = frames
+        self.shape = frames.shape
+        self.dtype = frames.dtype
+
+    def read_range(self, s0, s1):
+        return np.asarray(self._a[s0:s1])
+
+    def close(self):
+        pass
+
+
+def _filter(re, im, config: PhaseConfig):
+    return filter_phasor(
+        re, im, method=config.filter, window=config.window, passes=config.passes,
+        wff_threshold=config.wff_threshold,
+    )
+
+
+class _Reference:
+    """Phasor and validity of the current reference state."""
+
+    def __init__(self, frames, w_re, w_im, w_a, config: PhaseConfig, sat: float):
+        n, h, w = frames.shape
+        self.X = np.empty((h, w), np.float32)
+        self.Y = np.empty((h, w), np.float32)
+        self.A = np.empty((h, w), np.float32)
+        flags = np.empty((h, w), np.uint8)
+        kernels.state_phasor(np.ascontiguousarray(frames), w_re, w_im, w_a, sat, config.dark_level, self.X, self.Y, self.A, flags)
+        amp = np.sqrt(self.X * self.X + self.Y * self.Y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.modulation = np.where(self.A > 0, amp / self.A, 0).astype(np.float32)
+        self.ok = ((flags == 0) & (self.modulation >= config.min_modulation)).astype(np.uint8)
+        if config.filter == "none":
+            self.support = self.ok.copy()
+        else:
+            # A filtered pixel is measured by its window, not by its own speckle: it is valid
+            # where at least half of the window carries fringes (saturated or dark speckles
+            # in it only lower its weight).
+            k = config.window if config.filter in ("box", "gauss") else _CORR_WINDOW
+            frac = cv2.blur(self.ok.astype(np.float32), (k, k), borderType=cv2.BORDER_CONSTANT)
+            self.support = (frac >= 0.5).astype(np.uint8)
+        self.saturated_fraction = float(np.mean(flags & 1))
+        self.dark_fraction = float(np.mean((flags & 2) >> 1))
+        self._sig = self._signature(frames)
+        # A filtered phasor below 1e-6 of a typical one carries no phase (all-zero window).
+        typical = float(np.median(amp[::8, ::8])) if amp.size else 0.0
+        self.typical_amp = typical
+
+
+    def _signature(self, frames):
+        """High-passed speckle intensity on every 4th row (adjacent-pixel differences of the sum
+        of the frames: the smooth reference beam drops out, the speckle stays)."""
+        srows = frames[:, ::4, :].sum(axis=0, dtype=np.float32)
+        d = srows[:, 1:] - srows[:, :-1]
+        if not hasattr(self, "_sig_mask"):
+            sup = self.ok[::4]
+            self._sig_mask = (sup[:, 1:] & sup[:, :-1]).astype(bool)
+        return d[self._sig_mask]
+
+    def correlation(self, frames) -> float:
+        """Speckle intensity correlation of a state with this reference (1 = same speckle)."""
+        d = self._signature(frames)
+        den = math.sqrt(float(np.dot(self._sig, self._sig)) * float(np.dot(d, d)))
+        return float(np.dot(self._sig, d)) / den if den > 0 else 0.0
+
+
+def _weights_for(offset: int, n: int, w_re, w_im, w_a=None):
+    """Weights of the frames of a window starting at frame ``offset`` (steps cycle)."""
+    idx = (offset + np.arange(n)) % n
+    out = (np.ascontiguousarray(w_re[idx]), np.ascontiguousarray(w_im[idx]))
+    return out if w_a is None else out + (np.ascontiguousarray(w_a[idx]),)
+
+
+# --------------------------------------------------------------------------- one camera
+
+
+def phase_camera(
+    stack,
+    out_path: str | Path,
+    config: PhaseConfig = PhaseConfig(),
+    *,
+    camera: str,
+    phase_step_rad: float,
+    phase_sign: int = 1,
+    wavelength_nm: float = float("nan"),
+    time_s: np.ndarray | None = None,
+    frame_rate_hz: float | None = None,
+    progress: Callable[[float, str], None] | None = None,
+) -> Path:
+    """Process the frames of one camera into ``out_path`` (the schema of the module docstring).
+
+    Parameters
+    ----------
+    stack : FrameStack or (S, N, H, W) ndarray
+        The camera's frames (``exp.espi_stack(camera)``): ``.shape``, ``.dtype``,
+        ``.read_range(s0, s1)``.
+    out_path : Path
+        The output file; resumed from its partial file if one with the same configuration
+        exists.
+    config : PhaseConfig
+    camera, phase_step_rad, phase_sign, wavelength_nm
+        Recorded as attributes; ``phase_step_rad`` also defines the retrieval.
+    time_s : (S,) array, optional
+        State times (recorded; in sliding mode interpolated per frame).
+    frame_rate_hz : float, optional
+        Frame rate, for the per-frame times of sliding mode.
+
+    Returns
+    -------
+    Path
+    """
+    import h5py
+
+    if isinstance(stack, np.ndarray):
+        stack = _ArrayStack(stack)
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    S, N, H, W = (int(x) for x in stack.shape)
+    if S < 1:
+        raise StageError(f"camera {camera}: no states", out_path)
+    w_re, w_im, w_a = step_weights(N, phase_step_rad, with_mean=True)
+    sat = saturation_level(stack.dtype) if config.saturation is None else float(config.saturation)
+    sliding = config.mode == "sliding"
+    n_maps = S * N - N + 1 if sliding else S
+    part = out_path.with_name(f".{out_path.name}.part")
+    resume_file = out_path.with_name(f".{out_path.stem}.resume.npz")
+    cfg_json = config.to_json()
+
+    # Times of the maps.
+    t_states = np.arange(S, dtype=float) if time_s is None else np.asarray(time_s, float)
+    if sliding:
+        if frame_rate_hz:
+            t_frames = np.concatenate([t_states[s] + np.arange(N) / frame_rate_hz for s in range(S)])
+        else:
+            t_next = np.append(t_states[1:], t_states[-1] + (t_states[-1] - t_states[-2] if S > 1 else 1.0))
+            t_frames = np.concatenate([t_states[s] + (t_next[s] - t_states[s]) * np.arange(N) / N for s in range(S)])
+        t_maps = np.array([t_frames[m:m + N].mean() for m in range(n_maps)])
+    else:
+        t_maps = t_states
+
+    def read_states(s0, s1):
+        block = stack.read_range(s0, s1)
+        if block.shape != (s1 - s0, N, H, W):
+            raise StageError(
+                f"camera {camera}: states {s0}:{s1} read as shape {block.shape}, expected {(s1 - s0, N, H, W)}",
+                out_path,
+            )
+        return block
+
+    def frames_of_map(m, timeline, t0):
+        """Frames (N, H, W) of map m from a timeline array starting at frame t0."""
+        if sliding:
+            return timeline[m - t0:m - t0 + N]
+        return timeline[m - t0]
+
+    # ---------------------------------------------------------------- state: fresh or resumed
+    resume = None
+    if part.exists() and resume_file.exists():
+        try:
+            with np.load(resume_file) as z:
+                if str(z["config_json"]) == cfg_json and tuple(z["shape"]) == (S, N, H, W):
+                    resume = {k: z[k] for k in z.files}
+        except Exception:  # a torn checkpoint: start again
+            resume = None
+    if resume is None:
+        for p in (part, resume_file):
+            p.unlink(missing_ok=True)
+
+    # The reference: state 0 (or the refreshed one of the checkpoint).
+    ref0_frames = read_states(0, 1)[0]
+    ref0 = _Reference(ref0_frames, w_re, w_im, w_a, config, sat)
+    valid_ref_fraction = float(ref0.support.mean())
+    warnings: list[str] = []
+    if ref0.saturated_fraction > 0.99:
+        raise StageError(f"camera {camera}: the reference state is saturated ({ref0.saturated_fraction:.0%} of pixels)", out_path)
+    if ref0.dark_fraction > 0.99:
+        raise StageError(f"camera {camera}: the reference state is dark ({ref0.dark_fraction:.0%} of pixels under-exposed)", out_path)
+    if valid_ref_fraction < 0.01:
+        raise StageError(
+            f"camera {camera}: no fringe modulation in the reference state "
+            f"({valid_ref_fraction:.2%} of pixels have B/A >= {config.min_modulation})",
+            out_path,
+        )
+    if valid_ref_fraction < 0.5:
+        warnings.append(f"only {valid_ref_fraction:.1%} of the reference pixels are valid (modulation, saturation)")
+        log.warning("camera %s: %s", camera, warnings[-1])
+
+    if resume is not None:
+        start = int(resume["maps_done"])
+        prev = resume["prev"].astype(np.float32)
+        accum = resume["accum"].astype(np.float32)
+        alive = resume["alive"].astype(np.uint8)
+        ref_index = int(resume["ref_index"])
+        refresh = [int(x) for x in resume["refresh"]]
+        warnings = [str(x) for x in resume["warnings"]]
+        if ref_index == 0:
+            ref = ref0
+        else:
+            ref = _Reference(_map_frames(read_states, ref_index, N, sliding), *_weights_for(ref_index if sliding else 0, N, w_re, w_im, w_a), config, sat)
+        f = h5py.File(part, "r+")
+        log.info("camera %s: resuming at map %d of %d", camera, start, n_maps)
+    else:
+        start = 0
+        prev = np.zeros((H, W), np.float32)
+        accum = np.zeros((H, W), np.float32)
+        alive = ref0.support.copy()
+        ref_index = 0
+        ref = ref0
+        refresh = []
+        f = h5py.File(part, "w")
+        chunks = (1, H, W)
+        f.create_dataset("phase_rad", (n_maps, H, W), np.float32, chunks=chunks)
+        f.create_dataset("mask", (n_maps, H, W), np.uint8, chunks=chunks)
+        f["modulation"] = ref0.modulation
+        f["mean_intensity"] = ref0.A
+        for name, dt in (("noise_rad", np.float32), ("correlation", np.float32), ("lost_fraction", np.float32),
+                         ("reference_state", np.int32)):
+            f.create_dataset(name, (n_maps,), dt, fillvalue=0)
+        f["time_s"] = t_maps
+        if sliding:
+            f["frame_index"] = np.arange(n_maps, dtype=np.int32)
+        f.attrs.update(
+            camera=camera, wavelength_nm=float(wavelength_nm), phase_sign=int(phase_sign),
+            config_json=cfg_json, complete=0, mode=config.mode, phase_step_rad=float(phase_step_rad),
+            phase_steps=N,
+        )
+
+    n_ref_valid = max(int(ref0.support.sum()), 1)
+    # Filtered maps are valid by their window (see _Reference.support): a pixel's own bad
+    # frames only remove its weight. Unfiltered maps need the pixel itself.
+    no_bad = np.zeros((H, W), np.uint8)
+    min_amp2 = (1e-6 * max(ref0.typical_amp, 1e-12)) ** 2
+    Cre = np.empty((H, W), np.float32)
+    Cim = np.empty((H, W), np.float32)
+    bad = np.empty((H, W), np.uint8)
+    out_phase = np.empty((config.chunk_states, H, W), np.float32)
+    out_mask = np.empty((config.chunk_states, H, W), np.uint8)
+    noise = np.zeros(n_maps, np.float32)
+    corr = np.zeros(n_maps, np.float32)
+    lost = np.zeros(n_maps, np.float32)
+    refstate = np.zeros(n_maps, np.int32)
+    if resume is not None:
+        noise[:start] = f["noise_rad"][:start]
+        corr[:start] = f["correlation"][:start]
+        lost[:start] = f["lost_fraction"][:start]
+        refstate[:start] = f["reference_state"][:start]
+    prev_frames = None
+    g_first = 1.0 if resume is None else float(resume["g_first"])
+    chain_var = 0.0 if resume is None else float(resume["chain_var"])
+    if resume is not None and start > 0 and not sliding:
+        prev_frames = read_states(start - 1, start)[0]
+    spatial_prev = None
+    last_ckpt = start
+
+    def one_map(m, frames, k):
+        """Difference, filter, unwrap map m into out_phase[k], out_mask[k]; returns (corr, noise, n_valid)."""
+        nonlocal spatial_prev
+        wr, wi = _weights_for(m if sliding else 0, N, w_re, w_im)
+        kernels.phasor_difference(frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad,
+                                  config.weight_power)
+        Fre, Fim = _filter(Cre, Cim, config)
+        if config.unwrap == "temporal":
+            n_valid, sum_f = kernels.unwrap_accumulate(Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k], min_amp2)
+        else:
+            wrapped = kernels.atan2_map(Fim, Fre, np.empty((H, W), np.float32))
+            ok = (alive != 0) & ((bad == 0) | (config.filter != "none")) & (Fre * Fre + Fim * Fim > min_amp2)
+            u = unwrap_spatial(np.where(ok, wrapped, np.nan), weights=ref.modulation, mask=ok, method=config.unwrap)
+            ok &= np.isfinite(u)
+            if spatial_prev is not None:
+                both = ok & np.isfinite(spatial_prev)
+                if both.any():
+                    u -= 2 * np.pi * np.round(np.median(u[both] - spatial_prev[both]) / (2 * np.pi))
+            spatial_prev = np.where(ok, u, np.nan)
+            out_phase[k] = spatial_prev
+            out_mask[k] = ok
+            n_valid = int(ok.sum())
+            sum_f = float(np.sqrt(Fre * Fre + Fim * Fim)[ok].sum())
+        g = ref.correlation(frames)
+        sig = estimate_noise(Cre, Cim, Fre, Fim, out_mask[k], window=config.window, method=config.filter,
+                             stride=config.noise_stride) if n_valid else float("nan")
+        return float(g), sig, n_valid
+
+    def checkpoint(maps_done):
+        f.flush()
+        tmp = resume_file.with_name(resume_file.name + ".tmp.npz")
+        np.savez(tmp, config_json=np.array(cfg_json), shape=np.array((S, N, H, W)), maps_done=maps_done,
+                 prev=prev, accum=accum, alive=alive, ref_index=ref_index, refresh=np.array(refresh, np.int32),
+                 warnings=np.array(warnings, dtype=str), g_first=g_first, chain_var=chain_var)
+        os.replace(tmp, resume_file)
+
+    try:
+        m = start
+        cs = config.chunk_states
+        tail = None  # sliding: last N-1 frames of the previous chunk
+        s_next = m  # sliding runs are not resumed (no checkpoints), so they start at 0
+        while m < n_maps:
+            s0 = s_next
+            s1 = min(S, s0 + cs)
+            block = read_states(s0, s1)
+            s_next = s1
+            if sliding:
+                timeline = block.reshape(-1, H, W)
+                t0 = s0 * N
+                if tail is not None and tail[0] + len(tail[1]) == t0:
+                    timeline = np.concatenate([tail[1], timeline])
+                    t0 = tail[0]
+                last = min(n_maps, s1 * N - N + 1)
+                maps = range(m, last)
+                tail = (s1 * N - (N - 1), timeline[-(N - 1):].copy()) if N > 1 else None
+            else:
+                timeline = block
+                t0 = s0
+                maps = range(m, s1)
+            k0 = m
+            for mm in maps:
+                k = mm - k0
+                if k >= out_phase.shape[0]:
+                    # sliding chunks hold up to chunk_states * N maps: flush as we go
+                    f["phase_rad"][k0:mm] = out_phase[:k]
+                    f["mask"][k0:mm] = out_mask[:k]
+                    k0 = mm
+                    k = 0
+                frames = frames_of_map(mm, timeline, t0)
+                if mm == 0:
+                    out_phase[k] = np.where(alive != 0, 0, np.nan)
+                    out_mask[k] = alive
+                    g, sig, n_valid = 1.0, 0.0, int(alive.sum())
+                else:
+                    g, sig, n_valid = one_map(mm, frames, k)
+                    if ref_index == mm - 1:
+                        g_first = g  # the correlation of a fresh reference's first map
+                    if (config.unwrap == "temporal" and config.refresh_correlation > 0
+                            and g < config.refresh_correlation * g_first
+                            and ref_index != mm - 1 and prev_frames is not None):
+                        # Chain from the previous map: it becomes the reference (its phase
+                        # change against itself is zero); the unwrapped phase continues from
+                        # its value there, and pixels invalid there are dropped.
+                        if k > 0:
+                            last_phase, last_mask = out_phase[k - 1], out_mask[k - 1]
+                        else:
+                            last_phase, last_mask = f["phase_rad"][mm - 1], f["mask"][mm - 1]
+                        new_index = mm - 1
+                        new_ref = _Reference(prev_frames, *_weights_for(new_index if sliding else 0, N, w_re, w_im, w_a),
+                                             config, sat)
+                        alive &= new_ref.support & last_mask
+                        np.copyto(accum, np.where(alive != 0, last_phase, 0).astype(np.float32))
+                        prev[:] = 0
+                        ref = new_ref
+                        ref_index = new_index
+                        refresh.append(new_index)
+                        # The error of the new base map stays in every later map.
+                        chain_var = float(noise[new_index]) ** 2  # already the total at that map
+                        log.info("camera %s: reference refreshed at map %d (correlation %.2f)", camera, new_index, g)
+                        g, sig, n_valid = one_map(mm, frames, k)
+                        g_first = g
+                corr[mm] = g
+                noise[mm] = math.sqrt(chain_var + sig * sig) if math.isfinite(sig) else sig
+                lost[mm] = 1.0 - n_valid / n_ref_valid
+                refstate[mm] = ref_index
+                prev_frames = frames  # a view: the block it belongs to stays alive
+            n_done = maps.stop - k0
+            if n_done > 0:
+                f["phase_rad"][k0:maps.stop] = out_phase[:n_done]
+                f["mask"][k0:maps.stop] = out_mask[:n_done]
+            m = maps.stop
+            for name, arr in (("noise_rad", noise), ("correlation", corr), ("lost_fraction", lost), ("reference_state", refstate)):
+                f[name][:m] = arr[:m]
+            if progress is not None:
+                progress(m / n_maps, f"{camera}: map {m}/{n_maps}")
+            if m - last_ckpt >= config.checkpoint_states and m < n_maps and not sliding:
+                checkpoint(m)
+                last_ckpt = m
+        bad_states = np.flatnonzero(lost > 0.5)
+        if bad_states.size:
+            warnings.append(
+                f"{bad_states.size} maps lost more than half of the valid pixels (first: map {int(bad_states[0])}, "
+                f"{lost[bad_states[0]]:.0%} lost): dark, saturated or decorrelated frames"
+            )
+            log.warning("camera %s: %s", camera, warnings[-1])
+        if "refresh_states" in f:
+            del f["refresh_states"]
+        f["refresh_states"] = np.array(refresh, np.int32)
+        f.attrs["warnings"] = json.dumps(warnings)
+        f.attrs["complete"] = 1
+        f.close()
+    except BaseException:
+        f.close()
+        raise
+    os.replace(part, out_path)
+    resume_file.unlink(missing_ok=True)
+    return out_path
+
+
+def _map_frames(read_states, index, N, sliding):
+    if not sliding:
+        return read_states(index, index + 1)[0]
+    s0 = index // N
+    s1 = (index + N - 1) // N + 1
+    tl = read_states(s0, s1).reshape((-1,) + read_states(s0, s0 + 1).shape[2:])
+    o = index - s0 * N
+    return np.ascontiguousarray(tl[o:o + N])
+
+
+# --------------------------------------------------------------------------- stage
+
+
+def _is_complete(path: Path, cfg_json: str) -> bool:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            return int(f.attrs.get("complete", 0)) == 1 and f.attrs.get("config_json") == cfg_json
+    except OSError:
+        return False
+
+
+def _camera_job(args):
+    exp_root, results_dir, camera, out, config = args
+    from ..experiment import load_experiment
+
+    exp = load_experiment(exp_root, results_dir=results_dir)
+    with exp.espi_stack(camera) as stack:
+        return phase_camera(
+            stack, out, config, camera=camera, phase_step_rad=exp.phase_step_rad, phase_sign=exp.phase_sign,
+            wavelength_nm=exp.wavelength_nm, time_s=exp.time_s, frame_rate_hz=exp.frame_rate_hz,
+        )
+
+
+def run_phase(
+    exp,
+    out_dir: str | Path,
+    config: PhaseConfig = PhaseConfig(),
+    *,
+    overwrite: bool = False,
+    progress: Callable[[float, str], None] | None = None,
+) -> dict[str, Path]:
+    """Run the phase stage on every camera of an experiment.
+
+    Parameters
+    ----------
+    exp : Experiment
+        From :func:`espi3d.experiment.load_experiment`.
+    out_dir : Path
+        The results folder (normally ``exp.results_dir``); files go to ``out_dir/phase/``.
+    config : PhaseConfig
+    overwrite : bool
+        Redo cameras whose file is already complete.
+    progress : callable(fraction, message), optional
+
+    Returns
+    -------
+    dict
+        Camera name -> path of its ``<camera>.h5``.
+    """
+    out_dir = Path(out_dir) / "phase"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg_json = config.to_json()
+    outputs = {c: out_dir / f"{c}.h5" for c in exp.camera_names}
+    todo = []
+    for c, p in outputs.items():
+        if p.exists() and not overwrite and _is_complete(p, cfg_json):
+            log.info("camera %s: %s is complete, skipped", c, p)
+            continue
+        if overwrite:
+            for q in (p, p.with_name(f".{p.name}.part"), p.with_name(f".{p.stem}.resume.npz")):
+                q.unlink(missing_ok=True)
+        todo.append(c)
+    n = len(exp.camera_names)
+    done = n - len(todo)
+    if progress is not None:
+        progress(done / n, f"{done}/{n} cameras done")
+    if config.workers > 1 and len(todo) > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        jobs = [(exp.root, Path(out_dir).parent, c, outputs[c], config) for c in todo]
+        with ProcessPoolExecutor(max_workers=min(config.workers, len(todo)), mp_context=ctx) as pool:
+            for c, _ in zip(todo, pool.map(_camera_job, jobs)):
+                done += 1
+                if progress is not None:
+                    progress(done / n, f"camera {c} done")
+    else:
+        for c in todo:
+            def sub(frac, msg, _d=done):
+                if progress is not None:
+                    progress((_d + frac) / n, msg)
+
+            with exp.espi_stack(c) as stack:
+                phase_camera(
+                    stack, outputs[c], config, camera=c, phase_step_rad=exp.phase_step_rad,
+                    phase_sign=exp.phase_sign, wavelength_nm=exp.wavelength_nm, time_s=exp.time_s,
+                    frame_rate_hz=exp.frame_rate_hz, progress=sub,
+                )
+            done += 1
+    return outputs
