@@ -53,6 +53,7 @@ __all__ = [
     "prepare_solver",
     "solve_states",
     "residual_ratio",
+    "residual_coherence",
     "run_displacement",
 ]
 
@@ -71,6 +72,10 @@ class DisplacementConfig:
     max_condition: float = 50.0  # tuples whose sensitivity matrix has a larger condition number are rejected
     noise_model: str = "uniform"  # "uniform": noise_rad per camera and state; "modulation": also x median(m)/m
     interp_noise: str = "correlated"  # "correlated" (filtered phase: bilinear keeps the noise) or "white"
+    noise_source: str = "auto"  # "auto": per-state noise scale measured by the 4-tuple residuals (else noise_rad); "phase": noise_rad only
+    min_redundant: int = 200  # "auto" calibrates a state's noise only with at least this many 4-tuples
+    coherence_cell_mm: float = 2.0  # cell size of the residual coherence test (several noise correlation lengths)
+    coherence_max: float = 0.5  # flag states whose 4-tuple residuals are spatially coherent beyond this (systematic)
     residual_ratio_max: float = 3.0  # flag states whose robust RMS normalised 4-tuple residual exceeds this
     expect_inflation: bool = True  # flag a normal displacement that falls as the pressure rises (sign error)
     strict: bool = False  # raise instead of warning when a consistency check fails
@@ -82,6 +87,8 @@ class DisplacementConfig:
             raise ValueError(f"noise_model must be 'uniform' or 'modulation', got {self.noise_model!r}")
         if self.interp_noise not in ("correlated", "white"):
             raise ValueError(f"interp_noise must be 'correlated' or 'white', got {self.interp_noise!r}")
+        if self.noise_source not in ("auto", "phase"):
+            raise ValueError(f"noise_source must be 'auto' or 'phase', got {self.noise_source!r}")
 
 
 # --- core -------------------------------------------------------------------------------------
@@ -163,8 +170,13 @@ def prepare_solver(
 
 
 def solve_states(
-    solver: Solver, d_nm: np.ndarray, sigma_nm: np.ndarray, *, white_factor: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    solver: Solver,
+    d_nm: np.ndarray,
+    sigma_nm: np.ndarray,
+    *,
+    white_factor: np.ndarray | None = None,
+    return_residuals: bool = False,
+):
     """Solve Eq. (2) for a block of states.
 
     Parameters
@@ -189,6 +201,8 @@ def solve_states(
         Normalised squared residual ``sum_k r_k^2 / sigma_k^2`` (NaN where dof = 0).
     dof : (B, N) int ndarray
         Cameras used minus 3 (-1 where not solved).
+    residuals : (B, N, K) ndarray
+        Only with ``return_residuals``: normalised residuals ``r_k / sigma_k`` (0 for unused cameras).
     """
     d = np.transpose(np.asarray(d_nm, dtype=np.float64), (0, 2, 1))  # (B, N, K)
     sg = np.transpose(np.asarray(sigma_nm, dtype=np.float64), (0, 2, 1))
@@ -215,9 +229,11 @@ def solve_states(
     var[~solved] = np.nan
     pred = np.einsum("nki,bni->bnk", solver.E, u)
     with np.errstate(invalid="ignore", divide="ignore"):
-        r2 = np.where(used, (dz - pred) ** 2 / np.where(used, sg, 1.0) ** 2, 0.0)
+        rn = np.where(used, (dz - pred) / np.where(used, sg, 1.0), 0.0)
     dof = np.where(solved, used.sum(axis=2) - 3, -1)
-    chi2 = np.where(dof > 0, r2.sum(axis=2), np.nan)
+    chi2 = np.where(dof > 0, np.sum(rn**2, axis=2), np.nan)
+    if return_residuals:
+        return u, np.sqrt(var), chi2, dof, np.where(solved[..., None], rn, 0.0)
     return u, np.sqrt(var), chi2, dof
 
 
@@ -239,6 +255,60 @@ def residual_ratio(chi2: np.ndarray, dof: np.ndarray, quantile: float = 0.9) -> 
     p = stats.chi2.sf(chi2[sel], dof[sel])
     z = stats.norm.isf(np.clip(p, 1e-300, 1.0) / 2.0)
     return float(np.quantile(z, quantile) / stats.norm.isf((1.0 - quantile) / 2.0))
+
+
+def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.ndarray, *,
+                       cell_mm: float = 2.0, min_per_cell: int = 5) -> float:
+    """Spatial coherence of the 4-tuple residuals: ~0 for noise, ~1 for a systematic error.
+
+    The phase noise left after filtering is correlated over a filter window (a fraction of a
+    millimetre); a swapped camera, a wrong pose or a wrong sensitivity vector leaves residuals
+    that vary smoothly over the surface. The signed residual of each over-determined vertex
+    (its normalised residual vector projected on the dominant residual direction) is averaged
+    in cubic cells of ``cell_mm``; the result is the correlation of the means of face-adjacent
+    cells. It does not depend on the noise level, so it works when the phase stage's noise
+    estimate is off.
+
+    Parameters
+    ----------
+    points_mm : (N, 3) ndarray
+    residuals : (N, K) ndarray
+        Normalised residual vectors (``solve_states(..., return_residuals=True)``).
+    dof : (N,) int ndarray
+    cell_mm : float, optional
+        Cell size; several noise correlation lengths.
+    min_per_cell : int, optional
+
+    Returns
+    -------
+    float
+        Correlation in [-1, 1]; NaN with fewer than 20 pairs of cells.
+    """
+    sel = (dof > 0) & np.isfinite(residuals).all(axis=1) & (np.abs(residuals).sum(axis=1) > 0)
+    if sel.sum() < 40:
+        return float("nan")
+    r = residuals[sel]
+    rh = r / np.linalg.norm(r, axis=1, keepdims=True)
+    w, v = np.linalg.eigh(rh.T @ rh)
+    z = r @ v[:, -1]
+    cells = np.floor(points_mm[sel] / cell_mm).astype(np.int64)
+    keys, inv, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    means = np.bincount(inv, weights=z, minlength=len(keys)) / counts
+    good = counts >= min_per_cell
+    lookup = {tuple(k): i for i, k in enumerate(keys) if good[i]}
+    a, b = [], []
+    for i, k in enumerate(keys):
+        if not good[i]:
+            continue
+        for step in ((1, 0, 0), (0, 1, 0), (0, 0, 1)):
+            j = lookup.get((k[0] + step[0], k[1] + step[1], k[2] + step[2]))
+            if j is not None:
+                a.append(means[i])
+                b.append(means[j])
+    if len(a) < 20 or np.std(a) == 0 or np.std(b) == 0:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
 
 
 # --- stage ------------------------------------------------------------------------------------
@@ -389,6 +459,13 @@ def run_displacement(
             ps = f.attrs.get("phase_sign")
             if ps is not None and int(ps) != int(exp.phase_sign):
                 flags.append(f"phase_sign: phase file of {cam.name} says {int(ps)}, experiment.toml {exp.phase_sign}")
+            step = f.attrs.get("phase_step_rad")
+            exp_step = getattr(exp, "phase_step_rad", None)
+            if step is not None and exp_step is not None and abs(float(step) - float(exp_step)) > 1e-9:
+                flags.append(
+                    f"phase_step_rad: phase file of {cam.name} was retrieved with {float(step):.6g} rad, "
+                    f"experiment.toml says {float(exp_step):.6g}"
+                )
             cam_from = f.attrs.get("camera")
             if cam_from is not None and str(cam_from) != cam.name:
                 flags.append(f"camera: phase file {path.name} was computed for camera {cam_from!r}")
@@ -426,6 +503,11 @@ def run_displacement(
             np.median(nk[1:][np.isfinite(nk[1:]) & (nk[1:] > 0)]) if np.any(np.isfinite(nk[1:]) & (nk[1:] > 0)) else 1.0
             for nk in noise
         ])
+        bad_noise = ~(np.isfinite(noise[:, 1:]) & (noise[:, 1:] > 0))
+        if bad_noise.any():
+            log.warning("noise_rad missing or zero for %d camera-states; using each camera's median", bad_noise.sum())
+            noise[:, 1:] = np.where(bad_noise, ref_noise[:, None], noise[:, 1:])
+        noise[:, 0] = np.where(np.isfinite(noise[:, 0]), noise[:, 0], 0.0)
         if config.noise_model == "modulation":
             scale = np.ones((len(cameras), n_pts))
             for j in range(len(cameras)):
@@ -477,6 +559,8 @@ def run_displacement(
                                           fillvalue=np.nan)
                 ddof = out.create_dataset("residual_dof", (n_s, n_pts), np.int8, chunks=(cs, min(cn * 3, n_pts)))
                 ratios = np.full(n_s, np.nan)
+                coherence = np.full(n_s, np.nan)
+                noise_scale = np.ones(n_s)
                 mean_un = []
                 for s0 in range(0, n_s, cs):
                     s1 = min(s0 + cs, n_s)
@@ -489,17 +573,32 @@ def run_displacement(
                                               jump_rad=config.jump_rad)
                             d[b, j] = np.where(match.matched[j], vals * to_nm, np.nan)
                     sig = np.abs(to_nm) * noise[:, s0:s1].T[:, :, None] * scale[None]
-                    u, su, chi2, dof = solve_states(solver, d, sig, white_factor=white)
+                    u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True)
+                    for b in range(s1 - s0):
+                        s = s0 + b
+                        ratios[s] = residual_ratio(chi2[b], dof[b])
+                        coherence[s] = residual_coherence(verts, rn[b], dof[b], cell_mm=config.coherence_cell_mm)
+                        n_red = int(np.sum((dof[b] > 0) & np.isfinite(chi2[b])))
+                        if config.noise_source == "auto" and n_red >= config.min_redundant:
+                            # the redundancy of the 4-tuples measures the phase noise actually present
+                            c = residual_ratio(chi2[b], dof[b], quantile=0.5)
+                            if np.isfinite(c) and c > 0:
+                                noise_scale[s] = c
+                                su[b] *= c
+                                chi2[b] /= c * c
                     du[s0:s1] = u.astype(np.float32)
                     dsg[s0:s1] = su.astype(np.float32)
                     dchi[s0:s1] = chi2.astype(np.float32)
                     ddof[s0:s1] = dof.astype(np.int8)
-                    for b in range(s1 - s0):
-                        ratios[s0 + b] = residual_ratio(chi2[b], dof[b])
                     mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
                                    if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
                     report(0.05 + 0.9 * s1 / n_s, f"displacement: state {s1}/{n_s}")
                 out["residual_ratio"] = ratios.astype(np.float32)
+                out["residual_coherence"] = coherence.astype(np.float32)
+                out["noise_scale"] = noise_scale.astype(np.float32)
+                if config.noise_source == "auto" and np.any(noise_scale[1:] != 1.0):
+                    log.info("4-tuple residuals put the phase noise at %.2f-%.2f x the phase stage's noise_rad",
+                             np.min(noise_scale[1:]), np.max(noise_scale[1:]))
 
                 bad = np.flatnonzero(ratios > config.residual_ratio_max)
                 if len(bad):
@@ -507,6 +606,14 @@ def run_displacement(
                         f"residuals: {len(bad)} of {n_s} states have 4-tuple residuals {np.nanmax(ratios):.1f}x "
                         f"the phase noise (limit {config.residual_ratio_max}); swapped cameras, wrong illumination "
                         "direction, wrong camera poses or underestimated noise"
+                    )
+                incoherent = np.flatnonzero(coherence > config.coherence_max)
+                if len(incoherent):
+                    flags.append(
+                        f"residuals: {len(incoherent)} of {n_s} states have spatially coherent 4-tuple residuals "
+                        f"(correlation {np.nanmax(coherence):.2f} between {config.coherence_cell_mm:g} mm cells, "
+                        f"limit {config.coherence_max}): a systematic inconsistency between the cameras (swapped "
+                        "cameras, wrong poses or sensitivity vectors), not noise"
                     )
                 mean_un = np.concatenate(mean_un)
                 inflation = None
@@ -522,6 +629,8 @@ def run_displacement(
                     "flags": flags,
                     "residual_ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else None,
                     "residual_ratio_median": float(np.nanmedian(ratios)) if np.isfinite(ratios).any() else None,
+                    "residual_coherence_max": float(np.nanmax(coherence)) if np.isfinite(coherence).any() else None,
+                    "noise_scale": [float(x) for x in noise_scale],
                     "normal_slope_nm_per_mmhg": None if inflation is None else inflation[0],
                     "normal_pressure_corr": None if inflation is None else inflation[1],
                 }

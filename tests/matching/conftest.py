@@ -177,7 +177,7 @@ def make_scene(n_states=5, amplitude_nm=400.0, noise_rad=0.05, corr_px=2.0, seed
 
 def write_stage_inputs(sc: Scene, root: Path, *, phase_sign=1, wavelength_nm=WAVELENGTH_NM,
                        iop=None, swap_phase=None, attrs_wavelength=None, illumination=ILLUM,
-                       sensitivity=None, camera_names=None):
+                       sensitivity=None, camera_names=None, noise_factor=1.0):
     """Write cameras.json, shape/mesh.ply and phase/<cam>.h5 under ``root/results``; return a duck-typed exp."""
     res = root / "results"
     (res / "phase").mkdir(parents=True, exist_ok=True)
@@ -195,7 +195,7 @@ def write_stage_inputs(sc: Scene, root: Path, *, phase_sign=1, wavelength_nm=WAV
             f["mask"] = sc.mask[j]
             f["modulation"] = sc.modulation[j]
             f["mean_intensity"] = np.ones((cam.height, cam.width), np.float32)
-            f["noise_rad"] = np.array([0.0] + [sc.noise_rad] * (n_s - 1), np.float32)
+            f["noise_rad"] = np.array([0.0] + [sc.noise_rad * noise_factor] * (n_s - 1), np.float32)
             f["refresh_states"] = np.zeros(0, np.int32)
             f.attrs["wavelength_nm"] = attrs_wavelength or wavelength_nm
             f.attrs["complete"] = 1

@@ -101,11 +101,11 @@ def test_accuracy_and_honest_sigma(stage_run):
 def test_white_noise_interpolation_factor(scene_white, tmp_path):
     sc = scene_white
     exp = write_stage_inputs(sc, tmp_path)
-    p = run_displacement(exp, exp.results_dir, DisplacementConfig(interp_noise="white"))
+    p = run_displacement(exp, exp.results_dir, DisplacementConfig(interp_noise="white", noise_source="phase"))
     with h5py.File(p, "r") as f:
         err = f["u_nm"][1:] - sc.u_true(sc.verts)[1:]
         share_white = _finite_share(err, f["sigma_nm"][1:])
-    p = run_displacement(exp, exp.results_dir, DisplacementConfig(), overwrite=True)
+    p = run_displacement(exp, exp.results_dir, DisplacementConfig(noise_source="phase"), overwrite=True)
     with h5py.File(p, "r") as f:
         share_corr = _finite_share(err, f["sigma_nm"][1:])
     # bilinear interpolation averages white noise down; "correlated" (filtered maps) would overstate sigma
@@ -141,6 +141,8 @@ def test_output_schema_and_resume(stage_run):
     [
         ("swapped camera", {"swap_phase": (0, 1)}, "residuals"),
         ("other swap", {"swap_phase": (1, 3)}, "residuals"),
+        # the phase stage overstating its noise 10x blinds the chi2 test, not the coherence test
+        ("swap, noise overstated", {"swap_phase": (0, 2), "noise_factor": 10.0}, "residuals: 4 of 5 states have spatially"),
         ("wrong phase_sign", {"phase_sign": -1}, "sign"),
         ("illumination reversed", {"illumination": [0.0, 0.0, 1.0]}, "sign"),
         ("wrong wavelength", {"wavelength_nm": 633.0, "attrs_wavelength": 532.0}, "wavelength"),
@@ -219,3 +221,18 @@ def test_camera_size_disagrees_with_experiment(scene, tmp_path):
     exp.cameras[0].width_px = 640
     with pytest.raises(StageError, match="experiment.toml"):
         run_displacement(exp, exp.results_dir)
+
+
+def test_auto_noise_recovers_a_misestimated_phase_noise(scene, tmp_path):
+    # noise_rad 10x too large: "phase" reports a 10x sigma, "auto" measures the noise from the 4-tuples
+    exp = write_stage_inputs(scene, tmp_path, noise_factor=10.0)
+    shares = {}
+    for src in ("phase", "auto"):
+        p = run_displacement(exp, exp.results_dir, DisplacementConfig(noise_source=src), overwrite=True)
+        with h5py.File(p, "r") as f:
+            err = f["u_nm"][1:] - scene.u_true(scene.verts)[1:]
+            shares[src] = _finite_share(err, f["sigma_nm"][1:])
+            scale = f["noise_scale"][1:]
+    assert shares["phase"] > 0.99
+    assert 0.64 < shares["auto"] < 0.72
+    np.testing.assert_allclose(scale, 0.1, rtol=0.1)
