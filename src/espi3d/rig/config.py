@@ -50,7 +50,7 @@ class RigConfig:
     # --- multi-view acquisition -------------------------------------------------------------
     positions: int = 20  # rotary-table positions over 360 deg (last = 0 deg = measuring position)
     supersampling: int = 2  # samples per pixel along each axis (anti-aliasing)
-    texture_feature_mm: float = 0.16  # paint speckle feature size (~4 px at the default scale)
+    texture_feature_mm: float = 0.3  # lattice of the finest paint octave (blobs ~0.15 mm, ~4 px)
     image_read_noise_dn: float = 1.0  # multi-view sensor read noise, 8-bit DN
     image_full_well_e: float = 10000.0  # electrons at 255 DN (shot noise)
     # --- ESPI -------------------------------------------------------------------------------
@@ -149,7 +149,7 @@ class RigConfig:
                 positions=8,
                 states=12,
                 supersampling=3,
-                texture_feature_mm=0.64,
+                texture_feature_mm=1.2,
                 peak_displacement_nm=350.0,
                 truth_spacing_mm=0.1,
             )

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from ..camera import Camera
@@ -30,6 +29,7 @@ from .config import RigConfig
 from .loading import amplitude_nm, load_factor, unit_field, _RIGID_DIRECTION
 from .render import pixel_rays
 from .specimens import Specimen, cast_rays
+from ._kernels import _frames_kernel
 from .texture import paint_albedo
 
 __all__ = ["PixelGeometry", "pixel_geometry", "speckle_field", "EspiCamera"]
@@ -154,26 +154,3 @@ class EspiCamera:
         return out
 
 
-@numba.njit(cache=True, parallel=True)
-def _frames_kernel(g, dec_per_nm, amp, phase_unit, u_mag, fields, ref, noise, sigma, out):
-    H, W = amp.shape
-    nsteps = ref.shape[0]
-    for r in numba.prange(H):
-        for c in range(W):
-            d = dec_per_nm * abs(g) * u_mag[r, c]
-            j = int(np.floor(d))
-            f = d - j
-            a = np.cos(0.5 * np.pi * f)
-            b = np.sin(0.5 * np.pi * f)
-            o = a * fields[j, r, c] + b * fields[j + 1, r, c]
-            ph = g * phase_unit[r, c]
-            e = amp[r, c] * o * (np.cos(ph) + 1j * np.sin(ph))
-            for h in range(nsteps):
-                z = ref[h, r, c] + e
-                val = z.real * z.real + z.imag * z.imag + sigma * noise[h, r, c]
-                val = np.rint(val)
-                if val < 0.0:
-                    val = 0.0
-                elif val > 255.0:
-                    val = 255.0
-                out[h, r, c] = np.uint8(val)

@@ -11,20 +11,16 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from ..camera import Camera, look_at
 from .config import RigConfig
-from .specimens import Specimen, cast1, normal1, scene_arrays
-from .texture import paint1
+from ._kernels import _albedo_many, _render_kernel, _undistort_opencv
+from .specimens import Specimen, scene_arrays
 
 __all__ = ["make_cameras", "rz", "table_angles_deg", "position_camera", "pixel_rays", "render_view",
            "shade", "surface_albedo"]
 
-_BACKGROUND = 0.02  # radiance of rays that leave the scene (dark room)
-_MARKER_RED = 0.30  # red marker disk seen by a monochrome sensor (a third of the white paint)
-_MARKER_BLACK = 0.03  # black cross
 
 
 def rz(angle_deg: float) -> np.ndarray:
@@ -95,34 +91,6 @@ def position_camera(cam: Camera, angle_deg: float) -> Camera:
     return Camera(cam.name, cam.model, cam.width, cam.height, cam.params, cam.rotation @ rz(angle_deg), cam.translation_mm)
 
 
-@numba.njit(cache=True, parallel=True)
-def _undistort_opencv(uvd, k1, k2, p1, p2, out):
-    # Newton on COLMAP's OPENCV model (the forward model of espi3d.camera.distort) with the
-    # analytic Jacobian, to machine precision.
-    for i in numba.prange(uvd.shape[0]):
-        ud = uvd[i, 0]
-        vd = uvd[i, 1]
-        u = ud
-        v = vd
-        for _ in range(50):
-            r2 = u * u + v * v
-            rad = 1.0 + r2 * (k1 + r2 * k2)
-            fu = u * rad + 2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u) - ud
-            fv = v * rad + 2.0 * p2 * u * v + p1 * (r2 + 2.0 * v * v) - vd
-            drad = k1 + 2.0 * k2 * r2  # d rad / d r2
-            a = rad + 2.0 * u * u * drad + 2.0 * p1 * v + 6.0 * p2 * u
-            b = 2.0 * u * v * drad + 2.0 * p1 * u + 2.0 * p2 * v
-            c = 2.0 * u * v * drad + 2.0 * p2 * v + 2.0 * p1 * u
-            d = rad + 2.0 * v * v * drad + 2.0 * p2 * u + 6.0 * p1 * v
-            det = a * d - b * c
-            su = (d * fu - b * fv) / det
-            sv = (-c * fu + a * fv) / det
-            u -= su
-            v -= sv
-            if abs(su) < 1e-16 and abs(sv) < 1e-16:
-                break
-        out[i, 0] = u
-        out[i, 1] = v
 
 
 def camera_rays(cam: Camera, xy: np.ndarray) -> np.ndarray:
@@ -192,50 +160,8 @@ def material_table(cfg: RigConfig) -> np.ndarray:
     ], dtype=np.float64)
 
 
-@numba.njit(cache=True, inline="always")
-def _albedo1(mat, x, y, z, mtab, markers, marker_r2, hw):
-    a = paint1(x, y, z, mtab[mat, 0], np.int64(mtab[mat, 1]), mtab[mat, 2], mtab[mat, 3], mtab[mat, 4])
-    if mat == 2:
-        for m in range(markers.shape[0]):
-            dx = x - markers[m, 0]
-            dy = y - markers[m, 1]
-            if dx * dx + dy * dy <= marker_r2:
-                if abs(dx) <= hw or abs(dy) <= hw:
-                    a = _MARKER_BLACK
-                else:
-                    a = _MARKER_RED
-    return a
 
 
-@numba.njit(cache=True, parallel=True)
-def _render_kernel(o, R, dirs, kinds, params, mats, mtab, markers, marker_r2, hw, out):
-    n, ns = dirs.shape[0], dirs.shape[1]
-    for i in numba.prange(n):
-        acc = 0.0
-        for j in range(ns):
-            a0 = np.float64(dirs[i, j, 0])
-            a1 = np.float64(dirs[i, j, 1])
-            a2 = np.float64(dirs[i, j, 2])
-            # camera frame -> specimen frame: d_w = R^T d_c
-            dx = R[0, 0] * a0 + R[1, 0] * a1 + R[2, 0] * a2
-            dy = R[0, 1] * a0 + R[1, 1] * a1 + R[2, 1] * a2
-            dz = R[0, 2] * a0 + R[1, 2] * a1 + R[2, 2] * a2
-            nn = np.sqrt(dx * dx + dy * dy + dz * dz)
-            dx /= nn
-            dy /= nn
-            dz /= nn
-            t, k = cast1(o[0], o[1], o[2], dx, dy, dz, kinds, params)
-            if k < 0:
-                acc += _BACKGROUND
-                continue
-            x = o[0] + t * dx
-            y = o[1] + t * dy
-            z = o[2] + t * dz
-            _, _, nz = normal1(kinds[k], params[k], x, y, z)
-            nz = min(1.0, max(-1.0, nz))
-            sh = 0.55 + 0.45 * np.sqrt(1.0 - nz * nz)  # shade(): dark-field ring light
-            acc += _albedo1(mats[k], x, y, z, mtab, markers, marker_r2, hw) * sh
-        out[i] = acc / ns
 
 
 def surface_albedo(cfg: RigConfig, specimen: Specimen, points: np.ndarray, material: np.ndarray) -> np.ndarray:
@@ -247,12 +173,6 @@ def surface_albedo(cfg: RigConfig, specimen: Specimen, points: np.ndarray, mater
                         specimen.cross_half_width_mm)
 
 
-@numba.njit(cache=True)
-def _albedo_many(mat, pts, mtab, markers, r2, hw):
-    out = np.empty(pts.shape[0])
-    for i in range(pts.shape[0]):
-        out[i] = _albedo1(mat[i], pts[i, 0], pts[i, 1], pts[i, 2], mtab, markers, r2, hw)
-    return out
 
 
 def render_radiance(cfg: RigConfig, specimen: Specimen, cam_p: Camera, dirs_cam: np.ndarray) -> np.ndarray:

@@ -21,8 +21,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
+
+from ._kernels import _cast_many
 
 __all__ = ["Primitive", "Specimen", "build_specimen", "cast_rays", "MATERIAL_PAINT", "MATERIAL_MOUNT", "MATERIAL_PLATE"]
 
@@ -179,84 +180,10 @@ def scene_arrays(specimen: Specimen) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return kinds, params, mats
 
 
-@numba.njit(cache=True, inline="always")
-def cast1(ox, oy, oz, dx, dy, dz, kinds, params):
-    """Nearest outer-side hit of one ray: (t, primitive index), (inf, -1) if none."""
-    best = np.inf
-    kbest = -1
-    eps = 1e-9
-    for k in range(kinds.shape[0]):
-        p = params[k]
-        kind = kinds[k]
-        t = np.inf
-        if kind == 0:  # sphere zone: first root only (the outer side)
-            px, py, pz = ox - p[0], oy - p[1], oz - p[2]
-            b = dx * px + dy * py + dz * pz
-            c = px * px + py * py + pz * pz - p[3] * p[3]
-            disc = b * b - c
-            if disc >= 0.0:
-                tt = -b - np.sqrt(disc)
-                z = oz + tt * dz
-                if tt > eps and z >= p[4] and z <= p[5]:
-                    t = tt
-        elif kind == 1:  # vertical cylinder side
-            px, py = ox - p[0], oy - p[1]
-            a = dx * dx + dy * dy
-            if a > 1e-15:
-                b = dx * px + dy * py
-                c = px * px + py * py - p[2] * p[2]
-                disc = b * b - a * c
-                if disc >= 0.0:
-                    tt = (-b - np.sqrt(disc)) / a
-                    z = oz + tt * dz
-                    if tt > eps and z >= p[3] and z <= p[4]:
-                        t = tt
-        elif kind == 2:  # horizontal annulus facing up
-            if dz < 0.0:
-                tt = (p[2] - oz) / dz
-                x = ox + tt * dx - p[0]
-                y = oy + tt * dy - p[1]
-                rr = x * x + y * y
-                if tt > eps and rr <= p[4] * p[4] and rr >= p[3] * p[3]:
-                    t = tt
-        else:  # rectangle facing up, centred on the Z axis
-            if dz < 0.0:
-                tt = (p[0] - oz) / dz
-                x = ox + tt * dx
-                y = oy + tt * dy
-                if tt > eps and abs(x) <= p[1] and abs(y) <= p[2]:
-                    t = tt
-        if t < best:
-            best = t
-            kbest = k
-    return best, kbest
 
 
-@numba.njit(cache=True, inline="always")
-def normal1(kind, p, x, y, z):
-    """Outward unit normal of primitive ``kind`` with params ``p`` at the point (x, y, z)."""
-    if kind == 0:
-        return (x - p[0]) / p[3], (y - p[1]) / p[3], (z - p[2]) / p[3]
-    if kind == 1:
-        return (x - p[0]) / p[2], (y - p[1]) / p[2], 0.0
-    return 0.0, 0.0, 1.0
 
 
-@numba.njit(cache=True, parallel=True)
-def _cast_many(o, d, kinds, params, t_out, k_out, n_out):
-    for i in numba.prange(d.shape[0]):
-        t, k = cast1(o[0], o[1], o[2], d[i, 0], d[i, 1], d[i, 2], kinds, params)
-        t_out[i] = t
-        k_out[i] = k
-        if k >= 0:
-            nx, ny, nz = normal1(kinds[k], params[k], o[0] + t * d[i, 0], o[1] + t * d[i, 1], o[2] + t * d[i, 2])
-            n_out[i, 0] = nx
-            n_out[i, 1] = ny
-            n_out[i, 2] = nz
-        else:
-            n_out[i, 0] = 0.0
-            n_out[i, 1] = 0.0
-            n_out[i, 2] = 0.0
 
 
 def cast_rays(specimen: Specimen, origin_mm: np.ndarray, directions: np.ndarray):
