@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from numba import njit
 
 from . import __version__
 from .camera import Camera, load_cameras
@@ -204,37 +205,89 @@ def solve_states(
     residuals : (B, N, K) ndarray
         Only with ``return_residuals``: normalised residuals ``r_k / sigma_k`` (0 for unused cameras).
     """
-    d = np.transpose(np.asarray(d_nm, dtype=np.float64), (0, 2, 1))  # (B, N, K)
-    sg = np.transpose(np.asarray(sigma_nm, dtype=np.float64), (0, 2, 1))
+    d = np.ascontiguousarray(d_nm, dtype=np.float64)  # (B, K, N)
+    sg = np.asarray(sigma_nm, dtype=np.float64)
     if white_factor is not None:
-        sg = sg * np.asarray(white_factor).T[None]
-    valid = solver.matched[None] & np.isfinite(d)
-    dz = np.where(valid, d, 0.0)
-    b, n, k = d.shape
-    u = np.einsum("nik,bnk->bni", solver.P, dz)
-    var = np.einsum("nik,bnk->bni", solver.P**2, np.where(valid, sg, 0.0) ** 2)
-    solved = np.broadcast_to(solver.solvable, (b, n)).copy()
-    used = np.broadcast_to(solver.matched, (b, n, k)).copy()
-    # vertices that lost a camera in a state: their own operator for that state
-    changed = solver.solvable[None] & (valid != solver.matched[None]).any(axis=2)
+        sg = sg * np.asarray(white_factor)[None]
+    sg = np.ascontiguousarray(np.broadcast_to(sg, d.shape))
+    nb, k, n = d.shape
+    u = np.empty((nb, n, 3))
+    sd = np.empty((nb, n, 3))
+    rn = np.zeros((nb, n, k))
+    chi2 = np.empty((nb, n))
+    dof = np.empty((nb, n), dtype=np.int64)
+    changed = np.zeros((nb, n), dtype=np.bool_)
+    _apply_operators(solver.P, solver.E, solver.matched, solver.solvable, d, sg, u, sd, rn, chi2, dof, changed)
+    # vertices that lost a camera in a state (a masked pixel): their own operator for that state
     for s in np.flatnonzero(changed.any(axis=1)):
         idx = np.flatnonzero(changed[s])
-        w = np.where(valid[s, idx], solver.weights[idx], 0.0)
+        ds = d[s][:, idx].T  # (n_idx, K)
+        ss = sg[s][:, idx].T
+        valid = solver.matched[idx] & np.isfinite(ds)
+        w = np.where(valid, solver.weights[idx], 0.0)
         P, _, ok = _operators(solver.E[idx], w, solver.max_condition)
-        u[s, idx] = np.einsum("nik,nk->ni", P, dz[s, idx])
-        var[s, idx] = np.einsum("nik,nk->ni", P**2, np.where(valid[s, idx], sg[s, idx], 0.0) ** 2)
-        solved[s, idx] = ok
-        used[s, idx] = valid[s, idx]
-    u[~solved] = np.nan
-    var[~solved] = np.nan
-    pred = np.einsum("nki,bni->bnk", solver.E, u)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rn = np.where(used, (dz - pred) / np.where(used, sg, 1.0), 0.0)
-    dof = np.where(solved, used.sum(axis=2) - 3, -1)
-    chi2 = np.where(dof > 0, np.sum(rn**2, axis=2), np.nan)
+        dz = np.where(valid, ds, 0.0)
+        us = np.einsum("nik,nk->ni", P, dz)
+        vs = np.einsum("nik,nk->ni", P**2, np.where(valid, ss, 0.0) ** 2)
+        pred = np.einsum("nki,ni->nk", solver.E[idx], us)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = np.where(valid, (dz - pred) / np.where(valid, ss, 1.0), 0.0)
+        m = valid.sum(axis=1)
+        us[~ok] = np.nan
+        vs[~ok] = np.nan
+        r[~ok] = 0.0
+        u[s, idx] = us
+        sd[s, idx] = np.sqrt(vs)
+        rn[s, idx] = r
+        dof[s, idx] = np.where(ok, m - 3, -1)
+        chi2[s, idx] = np.where(ok & (m > 3), np.sum(r**2, axis=1), np.nan)
     if return_residuals:
-        return u, np.sqrt(var), chi2, dof, np.where(solved[..., None], rn, 0.0)
-    return u, np.sqrt(var), chi2, dof
+        return u, sd, chi2, dof, rn
+    return u, sd, chi2, dof
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _apply_operators(P, E, matched, solvable, d, sg, u, sd, rn, chi2, dof, changed):  # pragma: no cover - numba
+    # One pass per vertex and state: u = P d, var = P^2 sigma^2, residual r = d - E u.
+    nb, nk, nn = d.shape
+    for b in range(nb):
+        for n in range(nn):
+            if not solvable[n]:
+                for i in range(3):
+                    u[b, n, i] = np.nan
+                    sd[b, n, i] = np.nan
+                chi2[b, n] = np.nan
+                dof[b, n] = -1
+                continue
+            m = 0
+            lost = False
+            for k in range(nk):
+                if matched[n, k]:
+                    m += 1
+                    if not np.isfinite(d[b, k, n]):
+                        lost = True
+            if lost:
+                changed[b, n] = True
+                continue
+            for i in range(3):
+                acc = 0.0
+                va = 0.0
+                for k in range(nk):
+                    if matched[n, k]:
+                        p = P[n, i, k]
+                        acc += p * d[b, k, n]
+                        va += p * p * sg[b, k, n] * sg[b, k, n]
+                u[b, n, i] = acc
+                sd[b, n, i] = np.sqrt(va)
+            c2 = 0.0
+            for k in range(nk):
+                if matched[n, k]:
+                    pred = E[n, k, 0] * u[b, n, 0] + E[n, k, 1] * u[b, n, 1] + E[n, k, 2] * u[b, n, 2]
+                    r = (d[b, k, n] - pred) / sg[b, k, n]
+                    rn[b, n, k] = r
+                    c2 += r * r
+            dof[b, n] = m - 3
+            chi2[b, n] = c2 if m > 3 else np.nan
 
 
 def residual_ratio(chi2: np.ndarray, dof: np.ndarray, quantile: float = 0.9) -> float:

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .camera import Camera
 from .visibility import visible_vertices
@@ -114,44 +115,66 @@ def sample_map(
     """
     if values.shape != plan.shape:
         raise ValueError(f"map of shape {values.shape} sampled with a plan for {plan.shape}")
-    flat = np.asarray(values).reshape(-1)
-    nb = flat[plan.index].astype(np.float64)
-    ok = plan.in_bounds & np.isfinite(nb)
-    if valid is not None:
-        ok &= np.asarray(valid).reshape(-1)[plan.index].astype(bool)
-    nbz = np.where(ok, nb, 0.0)
-    bil = np.einsum("ij,ij->i", nbz, plan.weight)
-    smooth = ok.all(axis=1)
-    if jump_rad is not None:
-        with np.errstate(invalid="ignore"):
-            spread = np.where(ok, nb, -np.inf).max(axis=1) - np.where(ok, nb, np.inf).min(axis=1)
-        smooth &= spread <= jump_rad
-    # one neighbour missing (a mask or object border): the plane through the other three is
-    # exact for a linear phase, where the nearest pixel would be off by up to 0.7 px of gradient
-    three = (ok.sum(axis=1) == 3) & ~smooth
-    if jump_rad is not None:
-        three &= spread <= jump_rad
-    if three.any():
-        t = np.flatnonzero(three)
-        miss = np.argmin(ok[t], axis=1)  # corner index 0:(0,0) 1:(0,1) 2:(1,0) 3:(1,1) as (row, col)
-        opp = 3 - miss
-        ro, co = opp // 2, opp % 2
-        v = nb[t]
-        vo = v[np.arange(len(t)), opp]
-        v_col = v[np.arange(len(t)), ro * 2 + (1 - co)]  # same row, other column
-        v_row = v[np.arange(len(t)), (1 - ro) * 2 + co]  # other row, same column
-        tc = plan.weight[t, 1] + plan.weight[t, 3]  # fractional column offset in the cell
-        tr = plan.weight[t, 2] + plan.weight[t, 3]
-        bil = bil.copy()
-        bil[t] = vo + (tc - co) / (1 - 2 * co) * (v_col - vo) + (tr - ro) / (1 - 2 * ro) * (v_row - vo)
-        smooth = smooth | three
-    near = flat[plan.nearest].astype(np.float64)
-    near_ok = plan.inside & np.isfinite(near)
-    if valid is not None:
-        near_ok &= np.asarray(valid).reshape(-1)[plan.nearest].astype(bool)
-    out = np.where(smooth, bil, np.where(near_ok, near, np.nan))
-    out[~plan.inside] = np.nan
+    flat = np.ascontiguousarray(values).reshape(-1)
+    if valid is None:
+        vflat = np.ones(1, dtype=np.uint8)
+        has_valid = False
+    else:
+        vflat = np.ascontiguousarray(valid).reshape(-1).view(np.uint8) if np.asarray(valid).dtype == bool \
+            else (np.ascontiguousarray(valid).reshape(-1) != 0).view(np.uint8)
+        has_valid = True
+    out = np.empty(len(plan.nearest))
+    _sample(flat, vflat, has_valid, plan.index, plan.weight, plan.in_bounds, plan.nearest, plan.inside,
+            np.inf if jump_rad is None else float(jump_rad), out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _sample(flat, valid, has_valid, index, weight, in_bounds, nearest, inside, jump, out):  # pragma: no cover
+    # corners 0:(r0, c0) 1:(r0, c0+1) 2:(r0+1, c0) 3:(r0+1, c0+1)
+    v = np.empty(4)
+    ok = np.empty(4, dtype=np.bool_)
+    for i in range(out.shape[0]):
+        if not inside[i]:
+            out[i] = np.nan
+            continue
+        cnt = 0
+        lo = np.inf
+        hi = -np.inf
+        miss = -1
+        for j in range(4):
+            x = np.float64(flat[index[i, j]])
+            good = in_bounds[i, j] and np.isfinite(x)
+            if has_valid and good:
+                good = valid[index[i, j]] != 0
+            ok[j] = good
+            v[j] = x
+            if good:
+                cnt += 1
+                lo = min(lo, x)
+                hi = max(hi, x)
+            else:
+                miss = j
+        if cnt == 4 and hi - lo <= jump:
+            out[i] = weight[i, 0] * v[0] + weight[i, 1] * v[1] + weight[i, 2] * v[2] + weight[i, 3] * v[3]
+            continue
+        if cnt == 3 and hi - lo <= jump:
+            # plane through the three valid corners: exact for a linear phase
+            opp = 3 - miss
+            ro = opp // 2
+            co = opp % 2
+            vo = v[opp]
+            v_col = v[ro * 2 + (1 - co)]
+            v_row = v[(1 - ro) * 2 + co]
+            tc = weight[i, 1] + weight[i, 3]
+            tr = weight[i, 2] + weight[i, 3]
+            out[i] = vo + (tc - co) / (1 - 2 * co) * (v_col - vo) + (tr - ro) / (1 - 2 * ro) * (v_row - vo)
+            continue
+        x = np.float64(flat[nearest[i]])
+        good = np.isfinite(x)
+        if has_valid and good:
+            good = valid[nearest[i]] != 0
+        out[i] = x if good else np.nan
 
 
 @dataclass(frozen=True)
