@@ -1,0 +1,447 @@
+"""CPU dense stereo: rectified pairs from the SfM poses, semi-global matching, fusion.
+
+COLMAP's PatchMatch stereo needs CUDA, which the CPU wheels lack, so the dense cloud is built
+here from the registered images with OpenCV:
+
+1. Pair selection (:func:`select_pairs`): each image with the registered image that shares the
+   most sparse points at a triangulation angle in ``[min_angle_deg, max_angle_deg]``.
+2. Rectification straight from the distorted images: a common frame with the baseline as x
+   axis (:func:`rectify_pair`; ``cv2.stereoRectify`` breaks down at the 20-45 deg rotations
+   between table positions) and ``cv2.initUndistortRectifyMap`` with each camera's distortion,
+   one remap per image, the window sized to the sparse points the pair shares.
+3. ``cv2.StereoSGBM`` with a disparity search range set by the sparse points the pair shares;
+   its ``disp12MaxDiff`` does the left-right consistency check (SGBM computes the right-image
+   disparity internally), plus OpenCV's speckle filter.
+4. Triangulation with the rectification's ``Q`` matrix, back to the common frame.
+5. Fusion (:class:`VoxelFusion`): points of all pairs averaged in a voxel grid, keeping only the
+   voxels that several pairs agree on (the multi-view consistency that removes outliers), then a
+   statistical outlier removal on k-nearest-neighbour distances (``scipy.spatial.cKDTree``).
+   Points keep the mean grey level of the images; normals come from a local PCA, oriented
+   towards the cameras that saw them.
+
+Pixel convention: COLMAP's (pixel centre at +0.5) is used outside; OpenCV's (centre at 0) only
+inside, by shifting the principal point by 0.5 px.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..camera import Camera
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DenseOptions", "DenseView", "select_pairs", "stereo_pair_points", "VoxelFusion", "estimate_normals", "dense_cloud"]
+
+
+@dataclass(frozen=True)
+class DenseOptions:
+    """Options of the CPU dense stereo (defaults work on the paper's rig)."""
+
+    min_angle_deg: float = 8.0  # smallest triangulation angle of a stereo pair
+    max_angle_deg: float = 40.0  # largest triangulation angle of a stereo pair
+    max_pairs: int = 40  # pairs used at most (spread evenly over the selected ones)
+    block_size: int = 5  # SGBM matching block (px, odd)
+    uniqueness_ratio: int = 10  # SGBM: best cost must beat the second by this many percent
+    disp12_max_diff: int = 1  # left-right check tolerance (px)
+    speckle_window: int = 100  # speckle filter: blobs smaller than this (px) are removed
+    speckle_range: int = 2  # speckle filter: disparity variation inside a blob (px)
+    disparity_margin_px: float = 16.0  # added either side of the sparse points' disparity range
+    max_disparities: int = 512  # a wider search than this skips the pair (bad geometry)
+    voxel_mm: float = 0.03  # fusion voxel size
+    min_support: int = 2  # observations (pair pixels) a voxel neighbourhood needs to be kept
+    outlier_k: int = 12  # neighbours of the statistical outlier removal
+    outlier_std: float = 2.5  # points farther than mean + this * std of the k-NN distances are dropped
+    normal_k: int = 20  # neighbours of the PCA normals
+    stride: int = 1  # use every stride-th pixel of a disparity map (1: all)
+
+
+@dataclass(frozen=True)
+class DenseView:
+    """A registered image: its camera (pose in the common frame) and pixels (H, W) uint8."""
+
+    name: str
+    camera: Camera
+    image: np.ndarray
+
+
+def _cv_K(cam: Camera) -> np.ndarray:
+    K = cam.K.copy()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
+def _cv_dist(cam: Camera) -> np.ndarray:
+    c = cam.intrinsics
+    return np.array([c.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3")], dtype=np.float64)
+
+
+def select_pairs(
+    centers: np.ndarray,
+    axes: np.ndarray,
+    shared: np.ndarray,
+    min_angle_deg: float,
+    max_angle_deg: float,
+    max_pairs: int,
+    target_point: np.ndarray | None = None,
+) -> list[tuple[int, int]]:
+    """Choose stereo pairs.
+
+    Parameters
+    ----------
+    centers : (N, 3) ndarray
+        Camera centres.
+    axes : (N, 3) ndarray
+        Unit optical axes.
+    shared : (N, N) ndarray
+        Number of sparse points each pair of images shares.
+    min_angle_deg, max_angle_deg : float
+        Allowed angle between the rays from ``target_point`` to the two centres (or between
+        the optical axes when ``target_point`` is None).
+    max_pairs : int
+        Upper bound on the number of pairs, taken evenly from the candidates in image order.
+
+    Returns
+    -------
+    list of (int, int)
+        Unique pairs ``(i, j)``, ``i`` the best partner's reference image.
+    """
+    n = len(centers)
+    if target_point is not None:
+        rays = target_point[None, :] - centers
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    else:
+        rays = axes
+    cosang = np.clip(rays @ rays.T, -1, 1)
+    ang = np.degrees(np.arccos(cosang))
+    ok = (ang >= min_angle_deg) & (ang <= max_angle_deg) & (shared > 0)
+    pairs: list[tuple[int, int]] = []
+    seen = set()
+    for i in range(n):
+        cand = np.where(ok[i])[0]
+        if cand.size == 0:
+            continue
+        j = int(cand[np.argmax(shared[i, cand])])
+        key = (min(i, j), max(i, j))
+        if key not in seen:
+            seen.add(key)
+            pairs.append((i, j))
+    if len(pairs) > max_pairs:
+        idx = np.round(np.linspace(0, len(pairs) - 1, max_pairs)).astype(int)
+        pairs = [pairs[k] for k in idx]
+    return pairs
+
+
+def rectify_pair(c1: Camera, c2: Camera, sparse_points: np.ndarray, margin_px: float = 24.0, max_scale: float = 1.6):
+    """Common rectified frame of two cameras (Fusiello-style), sized to the sparse points.
+
+    The rectified x axis is the baseline, z the mean optical axis made orthogonal to it; both
+    cameras keep their mean focal length. Unlike ``cv2.stereoRectify`` this stays sane for the
+    wide (20-45 deg) rotations between table positions.
+
+    Returns
+    -------
+    dict or None
+        ``Rn`` (3, 3) rectified_from_world, ``f``, ``cx1``, ``cx2``, ``cy``, ``size`` (w, h),
+        ``baseline_mm``; None if the pair must be swapped (``swap`` True) or is unusable.
+    """
+    b = c2.center_mm - c1.center_mm
+    B = float(np.linalg.norm(b))
+    if B < 1e-9 or len(sparse_points) < 10:
+        return None
+    x = b / B
+    z = c1.optical_axis + c2.optical_axis
+    z -= x * (z @ x)
+    if np.linalg.norm(z) < 1e-6:
+        return None
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    if y @ (c1.rotation[1] + c2.rotation[1]) < 0:
+        return {"swap": True}
+    Rn = np.stack([x, y, z])
+    f = 0.5 * (np.sqrt(c1.intrinsics["fx"] * c1.intrinsics["fy"]) + np.sqrt(c2.intrinsics["fx"] * c2.intrinsics["fy"]))
+    X1 = (sparse_points - c1.center_mm) @ Rn.T
+    X2 = (sparse_points - c2.center_mm) @ Rn.T
+    ok = (X1[:, 2] > 0) & (X2[:, 2] > 0)
+    if ok.sum() < 10:
+        return None
+    u1 = f * X1[ok, 0] / X1[ok, 2]
+    v1 = f * X1[ok, 1] / X1[ok, 2]
+    u2 = f * X2[ok, 0] / X2[ok, 2]
+    lo1, hi1 = np.percentile(u1, [0.5, 99.5])
+    lo2, hi2 = np.percentile(u2, [0.5, 99.5])
+    lov, hiv = np.percentile(v1, [0.5, 99.5])
+    w = int(np.ceil(max(hi1 - lo1, hi2 - lo2) + 2 * margin_px))
+    h = int(np.ceil(hiv - lov + 2 * margin_px))
+    limit = max_scale * max(c1.width, c1.height)
+    if w > limit or h > limit:
+        return None
+    # pixel (OpenCV convention) = f * X/Z + c
+    cx1 = margin_px - lo1
+    cx2 = margin_px - lo2
+    cy = margin_px - lov
+    return {"swap": False, "Rn": Rn, "f": f, "cx1": cx1, "cx2": cx2, "cy": cy, "size": (w, h), "baseline_mm": B}
+
+
+def stereo_pair_points(
+    left: DenseView,
+    right: DenseView,
+    sparse_points: np.ndarray,
+    options: DenseOptions = DenseOptions(),
+    _swapped: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Dense points of one rectified pair, in the common frame.
+
+    Parameters
+    ----------
+    left, right : DenseView
+    sparse_points : (M, 3) ndarray
+        Sparse points both images see (sets the rectified window and the disparity range).
+    options : DenseOptions
+
+    Returns
+    -------
+    points : (K, 3) float64 ndarray
+    grey : (K,) float32 ndarray
+        Grey level of the left image at the points.
+    view_dir : (K, 3) float32 ndarray
+        Unit vectors from the points to the left camera centre.
+    Or None when the pair's geometry does not suit rectified stereo.
+    """
+    c1, c2 = left.camera, right.camera
+    rect = rectify_pair(c1, c2, sparse_points)
+    if rect is None:
+        return None
+    if rect["swap"]:
+        return None if _swapped else stereo_pair_points(right, left, sparse_points, options, True)
+    Rn, f, cx1, cx2, cy, size, B = (rect[k] for k in ("Rn", "f", "cx1", "cx2", "cy", "size", "baseline_mm"))
+    X1 = (sparse_points - c1.center_mm) @ Rn.T
+    X2 = (sparse_points - c2.center_mm) @ Rn.T
+    ok = (X1[:, 2] > 0) & (X2[:, 2] > 0)
+    d = (f * X1[ok, 0] / X1[ok, 2] + cx1) - (f * X2[ok, 0] / X2[ok, 2] + cx2)
+    lo, hi = np.percentile(d, [0.5, 99.5])
+    min_disp = int(np.floor(lo - options.disparity_margin_px))
+    num = int(np.ceil((hi - lo + 2 * options.disparity_margin_px) / 16.0)) * 16
+    if num > options.max_disparities or num <= 0:
+        log.info("pair %s-%s skipped: disparity range %d..%d px", left.name, right.name, min_disp, min_disp + num)
+        return None
+    P1 = np.array([[f, 0, cx1, 0], [0, f, cy, 0], [0, 0, 1, 0]], dtype=np.float64)
+    P2 = np.array([[f, 0, cx2, 0], [0, f, cy, 0], [0, 0, 1, 0]], dtype=np.float64)
+    R1 = Rn @ c1.rotation.T  # camera 1 frame -> rectified
+    R2 = Rn @ c2.rotation.T
+    m1x, m1y = cv2.initUndistortRectifyMap(_cv_K(c1), _cv_dist(c1), R1, P1, size, cv2.CV_32FC1)
+    m2x, m2y = cv2.initUndistortRectifyMap(_cv_K(c2), _cv_dist(c2), R2, P2, size, cv2.CV_32FC1)
+    im1 = cv2.remap(left.image, m1x, m1y, cv2.INTER_LINEAR, borderValue=0)
+    im2 = cv2.remap(right.image, m2x, m2y, cv2.INTER_LINEAR, borderValue=0)
+    valid1 = cv2.remap(np.full(left.image.shape, 255, np.uint8), m1x, m1y, cv2.INTER_NEAREST, borderValue=0) > 0
+    w = size[0]
+    if w - (min_disp + num) <= options.block_size // 2 + 1:
+        # SGBM needs the search to fit in the image: pad on the left.
+        pad = int(min_disp + num + options.block_size)
+        im1 = cv2.copyMakeBorder(im1, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+        im2 = cv2.copyMakeBorder(im2, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+        valid1 = np.pad(valid1, ((0, 0), (pad, 0)))
+        cx1p, cx2p = cx1 + pad, cx2 + pad
+    else:
+        cx1p, cx2p = cx1, cx2
+    bs = options.block_size
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=min_disp,
+        numDisparities=num,
+        blockSize=bs,
+        P1=8 * bs * bs,
+        P2=32 * bs * bs,
+        disp12MaxDiff=options.disp12_max_diff,
+        uniquenessRatio=options.uniqueness_ratio,
+        speckleWindowSize=options.speckle_window,
+        speckleRange=options.speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM,
+    )
+    disp = sgbm.compute(im1, im2).astype(np.float32) / 16.0
+    ok = (disp > min_disp) & valid1
+    if options.stride > 1:
+        sub = np.zeros_like(ok)
+        sub[:: options.stride, :: options.stride] = True
+        ok &= sub
+    rows, cols = np.nonzero(ok)
+    if rows.size == 0:
+        return None
+    dv = disp[rows, cols].astype(np.float64)
+    # x1 - x2 = f B / Z + (cx1 - cx2)
+    Z = f * B / (dv - (cx1p - cx2p))
+    good = Z > 0
+    rows, cols, Z = rows[good], cols[good], Z[good]
+    Xr = np.stack([(cols - cx1p) * Z / f, (rows - cy) * Z / f, Z], axis=1)
+    Xw = Xr @ Rn + c1.center_mm
+    grey = im1[rows, cols].astype(np.float32)
+    view = c1.center_mm[None, :] - Xw
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    return Xw, grey, view.astype(np.float32)
+
+
+class VoxelFusion:
+    """Running voxel-grid average of point clouds (sum and count per voxel).
+
+    Parameters
+    ----------
+    voxel_mm : float
+        Voxel edge length.
+    """
+
+    def __init__(self, voxel_mm: float):
+        self.voxel_mm = float(voxel_mm)
+        self._keys = np.zeros(0, np.int64)
+        self._sum = np.zeros((0, 3))
+        self._grey = np.zeros(0)
+        self._view = np.zeros((0, 3))
+        self._count = np.zeros(0, np.int64)
+        self._origin: np.ndarray | None = None
+
+    _BITS = 21  # per axis: 2 M voxels of 0.03 mm = 63 m, far more than any scene here
+
+    def _encode(self, ijk: np.ndarray) -> np.ndarray:
+        off = 1 << (self._BITS - 1)
+        ijk = ijk + off
+        return (ijk[:, 0] << (2 * self._BITS)) | (ijk[:, 1] << self._BITS) | ijk[:, 2]
+
+    def _decode(self, keys: np.ndarray) -> np.ndarray:
+        m = (1 << self._BITS) - 1
+        off = 1 << (self._BITS - 1)
+        return np.stack([(keys >> (2 * self._BITS)) & m, (keys >> self._BITS) & m, keys & m], axis=1) - off
+
+    def add(self, points: np.ndarray, grey: np.ndarray, view_dir: np.ndarray) -> None:
+        """Accumulate (K, 3) points with their grey levels and viewing directions."""
+        if self._origin is None:
+            self._origin = np.floor(points.mean(axis=0) / self.voxel_mm) * self.voxel_mm
+        ijk = np.floor((points - self._origin) / self.voxel_mm).astype(np.int64)
+        keys = np.concatenate([self._keys, self._encode(ijk)])
+        uniq, inv = np.unique(keys, return_inverse=True)
+        n = len(uniq)
+        s = np.concatenate([self._sum, points])
+        g = np.concatenate([self._grey, grey])
+        v = np.concatenate([self._view, view_dir])
+        c = np.concatenate([self._count, np.ones(len(points), np.int64)])
+        self._sum = np.stack([np.bincount(inv, s[:, k], n) for k in range(3)], axis=1)
+        self._view = np.stack([np.bincount(inv, v[:, k], n) for k in range(3)], axis=1)
+        self._grey = np.bincount(inv, g, n)
+        self._count = np.bincount(inv, c, n).astype(np.int64)
+        self._keys = uniq
+
+    def result(self, min_support: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Voxel means whose 3x3x3 neighbourhood holds at least ``min_support`` observations.
+
+        Returns
+        -------
+        points (K, 3), grey (K,), view (K, 3) unit, support (K,) int
+        """
+        if len(self._keys) == 0:
+            return np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int64)
+        ijk = self._decode(self._keys)
+        support = np.zeros(len(self._keys), np.int64)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    nk = self._encode(ijk + [dx, dy, dz])
+                    pos = np.searchsorted(self._keys, nk)
+                    pos = np.clip(pos, 0, len(self._keys) - 1)
+                    hit = self._keys[pos] == nk
+                    support[hit] += self._count[pos[hit]]
+        keep = support >= min_support
+        c = self._count[keep][:, None]
+        pts = self._sum[keep] / c
+        grey = self._grey[keep] / c[:, 0]
+        view = self._view[keep]
+        view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
+        return pts, grey, view, support[keep]
+
+
+def remove_statistical_outliers(points: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
+    """(N,) bool mask of points whose mean distance to their k neighbours is not an outlier."""
+    if len(points) <= k:
+        return np.ones(len(points), bool)
+    tree = cKDTree(points)
+    dist, _ = tree.query(points, k=k + 1, workers=-1)
+    md = dist[:, 1:].mean(axis=1)
+    return md <= md.mean() + std_ratio * md.std()
+
+
+def estimate_normals(points: np.ndarray, view_dir: np.ndarray, k: int = 20) -> np.ndarray:
+    """(N, 3) unit normals by PCA of the k nearest neighbours, turned towards ``view_dir``."""
+    tree = cKDTree(points)
+    _, idx = tree.query(points, k=min(k, len(points)), workers=-1)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb)
+    _, vecs = np.linalg.eigh(cov)
+    n = vecs[:, :, 0]
+    flip = np.sum(n * view_dir, axis=1) < 0
+    n[flip] *= -1
+    return n
+
+
+def dense_cloud(
+    views: Sequence[DenseView],
+    pairs: Sequence[tuple[int, int]],
+    shared_points: Callable[[int, int], np.ndarray],
+    options: DenseOptions = DenseOptions(),
+    *,
+    keep: Callable[[np.ndarray], np.ndarray] | None = None,
+    progress: Callable[[float, str], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Stereo on every pair, fused into one cloud.
+
+    Parameters
+    ----------
+    views : sequence of DenseView
+    pairs : sequence of (int, int)
+        Indices into ``views``.
+    shared_points : callable(i, j) -> (M, 3) ndarray
+        Sparse points seen by both images.
+    options : DenseOptions
+    keep : callable((K, 3) points) -> (K,) bool, optional
+        Region of interest (e.g. above the target plate).
+    progress : callable(fraction, message), optional
+
+    Returns
+    -------
+    dict
+        ``points`` (N, 3), ``grey`` (N,) uint8, ``normals`` (N, 3), ``support`` (N,),
+        ``pairs_used`` int, ``raw_points`` int.
+    """
+    prog = progress or (lambda f, m: None)
+    fusion = VoxelFusion(options.voxel_mm)
+    used, raw = 0, 0
+    for k, (i, j) in enumerate(pairs):
+        prog(k / max(len(pairs), 1), f"dense stereo pair {k + 1} of {len(pairs)}")
+        out = stereo_pair_points(views[i], views[j], shared_points(i, j), options)
+        if out is None:
+            continue
+        pts, grey, view = out
+        if keep is not None:
+            m = keep(pts)
+            pts, grey, view = pts[m], grey[m], view[m]
+        if len(pts) == 0:
+            continue
+        fusion.add(pts, grey, view)
+        used += 1
+        raw += len(pts)
+    pts, grey, view, support = fusion.result(options.min_support)
+    if len(pts):
+        m = remove_statistical_outliers(pts, options.outlier_k, options.outlier_std)
+        pts, grey, view, support = pts[m], grey[m], view[m], support[m]
+    normals = estimate_normals(pts, view, options.normal_k) if len(pts) > 3 else np.zeros_like(pts)
+    prog(1.0, f"dense cloud: {len(pts)} points from {used} pairs")
+    return {
+        "points": pts,
+        "grey": np.clip(np.round(grey), 0, 255).astype(np.uint8),
+        "normals": normals,
+        "support": support,
+        "pairs_used": used,
+        "raw_points": raw,
+    }

@@ -1,0 +1,447 @@
+"""The shape stage (``espi3d shape EXPERIMENT``): SfM, GCPs, dense cloud, mesh, cameras.
+
+Reads ``multiview/`` and ``[gcp]`` of the experiment, writes ``results/cameras.json`` and
+``results/shape/{points.ply, mesh.ply, summary.json, colmap/, colmap.log}``. Everything is
+built in a temporary folder beside ``results/shape`` and moved into place only when the whole
+stage succeeded, so a failed run never leaves a half model under the final name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import pycolmap
+
+from ..camera import Camera, save_cameras
+from ..errors import StageError
+from ..experiment import Experiment
+from ..io import atomic_write_text, write_ply
+from .dense import DenseOptions, DenseView, dense_cloud, select_pairs
+from .gcp import MarkerOptions, detect_markers, identify_markers, refine_point, triangulate
+from .mesh import MeshOptions, poisson_mesh
+from .sfm import SfmImage, SfmOptions, run_sfm
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ShapeConfig", "run_shape", "colmap_to_cameras", "locate_markers"]
+
+
+@dataclass(frozen=True)
+class ShapeConfig:
+    """Options of the shape stage (defaults work on the paper's rig)."""
+
+    sfm: SfmOptions = field(default_factory=SfmOptions)  # structure from motion
+    markers: MarkerOptions = field(default_factory=MarkerOptions)  # marker detection
+    dense: DenseOptions = field(default_factory=DenseOptions)  # dense stereo and fusion
+    mesh: MeshOptions = field(default_factory=MeshOptions)  # Poisson surface
+    min_marker_views: int = 3  # images a marker must be detected in to count
+    marker_match_px: float = 2.0  # reprojection distance (px) that ties a detection to a marker
+    marker_nearest_first_camera: str | None = None  # symmetric layouts only: id of the marker nearest the first camera
+    plate_margin_mm: float = 0.5  # dense points closer than this to the marker plane (the plate) are dropped
+    roi_radius_mm: float | None = None  # keep dense points within this distance of the table axis (None: the markers' radius)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _sim3d(S) -> pycolmap.Sim3d:
+    return pycolmap.Sim3d(S.scale, pycolmap.Rotation3d(S.rotation), S.translation.reshape(3, 1))
+
+
+def colmap_to_cameras(rec: pycolmap.Reconstruction, names: dict[str, str] | None = None) -> dict[str, Camera]:
+    """Every registered image of ``rec`` as an espi3d :class:`Camera` (same model and params).
+
+    ``names`` maps image names to the camera names to use (default: the image name).
+    """
+    out = {}
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        cam = rec.camera(im.camera_id)
+        T = im.cam_from_world()
+        name = names.get(im.name, im.name) if names else im.name
+        out[im.name] = Camera(
+            name,
+            cam.model.name,
+            int(cam.width),
+            int(cam.height),
+            tuple(float(p) for p in cam.params),
+            np.asarray(T.rotation.matrix()),
+            np.asarray(T.translation),
+        )
+    return out
+
+
+def locate_markers(
+    detections: dict[str, list[dict]],
+    cameras: dict[str, Camera],
+    *,
+    min_views: int = 3,
+    match_px: float = 2.0,
+) -> list[dict]:
+    """Group marker detections of many images into 3D markers (reconstruction frame).
+
+    Every pair of detections in two images is triangulated; the candidate that the most
+    detections of other images reproject onto (within ``match_px``) becomes a marker, its
+    detections are removed, and so on.
+
+    Returns
+    -------
+    list of dict
+        ``point`` (3,), ``images`` list of names, ``xy`` (K, 2) detections, ``rms_px``.
+    """
+    items = [(name, d["xy"]) for name, ds in detections.items() for d in ds if name in cameras]
+    if not items:
+        return []
+    names = [n for n, _ in items]
+    xy = np.array([p for _, p in items])
+    M = len(items)
+    # Per detection: its camera's pose, focal length and the undistorted ray.
+    R = np.array([cameras[n].rotation for n in names])
+    t = np.array([cameras[n].translation_mm for n in names])
+    f = np.array([np.sqrt(cameras[n].intrinsics["fx"] * cameras[n].intrinsics["fy"]) for n in names])
+    C = np.array([cameras[n].center_mm for n in names])
+    D = np.array([cameras[n].pixel_to_ray(p[None])[1][0] for n, p in items])
+    Rd = np.einsum("mij,mj->mi", R, D)
+    u_det = Rd[:, :2] / Rd[:, 2:3]
+    img_id = np.unique(names, return_inverse=True)[1]
+
+    def reproj(X):  # (K, 3) -> (K, M) px, pinhole part (distortion is in the undistorted rays)
+        xc = np.einsum("mij,kj->kmi", R, X) + t[None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = xc[..., :2] / xc[..., 2:3]
+            e = f[None] * np.linalg.norm(u - u_det[None], axis=2)
+        e[xc[..., 2] <= 0] = np.inf
+        return np.where(np.isfinite(e), e, np.inf)
+
+    used = np.zeros(M, bool)
+    markers = []
+    rng = np.random.default_rng(0)
+    while True:
+        free = np.nonzero(~used)[0]
+        a, b = np.meshgrid(free, free, indexing="ij")
+        sel = (a < b) & (img_id[a] != img_id[b])
+        a, b = a[sel], b[sel]
+        cosang = np.abs(np.sum(D[a] * D[b], axis=1))
+        ok = cosang < np.cos(np.radians(2.0))  # enough parallax to triangulate
+        a, b = a[ok], b[ok]
+        if len(a) == 0:
+            break
+        if len(a) > 4000:
+            k = rng.choice(len(a), 4000, replace=False)
+            a, b = a[k], b[k]
+        # Midpoints of the two rays.
+        w0 = C[a] - C[b]
+        bb = np.sum(D[a] * D[b], axis=1)
+        dd = np.sum(D[a] * w0, axis=1)
+        ee = np.sum(D[b] * w0, axis=1)
+        den = 1 - bb * bb
+        sa = (bb * ee - dd) / den
+        sb = (ee - bb * dd) / den
+        X = 0.5 * (C[a] + sa[:, None] * D[a] + C[b] + sb[:, None] * D[b])
+        best = None
+        for k0 in range(0, len(X), 500):
+            err = reproj(X[k0 : k0 + 500])
+            err[:, used] = np.inf
+            inl = err < match_px
+            # support = number of distinct images with an inlier
+            sup = np.array([len(np.unique(img_id[row])) for row in inl])
+            kbest = int(np.argmax(sup))
+            if best is None or sup[kbest] > best[0]:
+                best = (int(sup[kbest]), X[k0 + kbest])
+        if best is None or best[0] < min_views:
+            break
+        err = reproj(best[1][None])[0]
+        err[used] = np.inf
+        chosen = {}
+        for k in np.nonzero(err < match_px)[0]:
+            if names[k] not in chosen or err[k] < err[chosen[names[k]]]:
+                chosen[names[k]] = k
+        idx = np.array(sorted(chosen.values()))
+        cams = [cameras[names[k]] for k in idx]
+        Xr = refine_point(cams, xy[idx], triangulate(cams, xy[idx]))
+        res = np.array([np.linalg.norm(c.project(Xr[None])[0][0] - p) for c, p in zip(cams, xy[idx])])
+        used[idx] = True
+        used |= reproj(Xr[None])[0] < match_px  # duplicate blobs of the same marker
+        markers.append(
+            {"point": Xr, "images": [names[k] for k in idx], "xy": xy[idx], "rms_px": float(np.sqrt(np.mean(res**2)))}
+        )
+    return markers
+
+
+def _closed_ring(angles: np.ndarray | None) -> bool:
+    if angles is None or len(angles) < 3:
+        return False
+    a = np.sort(np.mod(angles, 360.0))
+    gaps = np.diff(np.concatenate([a, [a[0] + 360.0]]))
+    # A full turn: the wrap-around gap is no larger than the usual step.
+    return bool(gaps[-1] <= 1.5 * np.median(gaps[:-1]))
+
+
+def run_shape(
+    exp: Experiment,
+    out_dir: Path,
+    config: ShapeConfig = ShapeConfig(),
+    *,
+    overwrite: bool = False,
+    progress: Callable[[float, str], None] | None = None,
+) -> Path:
+    """Reconstruct the specimen and the measuring cameras (Sections 2.1 and 3.1).
+
+    Parameters
+    ----------
+    exp : Experiment
+    out_dir : Path
+        The results folder (normally ``exp.results_dir``).
+    config : ShapeConfig
+    overwrite : bool
+        Replace an existing ``results/shape``.
+    progress : callable(fraction, message), optional
+
+    Returns
+    -------
+    Path
+        ``out_dir/shape`` (with ``out_dir/cameras.json`` written beside it).
+
+    Raises
+    ------
+    StageError
+        Existing results without ``overwrite``, too few images, unregistered images, a model
+        split in several, missing or ambiguous markers, an empty dense cloud or mesh.
+    """
+    prog = progress or (lambda f, m: None)
+    out_dir = Path(out_dir)
+    final = out_dir / "shape"
+    if final.exists() and not overwrite:
+        raise StageError("results exist; pass overwrite=True (--overwrite) to replace them", final)
+    if not exp.gcp_mm:
+        raise StageError("experiment.toml has no [gcp.markers_mm]: the shape stage needs ground control points", exp.root / "experiment.toml")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    tmp = Path(tempfile.mkdtemp(prefix=".shape.", dir=out_dir))
+    try:
+        summary = _run(exp, tmp, config, prog, timings)
+        cameras = summary.pop("_cameras")
+        summary["seconds"] = {**timings, "total": time.perf_counter() - t_start}
+        atomic_write_text(tmp / "summary.json", json.dumps(summary, indent=2))
+        # Publish: the shape folder first, then the cameras that go with it.
+        if final.exists():
+            old = out_dir / f".shape.old.{time.time_ns()}"
+            final.rename(old)
+            tmp.rename(final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(final)
+        save_cameras(
+            out_dir / "cameras.json",
+            cameras,
+            source="espi3d shape",
+            frame="world (experiment.toml GCPs), mm; pose of each camera's last multi-view image",
+            camera_model=config.sfm.camera_model,
+        )
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    prog(1.0, "shape done")
+    return final
+
+
+def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> dict:
+    log_path = work / "colmap.log"
+    cams = exp.camera_names
+    images: list[SfmImage] = []
+    paths: dict[str, Path] = {}
+    for cam in cams:
+        files = exp.multiview_images(cam)
+        for j, p in enumerate(files):
+            name = f"{cam}/{p.name}"
+            images.append(SfmImage(name, cam, j))
+            paths[name] = p
+    n_pos = {cam: sum(1 for im in images if im.camera == cam) for cam in cams}
+    if min(n_pos.values()) < 3:
+        raise StageError(f"each camera needs at least 3 multi-view images, got {n_pos}", exp.root / "multiview")
+    image_root = exp.root / "multiview"
+    closed = _closed_ring(exp.table_angles_deg)
+
+    # --- structure from motion ---
+    t0 = time.perf_counter()
+    rec, sfm_info = run_sfm(
+        image_root,
+        images,
+        work / "sfm",
+        config.sfm,
+        closed_ring=closed,
+        log_path=log_path,
+        progress=lambda f, m: prog(0.45 * f, m),
+    )
+    timings["sfm"] = time.perf_counter() - t0
+    for cam in cams:
+        if not any(im.camera == cam and rec.find_image_with_name(im.name) is not None for im in images):
+            raise StageError(f"no image of camera {cam} was registered", image_root / cam)
+
+    # --- ground control points ---
+    t0 = time.perf_counter()
+    prog(0.45, "markers")
+    rcams = colmap_to_cameras(rec)
+    detections = {}
+    grey_images: dict[str, np.ndarray] = {}
+    for im in images:
+        img = cv2.imread(str(paths[im.name]), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise StageError("unreadable image", paths[im.name])
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if img.dtype != np.uint8:
+            img = (img / 257.0).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
+        grey_images[im.name] = img
+        detections[im.name] = detect_markers(img, config.markers)
+    markers = locate_markers(detections, rcams, min_views=config.min_marker_views, match_px=config.marker_match_px)
+    if len(markers) < min(3, len(exp.gcp_mm)):
+        n_det = sum(len(d) for d in detections.values())
+        raise StageError(
+            f"found {len(markers)} markers seen in >= {config.min_marker_views} images "
+            f"({n_det} detections in {len(images)} images), need 3 or more of {sorted(exp.gcp_mm)}: "
+            "check that the markers (disk with a cross) are in view and in focus",
+            image_root,
+        )
+    if len(markers) > len(exp.gcp_mm):
+        markers = sorted(markers, key=lambda m: -len(m["images"]))[: len(exp.gcp_mm)]
+    last = {cam: max((im for im in images if im.camera == cam), key=lambda im: im.position).name for cam in cams}
+    first_center = rcams[last[cams[0]]].center_mm if last[cams[0]] in rcams else None
+    assignment, S, rms_mm = identify_markers(
+        [m["point"] for m in markers],
+        exp.gcp_mm,
+        first_camera_center=first_center,
+        nearest_to_first_camera=config.marker_nearest_first_camera,
+        camera_centers=np.array([c.center_mm for c in rcams.values()]),
+    )
+    missing = sorted(set(exp.gcp_mm) - set(assignment))
+    rec.transform(_sim3d(S))
+    wcams = colmap_to_cameras(rec)
+    residuals = {}
+    for mid, k in assignment.items():
+        residuals[mid] = float(np.linalg.norm(S.apply(markers[k]["point"][None])[0] - exp.gcp_mm[mid]))
+    # Reprojection of the world GCPs (experiment.toml) in every image they were found in.
+    per_cam: dict[str, list[float]] = {c: [] for c in cams}
+    per_cam_meas: dict[str, list[float]] = {c: [] for c in cams}
+    for mid, k in assignment.items():
+        for name, xy in zip(markers[k]["images"], markers[k]["xy"]):
+            q, _ = wcams[name].project(exp.gcp_mm[mid][None])
+            e = float(np.linalg.norm(q[0] - xy))
+            cam = name.split("/")[0]
+            per_cam[cam].append(e)
+            if name == last[cam]:
+                per_cam_meas[cam].append(e)
+    rms = lambda v: float(np.sqrt(np.mean(np.square(v)))) if len(v) else None  # noqa: E731
+    all_err = [e for v in per_cam.values() for e in v]
+    timings["gcp"] = time.perf_counter() - t0
+
+    # --- dense cloud ---
+    t0 = time.perf_counter()
+    prog(0.5, "dense stereo")
+    reg = [im.name for im in images if im.name in wcams]
+    views = [DenseView(n, wcams[n], grey_images[n]) for n in reg]
+    idx_of = {n: i for i, n in enumerate(reg)}
+    tracks: dict[int, set] = {}
+    pts3d = {}
+    for pid, p in rec.points3D.items():
+        ims = {idx_of[rec.image(el.image_id).name] for el in p.track.elements}
+        tracks[pid] = ims
+        pts3d[pid] = p.xyz
+    shared = np.zeros((len(reg), len(reg)), np.int64)
+    per_image: list[list[int]] = [[] for _ in reg]
+    for pid, ims in tracks.items():
+        li = sorted(ims)
+        for a in li:
+            per_image[a].append(pid)
+        for ia, a in enumerate(li):
+            for b in li[ia + 1 :]:
+                shared[a, b] += 1
+                shared[b, a] += 1
+    plate_z = float(np.mean([v[2] for v in exp.gcp_mm.values()]))
+    gcp_xy = np.array([v[:2] for v in exp.gcp_mm.values()])
+    roi_r = config.roi_radius_mm or float(np.max(np.linalg.norm(gcp_xy, axis=1)))
+    sparse_xyz = np.array([pts3d[p] for p in pts3d]) if pts3d else np.zeros((0, 3))
+    target = np.median(sparse_xyz[sparse_xyz[:, 2] > plate_z + config.plate_margin_mm], axis=0) if len(sparse_xyz) else None
+    centers = np.array([v.camera.center_mm for v in views])
+    axes = np.array([v.camera.optical_axis for v in views])
+    pairs = select_pairs(centers, axes, shared, config.dense.min_angle_deg, config.dense.max_angle_deg, config.dense.max_pairs, target)
+
+    def shared_points(i, j):
+        s = set(per_image[i]) & set(per_image[j])
+        return np.array([pts3d[p] for p in s]) if s else np.zeros((0, 3))
+
+    def keep(p):
+        return (p[:, 2] > plate_z + config.plate_margin_mm) & (np.hypot(p[:, 0], p[:, 1]) < roi_r)
+
+    cloud = dense_cloud(views, pairs, shared_points, config.dense, keep=keep, progress=lambda f, m: prog(0.5 + 0.35 * f, m))
+    timings["dense"] = time.perf_counter() - t0
+    if len(cloud["points"]) < 100:
+        raise StageError(
+            f"the dense stage gave {len(cloud['points'])} points from {len(pairs)} pairs: too little texture "
+            "or too wide a baseline between the table positions",
+            image_root,
+        )
+    write_ply(work / "points.ply", cloud["points"], normals=cloud["normals"], grey=cloud["grey"])
+
+    # --- surface ---
+    t0 = time.perf_counter()
+    prog(0.85, "Poisson surface")
+    mesh = poisson_mesh(cloud["points"], cloud["normals"], cloud["grey"], config.mesh, work_dir=work)
+    write_ply(work / "mesh.ply", mesh["vertices"], mesh["faces"], normals=mesh["normals"], grey=mesh["grey"])
+    timings["mesh"] = time.perf_counter() - t0
+
+    # --- COLMAP model (world frame) and the measuring cameras ---
+    model_dir = work / "colmap"
+    model_dir.mkdir()
+    rec.write(str(model_dir))
+    shutil.rmtree(work / "sfm", ignore_errors=True)
+    meas = {}
+    for cam in cams:
+        if last[cam] not in wcams:
+            raise StageError(f"the measuring image of camera {cam} ({last[cam]}) was not registered", image_root / cam)
+        c = wcams[last[cam]]
+        meas[cam] = Camera(cam, c.model, c.width, c.height, c.params, c.rotation, c.translation_mm)
+    intr = {}
+    for cam in cams:
+        c = meas[cam]
+        intr[cam] = {"model": c.model, "params": list(c.params)}
+    return {
+        "_cameras": meas,
+        "config": config.to_dict(),
+        "sfm": sfm_info,
+        "camera_model": config.sfm.camera_model,
+        "intrinsics": intr,
+        "gcp": {
+            "similarity_world_from_reconstruction": S.to_dict(),
+            "rms_residual_mm": rms_mm,
+            "residuals_mm": residuals,
+            "missing_markers": missing,
+            "views": {mid: len(markers[k]["images"]) for mid, k in assignment.items()},
+            "reprojection_px": rms(all_err),
+            "reprojection_px_per_camera": {c: rms(v) for c, v in per_cam.items()},
+            "reprojection_px_measuring": rms([e for v in per_cam_meas.values() for e in v]),
+            "reprojection_px_measuring_per_camera": {c: rms(v) for c, v in per_cam_meas.items()},
+            "identity": "layout match" if config.marker_nearest_first_camera is None else f"nearest to first camera = {config.marker_nearest_first_camera}",
+        },
+        "dense": {
+            "n_points": int(len(cloud["points"])),
+            "pairs": len(pairs),
+            "pairs_used": int(cloud["pairs_used"]),
+            "raw_points": int(cloud["raw_points"]),
+        },
+        "mesh": {"n_vertices": int(len(mesh["vertices"])), "n_faces": int(len(mesh["faces"])), "poisson_depth": int(mesh["depth"])},
+        "registered_images": sfm_info["registered_images"],
+        "total_images": sfm_info["total_images"],
+        "gcp_reprojection_px": rms(all_err),
+    }
