@@ -15,7 +15,12 @@ Uncertainty: the phase stage estimates the residual phase noise ``sigma_phi_k(s)
 and state (``noise_rad``), optionally scaled per vertex by ``median(modulation) / modulation``.
 Each vertex samples one point of each (filtered, hence spatially correlated) phase map, so the
 propagated covariance is ``P diag(sigma_d^2) P^T`` with no 1/sqrt(n) from neighbouring pixels;
-``sigma_nm`` is the square root of its diagonal.
+``sigma_nm`` is the square root of its diagonal. With ``noise_source="auto"`` (default) the
+4-tuples' redundancy calibrates the noise actually present: per state, ``noise_rad`` is scaled
+so that the median normalised residual is that of pure noise (phase stages tend to misjudge
+the noise after filtering, and speckle decorrelation makes it grow with the displacement), and
+sigma is raised in 2 mm cells where the cameras disagree more than that (filtering across a
+sharp feature). The scale is stored as ``noise_scale`` (S,).
 
 Consistency: a 4-tuple has one more equation than unknowns; its residual ``r = d - E u``
 normalised by the noise gives ``chi2 = sum_k r_k^2 / sigma_d,k^2`` with ``m - 3`` degrees of
@@ -75,6 +80,7 @@ class DisplacementConfig:
     interp_noise: str = "correlated"  # "correlated" (filtered phase: bilinear keeps the noise) or "white"
     noise_source: str = "auto"  # "auto": per-state noise scale measured by the 4-tuple residuals (else noise_rad); "phase": noise_rad only
     min_redundant: int = 200  # "auto" calibrates a state's noise only with at least this many 4-tuples
+    local_noise_cell_mm: float = 2.0  # "auto" also inflates sigma in cells of this size whose 4-tuples disagree more (0: off)
     coherence_cell_mm: float = 2.0  # cell size of the residual coherence test (several noise correlation lengths)
     coherence_max: float = 0.5  # flag states whose 4-tuple residuals are spatially coherent beyond this (systematic)
     residual_ratio_max: float = 3.0  # flag states whose robust RMS normalised 4-tuple residual exceeds this
@@ -308,6 +314,21 @@ def residual_ratio(chi2: np.ndarray, dof: np.ndarray, quantile: float = 0.9) -> 
     p = stats.chi2.sf(chi2[sel], dof[sel])
     z = stats.norm.isf(np.clip(p, 1e-300, 1.0) / 2.0)
     return float(np.quantile(z, quantile) / stats.norm.isf((1.0 - quantile) / 2.0))
+
+
+def _local_inflation(cell_of: np.ndarray, n_cells: int, chi2: np.ndarray, dof: np.ndarray,
+                     min_count: int = 10) -> np.ndarray:
+    """(N,) factor >= 1 on sigma: sqrt of the mean chi2 per dof of the over-determined vertices in each cell.
+
+    Errors that the noise model misses locally (phase filtering across a sharp feature such as the
+    optic nerve head rim or the limbus, grazing views) make the cameras disagree there; sigma is
+    raised where they do, never lowered (a cell with few 4-tuples says little).
+    """
+    sel = (dof > 0) & np.isfinite(chi2)
+    num = np.bincount(cell_of[sel], weights=chi2[sel] / dof[sel], minlength=n_cells)
+    cnt = np.bincount(cell_of[sel], minlength=n_cells)
+    loc = np.where(cnt >= min_count, num / np.maximum(cnt, 1), 1.0)
+    return np.sqrt(np.maximum(loc, 1.0))[cell_of]
 
 
 def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.ndarray, *,
@@ -611,6 +632,12 @@ def run_displacement(
                 dchi = out.create_dataset("residual_chi2", (n_s, n_pts), np.float32, chunks=(cs, min(cn * 3, n_pts)),
                                           fillvalue=np.nan)
                 ddof = out.create_dataset("residual_dof", (n_s, n_pts), np.int8, chunks=(cs, min(cn * 3, n_pts)))
+                cell_of, n_cells = None, 0
+                if config.noise_source == "auto" and config.local_noise_cell_mm > 0:
+                    _, cell_of = np.unique(np.floor(verts / config.local_noise_cell_mm).astype(np.int64), axis=0,
+                                           return_inverse=True)
+                    cell_of = cell_of.ravel()
+                    n_cells = int(cell_of.max()) + 1
                 ratios = np.full(n_s, np.nan)
                 coherence = np.full(n_s, np.nan)
                 noise_scale = np.ones(n_s)
@@ -639,6 +666,8 @@ def run_displacement(
                                 noise_scale[s] = c
                                 su[b] *= c
                                 chi2[b] /= c * c
+                            if cell_of is not None:
+                                su[b] *= _local_inflation(cell_of, n_cells, chi2[b], dof[b])[:, None]
                     du[s0:s1] = u.astype(np.float32)
                     dsg[s0:s1] = su.astype(np.float32)
                     dchi[s0:s1] = chi2.astype(np.float32)

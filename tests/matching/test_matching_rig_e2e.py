@@ -31,7 +31,7 @@ def test_rig_accuracy(rig_run):
     exp, path = rig_run
     ev = evaluate(exp, exp.results_dir)
     # measured 2026-12-13 on the small sclera (seed 0): coverage 84 %, normal 4.3 nm, in-plane 10.1 nm,
-    # 65 % within 1 sigma; the limits leave room for other seeds
+    # 73 % within 1 sigma (95 % within 2); the limits leave room for other seeds
     assert ev["coverage_pct"] > 80
     assert ev["rms_normal_nm"] < 6.0
     assert ev["rms_inplane_nm"] < 15.0
