@@ -254,3 +254,17 @@ def test_run_phase_skips_finished_cameras_and_cli_runs(tmp_path):
     assert main(["phase", str(root), "--out", str(tmp_path / "r2"), "--window", "3", "--workers", "2"]) == 0
     with h5py.File(tmp_path / "r2" / "phase" / "cam3.h5") as f:
         assert json.loads(f.attrs["config_json"])["window"] == 3
+
+
+@pytest.mark.parametrize("mode", ["classic", "sliding"])
+def test_mapped_hdf5_stack_gives_the_same_maps_as_arrays(tmp_path, mode):
+    root = _experiment(tmp_path / "exp", cams=("cam1", "cam2", "cam3"), S=5)
+    exp = load_experiment(root)
+    cfg = PhaseConfig(mode=mode, chunk_states=2)
+    with exp.espi_stack("cam2") as st:
+        frames = st.read_range(0, 5)
+        a = phase_camera(st, tmp_path / "a.h5", cfg, camera="cam2", phase_step_rad=STEP)  # memory-mapped
+    b = phase_camera(frames, tmp_path / "b.h5", cfg, camera="cam2", phase_step_rad=STEP)  # in-memory array
+    with h5py.File(a) as fa, h5py.File(b) as fb:
+        np.testing.assert_array_equal(fa["phase_rad"][:], fb["phase_rad"][:])
+        np.testing.assert_array_equal(fa["mask"][:], fb["mask"][:])

@@ -256,18 +256,16 @@ def estimate_noise(
     """
     w_eff = 1 if method == "none" else int(window)
     big = int(big) if big else (w_eff + 2 if w_eff > 1 else 7)
-    bre = cv2.boxFilter(re, -1, (big, big), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    bim = cv2.boxFilter(im, -1, (big, big), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    sl = (slice(big, -big or None, stride), slice(big, -big or None, stride))
-    v = np.asarray(valid)[sl].astype(bool)
-    if not v.any():
+    from .kernels import noise_samples
+
+    s2, n = noise_samples(
+        np.ascontiguousarray(re, np.float32), np.ascontiguousarray(im, np.float32),
+        np.ascontiguousarray(filtered_re, np.float32), np.ascontiguousarray(filtered_im, np.float32),
+        np.ascontiguousarray(valid, np.uint8), big, int(stride),
+    )
+    if n == 0:
         return float("nan")
-    fr = filtered_re[sl][v]
-    fi = filtered_im[sl][v]
-    gr = bre[sl][v]
-    gi = bim[sl][v]
-    d = np.arctan2(fi * gr - fr * gi, fr * gr + fi * gi)
-    var = float(np.mean(d.astype(np.float64) ** 2))
+    var = s2 / n
     if w_eff > 1:
         if method == "gauss":
             # Gaussian with sigma = w/4 has the noise-equivalent area of a box of side w*sqrt(pi)/2.

@@ -30,6 +30,7 @@ __all__ = [
     "state_phasor",
     "phasor_difference",
     "unwrap_accumulate",
+    "noise_samples",
 ]
 
 # No 'nnan'/'ninf': NaN is written for invalid pixels and must survive.
@@ -138,21 +139,23 @@ def state_phasor(frames, cos_d, msin_d, w_mean, sat_level, dark_level, X, Y, mea
 
 
 @nb.njit(inline="always", fastmath=_FM)
-def _weight(t, wmode, wpow):
-    """Scale that turns ``|c| = t`` into the filter weight ``t ** wpow``: ``t ** (wpow - 1)``."""
-    tiny = np.float32(1e-30)
-    if wmode == 0:  # wpow = 1: amplitude-weighted
-        return np.float32(1.0)
-    if wmode == 1:  # wpow = 0: unit phasor (sin/cos of the phase)
-        return np.float32(1.0) / max(t, tiny)
-    if wmode == 2:  # wpow = 0.25, with square roots only (vectorises)
-        q = math.sqrt(math.sqrt(t))
-        return q / max(t, tiny)
-    return math.pow(max(t, tiny), wpow - np.float32(1.0))
+def _weight(t, wmode):
+    """Scale ``t ** (p - 1)`` that turns ``|c| = t`` into the filter weight ``t ** p``.
+
+    ``wmode`` 0: p = 1 (amplitude-weighted), 1: p = 0 (unit phasor), 2: p = 0.25, 3: p = 0.5.
+    Square roots and selects only, so that the loop vectorises.
+    """
+    inv = np.float32(1.0) / max(t, np.float32(1e-30))
+    q1 = math.sqrt(t)
+    q2 = math.sqrt(q1)
+    sc = np.float32(1.0) if wmode == 0 else inv
+    sc = q2 * inv if wmode == 2 else sc
+    sc = q1 * inv if wmode == 3 else sc
+    return sc
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, wpow):
+def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode):
     f0 = frames[0]
     f1 = frames[1]
     f2 = frames[2]
@@ -190,7 +193,7 @@ def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, C
             im = y * xr - x * yr
             ok = (ok_[j] != 0) & (mx < sat) & (s >= dark)
             t = math.sqrt(re * re + im * im)
-            sc = _weight(t, wmode, wpow)
+            sc = _weight(t, wmode)
             cr[j] = re * sc if ok else np.float32(0.0)
             ci[j] = im * sc if ok else np.float32(0.0)
             bd[j] = np.uint8(0) if ok else np.uint8(1)
@@ -200,7 +203,7 @@ def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, C
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, wpow):
+def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode):
     n, h, w = frames.shape
     sat = np.float32(sat_level)
     dark = np.float32(dark_level) * np.float32(n)
@@ -239,7 +242,7 @@ def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
             im = y[j] * xr - x[j] * yr
             ok = (ok_[j] != 0) & (mx[j] < sat) & (s[j] >= dark)
             t = math.sqrt(re * re + im * im)
-            sc = _weight(t, wmode, wpow)
+            sc = _weight(t, wmode)
             cr[j] = re * sc if ok else np.float32(0.0)
             ci[j] = im * sc if ok else np.float32(0.0)
             bd[j] = np.uint8(0) if ok else np.uint8(1)
@@ -271,7 +274,7 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
     Cre, Cim : (H, W) float32, out
         Real and imaginary part of ``c``, rescaled to the amplitude ``|c| ** weight_power``.
     bad : (H, W) uint8, out
-    weight_power : float
+    weight_power : {1, 0.5, 0.25, 0}
         Filter weight of a pixel as a power of ``|c| = B_cur B_ref``: 1 = amplitude-weighted,
         0 = unit phasor (the sin/cos filter).
 
@@ -281,8 +284,10 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
         Sum of the weights over the pixels kept.
     """
     wp = float(weight_power)
-    wmode = 0 if wp == 1.0 else 1 if wp == 0.0 else 2 if wp == 0.25 else 3
-    args = (frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, np.float32(wp))
+    modes = {1.0: 0, 0.0: 1, 0.25: 2, 0.5: 3}
+    if wp not in modes:
+        raise ValueError(f"weight_power must be one of {sorted(modes)}, got {weight_power}")
+    args = (frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, modes[wp])
     if frames.shape[0] == 4:
         return _difference4(*args)
     return _difference_n(*args)
@@ -358,3 +363,48 @@ def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, mi
         n_valid += cnt
         acc += row
     return n_valid, acc
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def noise_samples(Cre, Cim, Fre, Fim, valid, big, stride):
+    """Squared wrapped difference between the filtered phase and a ``big`` x ``big`` box filter of
+    the unfiltered field, on every ``stride``-th row and column (the noise estimate of
+    :func:`espi3d.phase.filtering.estimate_noise` without filtering the whole map again).
+
+    Returns
+    -------
+    sum_d2 : float
+        Sum of the squared differences, rad^2.
+    n : int
+        Number of valid samples.
+    """
+    h, w = Cre.shape
+    r = big // 2
+    vre = np.empty(w, np.float32)
+    vim = np.empty(w, np.float32)
+    acc = 0.0
+    n = 0
+    for i in range(r, h - r, stride):
+        for j in range(w):
+            vre[j] = np.float32(0.0)
+            vim[j] = np.float32(0.0)
+        for k in range(i - r, i + r + 1):
+            a = Cre[k]
+            b = Cim[k]
+            for j in range(w):
+                vre[j] += a[j]
+                vim[j] += b[j]
+        for j in range(r, w - r, stride):
+            if valid[i, j] == 0:
+                continue
+            br = np.float32(0.0)
+            bi = np.float32(0.0)
+            for q in range(j - r, j + r + 1):
+                br += vre[q]
+                bi += vim[q]
+            fr = Fre[i, j]
+            fi = Fim[i, j]
+            d = atan2_poly(fi * br - fr * bi, fr * br + fi * bi)
+            acc += d * d
+            n += 1
+    return acc, n

@@ -113,6 +113,8 @@ class PhaseConfig:
                 raise ValueError(f"PhaseConfig.{name}={value!r} is not one of {allowed}")
         if self.window < 1 or self.passes < 1 or self.chunk_states < 1 or self.workers < 1:
             raise ValueError("PhaseConfig.window, passes, chunk_states and workers must be >= 1")
+        if self.weight_power not in (0.0, 0.25, 0.5, 1.0):
+            raise ValueError(f"PhaseConfig.weight_power must be 0, 0.25, 0.5 or 1, got {self.weight_power}")
         if self.filter in ("box", "gauss") and self.window % 2 == 0:
             raise ValueError(f"PhaseConfig.window must be odd for the {self.filter} filter, got {self.window}")
 
@@ -136,6 +138,46 @@ class _ArrayStack:
 
     def close(self):
         pass
+
+
+class _MappedStack:
+    """Zero-copy reads of an uncompressed contiguous HDF5 stack (``espi/<camera>.h5``).
+
+    The kernels read the frames straight from the page cache (no copy, no allocation). Each
+    read maps only its own range, so the resident memory does not grow with the test.
+    """
+
+    def __init__(self, path, offset, shape, dtype):
+        self.path, self.offset, self.shape, self.dtype = path, offset, tuple(shape), np.dtype(dtype)
+        self.frame_bytes = int(np.prod(shape[2:])) * self.dtype.itemsize
+
+    @classmethod
+    def open(cls, stack):
+        if getattr(stack, "kind", None) != "h5" or getattr(stack, "path", None) is None:
+            return None
+        import h5py
+
+        try:
+            with h5py.File(stack.path, "r") as f:
+                d = f["frames"]
+                offset = d.id.get_offset()
+                if d.chunks is not None or d.compression is not None or offset is None:
+                    return None
+                shape, dtype = d.shape, d.dtype
+        except (OSError, KeyError):
+            return None
+        if tuple(shape[1:]) != tuple(stack.shape[1:]) or shape[0] < stack.shape[0] or dtype != stack.dtype:
+            return None
+        return cls(stack.path, offset, shape, dtype)
+
+    def frames(self, f0, f1):
+        """Frames ``f0 .. f1-1`` counted state-major, shape (f1 - f0, H, W)."""
+        return np.memmap(self.path, dtype=self.dtype, mode="r", offset=self.offset + f0 * self.frame_bytes,
+                         shape=(f1 - f0,) + self.shape[2:])
+
+    def states(self, s0, s1):
+        n = self.shape[1]
+        return self.frames(s0 * n, s1 * n).reshape((s1 - s0,) + self.shape[1:])
 
 
 def _filter(re, im, config: PhaseConfig):
@@ -267,8 +309,10 @@ def phase_camera(
     else:
         t_maps = t_states
 
+    mm_frames = _MappedStack.open(stack)
+
     def read_states(s0, s1):
-        block = stack.read_range(s0, s1)
+        block = stack.read_range(s0, s1) if mm_frames is None else mm_frames.states(s0, s1)
         if block.shape != (s1 - s0, N, H, W):
             raise StageError(
                 f"camera {camera}: states {s0}:{s1} read as shape {block.shape}, expected {(s1 - s0, N, H, W)}",
@@ -427,7 +471,12 @@ def phase_camera(
             s1 = min(S, s0 + cs)
             block = read_states(s0, s1)
             s_next = s1
-            if sliding:
+            if sliding and mm_frames is not None:
+                # zero-copy: the windows of this chunk's maps straight from the mapped stack
+                maps = range(m, min(n_maps, s1 * N - N + 1))
+                timeline = mm_frames.frames(m, maps.stop + N - 1)
+                t0 = m
+            elif sliding:
                 timeline = block.reshape(-1, H, W)
                 t0 = s0 * N
                 if tail is not None and tail[0] + len(tail[1]) == t0:
@@ -547,6 +596,8 @@ def _camera_job(args):
     exp_root, results_dir, camera, out, config = args
     from ..experiment import load_experiment
 
+    # One process per camera: OpenCV's own thread pool would only compete with the others.
+    cv2.setNumThreads(1)
     exp = load_experiment(exp_root, results_dir=results_dir)
     with exp.espi_stack(camera) as stack:
         return phase_camera(

@@ -1,0 +1,314 @@
+"""Throughput of the phase stage on a full-size four-camera test, against plain NumPy.
+
+The benchmark writes its own experiment-format stacks (``espi/<camera>.h5``, dataset ``frames``
+(S, 4, 1024, 1280) uint8, uncompressed) of synthetic speckle frames to a scratch folder (kept
+between runs, ``--tmp``), then times :func:`espi3d.phase.phase_camera` reading them and writing
+``<camera>.h5`` (retrieval, reference differencing, 5x5 filtering, noise estimate, temporal
+unwrapping, storage of phase + mask), with the cameras shared by ``--workers`` processes.
+
+Definitions (printed with ``--json``):
+
+- ``maps_per_s``: phase maps written per second over all cameras (wall clock of the timed run;
+  the worker processes are started and warmed before the clock starts, ``startup_s``).
+- ``realtime_factor``: ``maps_per_s`` over the rate at which the paper's rig makes maps, i.e.
+  4 cameras x 90 frames/s / 4 frames per map = 90 maps/s in classic mode and 4 x 90 = 360
+  maps/s in sliding mode (one map per frame). 1 = keeps up with the cameras.
+- ``frames_mpx_per_s``: camera frames consumed per second, in megapixels.
+- ``peak_rss_mb``: the largest peak resident memory of a worker process; ``peak_rss_mb_short``
+  is that of a run over a quarter of the states (memory must not grow with the test).
+- ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy
+  implementation of the same steps (NumPy arithmetic, ``np.arctan2``, ``cv2.boxFilter`` for the
+  window sums, ``h5py`` I/O), measured on the same camera in the same run.
+
+Run: ``python benchmarks/bench_phase.py --json`` (add ``--states 200`` for longer runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+
+H, W, N = 1024, 1280, 4
+STEP = -math.pi / 2
+RIG_FRAME_RATE = 90.0
+RIG_CAMERAS = 4
+
+
+def _generate(path: Path, states: int, seed: int) -> None:
+    """Speckle frames of a growing bump (about 2 fringes per 10 states) with camera noise."""
+    from espi3d.phase.synthetic import speckle_field
+
+    rng = np.random.default_rng(seed)
+    field = speckle_field((H, W), 2.5, rng)
+    io = 25.0 * np.abs(field) ** 2
+    a = (40.0 + io).astype(np.float32)
+    b = (2 * np.sqrt(40.0 * io)).astype(np.float32)
+    theta = np.angle(field).astype(np.float32)
+    yy, xx = np.mgrid[:H, :W].astype(np.float32)
+    bump = np.exp(-((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / (2 * 300.0**2)).astype(np.float32)
+    noise = [rng.standard_normal((H, W), dtype=np.float32) * 2.0 for _ in range(7)]
+    tmp = path.with_suffix(".tmp")
+    with h5py.File(tmp, "w") as f:
+        d = f.create_dataset("frames", (states, N, H, W), np.uint8)  # contiguous, uncompressed
+        buf = np.empty((N, H, W), np.uint8)
+        for s in range(states):
+            ph = theta + np.float32(1.2 * s) * bump
+            for h in range(N):
+                i = a + b * np.cos(ph + np.float32(h * STEP)) + noise[(s * N + h) % 7]
+                np.clip(np.rint(i), 0, 255, out=i)
+                buf[h] = i
+            d[s] = buf
+    os.replace(tmp, path)
+
+
+def make_stacks(root: Path, cameras: int, states: int) -> list[Path]:
+    root.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k in range(cameras):
+        p = root / f"cam{k + 1}.h5"
+        ok = False
+        if p.exists():
+            with h5py.File(p, "r") as f:
+                ok = f["frames"].shape == (states, N, H, W)
+        if not ok:
+            _generate(p, states, seed=k)
+        paths.append(p)
+    return paths
+
+
+def _stack(path, states=None):
+    """The experiment loader's own frame stack over ``espi/<camera>.h5`` (what ``run_phase`` reads)."""
+    from espi3d.experiment import FrameStack
+
+    with h5py.File(path, "r") as f:
+        shape, dtype = f["frames"].shape, f["frames"].dtype
+    if states is not None:
+        shape = (states,) + tuple(shape[1:])
+    return FrameStack(Path(path).stem, "h5", shape, dtype, path=Path(path))
+
+
+def _worker_init():
+    # Warm the imports and the JIT cache before the clock starts.
+    from espi3d.phase import PhaseConfig, phase_camera  # noqa: F401
+    from espi3d.phase import kernels  # noqa: F401
+
+    cv2.setNumThreads(1)
+
+
+def _warm(_):
+    return os.getpid()
+
+
+def _run_camera(args):
+    src, out, mode, states = args
+    from espi3d.phase import PhaseConfig, phase_camera
+
+    cv2.setNumThreads(1)
+    t0 = time.perf_counter()
+    st = _stack(src, states)
+    try:
+        phase_camera(st, out, PhaseConfig(mode=mode), camera=Path(src).stem, phase_step_rad=STEP)
+    finally:
+        st.close()
+    dt = time.perf_counter() - t0
+    with h5py.File(out, "r") as f:
+        maps = f["phase_rad"].shape[0]
+    return maps, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
+    import multiprocessing as mp
+
+    shutil.rmtree(out_dir, ignore_errors=True)
+    out_dir.mkdir(parents=True)
+    t_start = time.perf_counter()
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+        list(pool.map(_warm, range(workers)))
+        startup = time.perf_counter() - t_start
+        t0 = time.perf_counter()
+        res = list(pool.map(_run_camera, [(str(s), str(out_dir / s.name), mode, states) for s in stacks]))
+        wall = time.perf_counter() - t0
+    maps = sum(r[0] for r in res)
+    return {"maps": maps, "wall_s": wall, "startup_s": startup, "peak_rss_mb": max(r[2] for r in res),
+            "per_camera_s": [round(r[1], 3) for r in res]}
+
+
+# --------------------------------------------------------------------------- NumPy baseline
+
+
+def numpy_baseline(src: Path, out: Path, states: int, window: int = 5) -> float:
+    """The same steps in plain NumPy (+ cv2.boxFilter): returns maps per second."""
+    k = (window, window)
+    t0 = time.perf_counter()
+    with h5py.File(src, "r") as fin, h5py.File(out, "w") as fout:
+        d = fin["frames"]
+        ph_out = fout.create_dataset("phase_rad", (states, H, W), np.float32, chunks=(1, H, W))
+        m_out = fout.create_dataset("mask", (states, H, W), np.uint8, chunks=(1, H, W))
+        ref = d[0].astype(np.float32)
+        xr = (ref[0] - ref[2]) / 2
+        yr = (ref[1] - ref[3]) / 2
+        a = ref.mean(axis=0)
+        ok = (ref.max(axis=0) < 255) & (a >= 2) & (np.hypot(xr, yr) >= 0.05 * a)
+        support = cv2.blur(ok.astype(np.float32), k, borderType=cv2.BORDER_CONSTANT) >= 0.5
+        prev = np.zeros((H, W), np.float32)
+        acc = np.zeros((H, W), np.float32)
+        noise = []
+        for s in range(states):
+            f = d[s].astype(np.float32)
+            x = (f[0] - f[2]) / 2
+            y = (f[1] - f[3]) / 2
+            re = x * xr + y * yr
+            im = y * xr - x * yr
+            good = ok & (f.max(axis=0) < 255) & (f.mean(axis=0) >= 2)
+            mag = np.hypot(re, im)
+            sc = np.where(good, np.sqrt(np.sqrt(mag)) / np.maximum(mag, 1e-30), 0).astype(np.float32)
+            re *= sc
+            im *= sc
+            fr = cv2.boxFilter(re, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            fi = cv2.boxFilter(im, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            dphi = np.arctan2(fi, fr)
+            valid = support & (fr * fr + fi * fi > 0)
+            inc = dphi - prev
+            inc -= 2 * np.pi * np.round(inc / (2 * np.pi))
+            acc = np.where(valid, acc + inc, acc)
+            prev = np.where(valid, dphi, prev)
+            ph_out[s] = np.where(valid, acc, np.nan)
+            m_out[s] = valid
+            br = cv2.boxFilter(re, -1, (window + 2,) * 2, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            bi = cv2.boxFilter(im, -1, (window + 2,) * 2, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            sl = np.s_[::4, ::4]
+            v = valid[sl]
+            dd = np.arctan2(fi[sl] * br[sl] - fr[sl] * bi[sl], fr[sl] * br[sl] + fi[sl] * bi[sl])[v]
+            noise.append(np.sqrt(np.mean(dd**2) / (1 - window**2 / (window + 2) ** 2)))
+        fout["noise_rad"] = np.array(noise, np.float32)
+    return states / (time.perf_counter() - t0)
+
+
+def _single(args):
+    src, out, states = args
+    cv2.setNumThreads(1)
+    t0 = time.perf_counter()
+    maps, dt, rss = _run_camera((src, out, "classic", states))
+    return maps / dt, rss
+
+
+def _numpy_single(args):
+    src, out, states = args
+    cv2.setNumThreads(1)
+    return numpy_baseline(Path(src), Path(out), states)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--states", type=int, default=120, help="states per camera (default 120)")
+    ap.add_argument("--cameras", type=int, default=4)
+    ap.add_argument("--workers", type=int, default=2, help="processes (default 2, one per core)")
+    ap.add_argument("--mode", choices=("classic", "sliding", "both"), default="both")
+    ap.add_argument("--baseline-states", type=int, default=24, help="states of the NumPy baseline run")
+    ap.add_argument("--sliding-states", type=int, default=30,
+                    help="states of the sliding-mode run (4 maps per state: output is 4x larger)")
+    ap.add_argument("--tmp", type=Path, default=Path("/tmp/espi3d_bench_phase"))
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    t = time.perf_counter()
+    stacks = make_stacks(args.tmp / "espi", args.cameras, args.states)
+    gen_s = time.perf_counter() - t
+    # Read the stacks once so that every timed run reads from the page cache alike.
+    for p in stacks:
+        with open(p, "rb") as fh:
+            while fh.read(1 << 24):
+                pass
+
+    import multiprocessing as mp
+
+    result = {
+        "benchmark": "bench_phase",
+        "frame_shape": [H, W],
+        "cameras": args.cameras,
+        "states": args.states,
+        "workers": args.workers,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "load_avg_before": os.getloadavg(),
+        "generate_s": round(gen_s, 2),
+    }
+    modes = ("classic", "sliding") if args.mode == "both" else (args.mode,)
+    for mode in modes:
+        n_states = args.states if mode == "classic" else min(args.sliding_states, args.states)
+        r = run_stage(stacks, args.tmp / f"out_{mode}", mode, args.workers, states=n_states)
+        maps_per_s = r["maps"] / r["wall_s"]
+        rig_rate = RIG_CAMERAS * RIG_FRAME_RATE / (N if mode == "classic" else 1)
+        frames = args.cameras * n_states * N
+        result[mode] = {
+            "states": n_states,
+            "maps": r["maps"],
+            "wall_s": round(r["wall_s"], 3),
+            "startup_s": round(r["startup_s"], 3),
+            "maps_per_s": round(maps_per_s, 2),
+            "realtime_factor": round(maps_per_s / rig_rate, 3),
+            "rig_maps_per_s": rig_rate,
+            "frames_mpx_per_s": round(frames * H * W / 1e6 / r["wall_s"], 1),
+            "peak_rss_mb": round(r["peak_rss_mb"], 1),
+            "per_camera_s": r["per_camera_s"],
+        }
+        shutil.rmtree(args.tmp / f"out_{mode}", ignore_errors=True)
+
+    # Single-process comparison with NumPy on camera 1, and memory at a quarter of the states.
+    ctx = mp.get_context("spawn")
+    single_dir = args.tmp / "out_single"
+    shutil.rmtree(single_dir, ignore_errors=True)
+    single_dir.mkdir(parents=True)
+    bs = min(args.baseline_states, args.states)
+    with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init) as pool:
+        list(pool.map(_warm, [0]))
+        ours, _ = pool.submit(_single, (str(stacks[0]), str(single_dir / "ours.h5"), bs)).result()
+        base = pool.submit(_numpy_single, (str(stacks[0]), str(single_dir / "numpy.h5"), bs)).result()
+    with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init) as pool:
+        _, rss_short = pool.submit(_single, (str(stacks[0]), str(single_dir / "short.h5"), max(args.states // 4, 2))).result()
+    shutil.rmtree(single_dir, ignore_errors=True)
+    result["single_process"] = {
+        "states": bs,
+        "maps_per_s": round(ours, 2),
+        "numpy_maps_per_s": round(base, 2),
+        "speedup_vs_numpy": round(ours / base, 2),
+    }
+    c = result.get("classic") or result[modes[0]]
+    result["maps_per_s"] = c["maps_per_s"]
+    result["realtime_factor"] = c["realtime_factor"]
+    result["frames_mpx_per_s"] = c["frames_mpx_per_s"]
+    result["peak_rss_mb"] = max(result[m]["peak_rss_mb"] for m in modes)
+    result["peak_rss_mb_short"] = round(rss_short, 1)
+    result["speedup_vs_numpy"] = result["single_process"]["speedup_vs_numpy"]
+    if "sliding" in result:
+        result["realtime_factor_sliding"] = result["sliding"]["realtime_factor"]
+    result["load_avg_after"] = os.getloadavg()
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        for k, v in result.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
