@@ -60,6 +60,7 @@ __all__ = [
     "solve_states",
     "residual_ratio",
     "residual_coherence",
+    "cell_grid",
     "run_displacement",
 ]
 
@@ -331,8 +332,23 @@ def _local_inflation(cell_of: np.ndarray, n_cells: int, chi2: np.ndarray, dof: n
     return np.sqrt(np.maximum(loc, 1.0))[cell_of]
 
 
+def cell_grid(points_mm: np.ndarray, cell_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic cells of ``cell_mm``: the cell of every point (N,) and the face-adjacent cell pairs (P, 2)."""
+    keys, cell_of = np.unique(np.floor(points_mm / cell_mm).astype(np.int64), axis=0, return_inverse=True)
+    cell_of = cell_of.ravel()
+    lookup = {tuple(k): i for i, k in enumerate(keys.tolist())}
+    pairs = []
+    for i, k in enumerate(keys.tolist()):
+        for step in ((1, 0, 0), (0, 1, 0), (0, 0, 1)):
+            j = lookup.get((k[0] + step[0], k[1] + step[1], k[2] + step[2]))
+            if j is not None:
+                pairs.append((i, j))
+    return cell_of, np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
 def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.ndarray, *,
-                       cell_mm: float = 2.0, min_per_cell: int = 5) -> float:
+                       cell_mm: float = 2.0, min_per_cell: int = 5,
+                       grid: tuple[np.ndarray, np.ndarray] | None = None) -> float:
     """Spatial coherence of the 4-tuple residuals: ~0 for noise, ~1 for a systematic error.
 
     The phase noise left after filtering is correlated over a filter window (a fraction of a
@@ -352,6 +368,8 @@ def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.nda
     cell_mm : float, optional
         Cell size; several noise correlation lengths.
     min_per_cell : int, optional
+    grid : tuple, optional
+        ``cell_grid(points_mm, cell_mm)``, to reuse over states.
 
     Returns
     -------
@@ -363,23 +381,16 @@ def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.nda
         return float("nan")
     r = residuals[sel]
     rh = r / np.linalg.norm(r, axis=1, keepdims=True)
-    w, v = np.linalg.eigh(rh.T @ rh)
+    _, v = np.linalg.eigh(rh.T @ rh)
     z = r @ v[:, -1]
-    cells = np.floor(points_mm[sel] / cell_mm).astype(np.int64)
-    keys, inv, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    means = np.bincount(inv, weights=z, minlength=len(keys)) / counts
-    good = counts >= min_per_cell
-    lookup = {tuple(k): i for i, k in enumerate(keys) if good[i]}
-    a, b = [], []
-    for i, k in enumerate(keys):
-        if not good[i]:
-            continue
-        for step in ((1, 0, 0), (0, 1, 0), (0, 0, 1)):
-            j = lookup.get((k[0] + step[0], k[1] + step[1], k[2] + step[2]))
-            if j is not None:
-                a.append(means[i])
-                b.append(means[j])
+    cell_of, pairs = grid if grid is not None else cell_grid(points_mm, cell_mm)
+    n_cells = int(cell_of.max()) + 1
+    c = cell_of[sel]
+    counts = np.bincount(c, minlength=n_cells)
+    means = np.bincount(c, weights=z, minlength=n_cells) / np.maximum(counts, 1)
+    good = (counts[pairs[:, 0]] >= min_per_cell) & (counts[pairs[:, 1]] >= min_per_cell)
+    a = means[pairs[good, 0]]
+    b = means[pairs[good, 1]]
     if len(a) < 20 or np.std(a) == 0 or np.std(b) == 0:
         return float("nan")
     return float(np.corrcoef(a, b)[0, 1])
@@ -632,11 +643,11 @@ def run_displacement(
                 dchi = out.create_dataset("residual_chi2", (n_s, n_pts), np.float32, chunks=(cs, min(cn * 3, n_pts)),
                                           fillvalue=np.nan)
                 ddof = out.create_dataset("residual_dof", (n_s, n_pts), np.int8, chunks=(cs, min(cn * 3, n_pts)))
+                coh_grid = cell_grid(verts, config.coherence_cell_mm)
                 cell_of, n_cells = None, 0
                 if config.noise_source == "auto" and config.local_noise_cell_mm > 0:
-                    _, cell_of = np.unique(np.floor(verts / config.local_noise_cell_mm).astype(np.int64), axis=0,
-                                           return_inverse=True)
-                    cell_of = cell_of.ravel()
+                    cell_of = (coh_grid[0] if config.local_noise_cell_mm == config.coherence_cell_mm
+                               else cell_grid(verts, config.local_noise_cell_mm)[0])
                     n_cells = int(cell_of.max()) + 1
                 ratios = np.full(n_s, np.nan)
                 coherence = np.full(n_s, np.nan)
@@ -657,7 +668,7 @@ def run_displacement(
                     for b in range(s1 - s0):
                         s = s0 + b
                         ratios[s] = residual_ratio(chi2[b], dof[b])
-                        coherence[s] = residual_coherence(verts, rn[b], dof[b], cell_mm=config.coherence_cell_mm)
+                        coherence[s] = residual_coherence(verts, rn[b], dof[b], grid=coh_grid)
                         n_red = int(np.sum((dof[b] > 0) & np.isfinite(chi2[b])))
                         if config.noise_source == "auto" and n_red >= config.min_redundant:
                             # the redundancy of the 4-tuples measures the phase noise actually present

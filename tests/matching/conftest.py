@@ -9,7 +9,6 @@ the hit point is (2 pi / lambda) e . u plus noise.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace

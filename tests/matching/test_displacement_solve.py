@@ -3,12 +3,11 @@
 import json
 import logging
 import os
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
-from conftest import ILLUM, make_scene, write_stage_inputs
+from conftest import make_scene, write_stage_inputs
 
 from espi3d.displacement import DisplacementConfig, prepare_solver, residual_ratio, run_displacement, solve_states
 from espi3d.errors import StageError

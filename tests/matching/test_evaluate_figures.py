@@ -1,7 +1,6 @@
 """espi3d evaluate: figures against a synthetic truth, and the command line."""
 
 import json
-from types import SimpleNamespace
 
 import h5py
 import numpy as np
