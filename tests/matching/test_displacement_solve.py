@@ -235,3 +235,25 @@ def test_auto_noise_recovers_a_misestimated_phase_noise(scene, tmp_path):
     assert shares["phase"] > 0.99
     assert 0.64 < shares["auto"] < 0.72
     np.testing.assert_allclose(scale, 0.1, rtol=0.1)
+
+
+def test_modulation_noise_model_scales_sigma(scene, tmp_path):
+    import dataclasses
+
+    sc = dataclasses.replace(scene, modulation=[m.copy() for m in scene.modulation])
+    for m, hit in zip(sc.modulation, sc.hits):
+        m[hit[..., 0] < 0] *= 0.5  # the half x < 0 of the cap: half the fringe contrast in every camera
+    exp = write_stage_inputs(sc, tmp_path)
+    cfg = DisplacementConfig(noise_model="modulation", noise_source="phase")
+    p = run_displacement(exp, exp.results_dir, cfg)
+    with h5py.File(p, "r") as f:
+        sg = f["sigma_nm"][-1, :, 2]
+        x = f["points_mm"][:, 0]
+    left = x < -1.0  # clear of the contrast edge
+    right = x > 1.0
+    ok = np.isfinite(sg)
+    assert left.any() and right.any()
+    # phase noise ~ 1 / modulation
+    assert np.median(sg[left & ok]) / np.median(sg[right & ok]) == pytest.approx(2.0, rel=0.15)
+    with pytest.raises(ValueError, match="noise_model"):
+        DisplacementConfig(noise_model="bogus")
