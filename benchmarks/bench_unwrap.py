@@ -1,0 +1,92 @@
+"""Spatial unwrapping: espi3d's quality-guided and WLS unwrappers against skimage.restoration.unwrap_phase.
+
+The test map is a full-size (1024 x 1280) filtered ESPI phase change: a smooth inflation bump of
+~16 fringes plus tilt, speckle-like phase noise (sigma 0.25 rad), and a mask (an elliptic
+specimen with a masked slot and masked dust spots) outside of which the wrapped phase is pure
+noise, as the modulation mask of a real map leaves it. The same masked map goes to every
+method (skimage gets it as a masked array). Correct = the unwrapped value minus the truth is
+the same 2-pi multiple as at the map's median, on the valid pixels.
+
+Run: ``python benchmarks/bench_unwrap.py --json`` (medians of ``--repeat`` runs after a warm-up).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+
+def make_map(shape=(1024, 1280), seed=0):
+    h, w = shape
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:h, :w].astype(np.float64)
+    truth = 100.0 * np.exp(-(((xx - 0.48 * w) / (0.33 * w)) ** 2 + ((yy - 0.52 * h) / (0.33 * h)) ** 2))
+    truth += 0.01 * xx - 0.006 * yy
+    mask = ((xx - w / 2) / (0.45 * w)) ** 2 + ((yy - h / 2) / (0.45 * h)) ** 2 < 1
+    mask[h // 2 - 4:h // 2 + 4, w // 4:w // 2] = False
+    for _ in range(12):  # dust
+        cy, cx = rng.integers(100, h - 100), rng.integers(100, w - 100)
+        mask[(yy - cy) ** 2 + (xx - cx) ** 2 < rng.uniform(4, 15) ** 2] = False
+    wrapped = np.angle(np.exp(1j * (truth + rng.normal(0, 0.25, truth.shape))))
+    wrapped[~mask] = rng.uniform(-np.pi, np.pi, (~mask).sum())
+    modulation = np.where(mask, rng.uniform(0.3, 0.7, truth.shape), 0.02)
+    return truth, wrapped.astype(np.float32), mask, modulation.astype(np.float32)
+
+
+def fraction_correct(u, truth, mask):
+    d = np.asarray(u, dtype=np.float64)[mask] - truth[mask]
+    ok = np.isfinite(d)
+    k = np.rint((d[ok] - np.median(d[ok])) / (2 * np.pi))
+    return float(np.sum(k == 0) / mask.sum())
+
+
+def _time(fn, repeat):
+    fn()  # warm-up (JIT)
+    times = []
+    out = None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    from skimage.restoration import unwrap_phase
+
+    from espi3d.phase import unwrap_spatial
+
+    truth, wrapped, mask, modulation = make_map()
+    res = {"benchmark": "bench_unwrap", "shape": list(wrapped.shape), "valid_fraction": float(mask.mean()),
+           "python": platform.python_version(), "cpus": os.cpu_count(), "load_avg_before": os.getloadavg()}
+    t_sk, u_sk = _time(lambda: unwrap_phase(np.ma.array(wrapped, mask=~mask)), args.repeat)
+    res["skimage"] = {"time_s": round(t_sk, 4), "fraction_correct": fraction_correct(np.ma.filled(u_sk, np.nan), truth, mask)}
+    for method in ("quality", "wls"):
+        t, u = _time(lambda m=method: unwrap_spatial(wrapped, weights=modulation, mask=mask, method=m), args.repeat)
+        res[method] = {"time_s": round(t, 4), "fraction_correct": fraction_correct(u, truth, mask),
+                       "speedup_vs_skimage": round(t_sk / t, 2)}
+    res["speedup_vs_skimage"] = res["quality"]["speedup_vs_skimage"]
+    res["load_avg_after"] = os.getloadavg()
+    if args.json:
+        print(json.dumps(res, indent=1))
+    else:
+        for k, v in res.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
