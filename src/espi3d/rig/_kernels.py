@@ -160,7 +160,7 @@ def cast1(ox, oy, oz, dx, dy, dz, kinds, params):
             if disc >= 0.0:
                 tt = -b - np.sqrt(disc)
                 z = oz + tt * dz
-                if tt > eps and z >= p[4] and z <= p[5]:
+                if tt > eps and z >= p[4] - eps and z <= p[5] + eps:
                     t = tt
         elif kind == 1:  # vertical cylinder side
             px, py = ox - p[0], oy - p[1]
@@ -172,7 +172,7 @@ def cast1(ox, oy, oz, dx, dy, dz, kinds, params):
                 if disc >= 0.0:
                     tt = (-b - np.sqrt(disc)) / a
                     z = oz + tt * dz
-                    if tt > eps and z >= p[3] and z <= p[4]:
+                    if tt > eps and z >= p[3] - eps and z <= p[4] + eps:
                         t = tt
         elif kind == 2:  # horizontal annulus facing up
             if dz < 0.0:
@@ -180,7 +180,8 @@ def cast1(ox, oy, oz, dx, dy, dz, kinds, params):
                 x = ox + tt * dx - p[0]
                 y = oy + tt * dy - p[1]
                 rr = x * x + y * y
-                if tt > eps and rr <= p[4] * p[4] and rr >= p[3] * p[3]:
+                r_in = max(p[3] - eps, 0.0)
+                if tt > eps and rr <= (p[4] + eps) * (p[4] + eps) and rr >= r_in * r_in:
                     t = tt
         else:  # rectangle facing up, centred on the Z axis
             if dz < 0.0:

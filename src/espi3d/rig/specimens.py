@@ -376,7 +376,11 @@ def sample_surface(specimen: Specimen, spacing_mm: float = 0.09):
                 ph = np.arange(m) * 2 * math.pi / m
                 pts.append(np.stack([ax + r * np.cos(ph), ay + r * np.sin(ph), np.full(m, z)], 1))
                 nrm.append(np.tile([0.0, 0.0, 1.0], (m, 1)))
-    return np.concatenate(pts), np.concatenate(nrm)
+    pts, nrm = np.concatenate(pts), np.concatenate(nrm)
+    # Edges shared by two surfaces (the limbus, the stump's rim) were sampled twice.
+    _, first = np.unique(np.round(pts, 7), axis=0, return_index=True)
+    first.sort()
+    return pts[first], nrm[first]
 
 
 def _drop_hidden(specimen, k, pts, nrm):
