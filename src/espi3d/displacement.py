@@ -51,7 +51,7 @@ from .errors import StageError
 from .io import atomic_path, read_ply
 from .matching import coverage, match_vertices, sample_map
 from .sensitivity import sensitivity_vectors
-from .visibility import orient_normals, vertex_areas, vertex_normals
+from .visibility import orient_normals, smooth_normals, vertex_areas, vertex_normals
 
 __all__ = [
     "DisplacementConfig",
@@ -73,6 +73,7 @@ class DisplacementConfig:
 
     min_modulation: float = 0.05  # a camera's phase enters a tuple only where the reference modulation B/A >= this
     max_view_angle_deg: float = 80.0  # grazing limit: largest angle between normal and view ray
+    normal_smoothing: int = 10  # 1-ring averaging passes on the vertex normals before the grazing test (rough meshes)
     depth_tol_px: float = 2.0  # visibility depth tolerance, in pixel footprints (x (1 + tan view angle))
     border_px: float = 1.0  # vertices closer than this to the image border are not matched
     jump_rad: float = math.pi  # neighbouring pixels differing by more are never interpolated across
@@ -529,7 +530,7 @@ def run_displacement(
         normals = mesh["normals"] / np.maximum(np.linalg.norm(mesh["normals"], axis=1, keepdims=True), 1e-12)
     else:
         normals = vertex_normals(verts, faces)
-    normals = orient_normals(normals, verts, cameras)
+    normals = orient_normals(smooth_normals(normals, faces, config.normal_smoothing), verts, cameras)
     n_pts = len(verts)
 
     heads = _load_phase_headers(exp, phase_dir, cameras)

@@ -10,8 +10,11 @@ Definitions (all over the covered vertices, i.e. those with a displacement, and 
 deformed states 1..S-1 — the reference state 0 is zero by construction and left out):
 
 * ``coverage_pct`` / ``coverage_4_pct`` / ``coverage_3_pct``: *area-weighted* share of the
-  reconstructed mesh (vertex areas, a third of each adjacent triangle) whose vertices have a
-  tuple of >= 3 / >= 4 / exactly 3 cameras (``*_vertex_pct``: the same as vertex shares);
+  reconstructed specimen surface (the mesh's vertices within ``max_dist_mm`` of the truth
+  surface; vertex areas, a third of each adjacent triangle) whose vertices have a tuple of
+  >= 3 / >= 4 / exactly 3 cameras (``*_vertex_pct``: the same as vertex shares;
+  ``coverage_all_pct``: over the whole mesh, plate included; ``off_truth_area_pct``: the mesh
+  area farther than ``max_dist_mm`` from the specimen);
 * ``rms_normal_nm``: RMS of the error along the surface normal (out-of-plane);
 * ``rms_inplane_nm``: RMS length of the error's in-plane (tangential) part, both in-plane
   components together (``rms_inplane_component_nm`` = that / sqrt 2, per component);
@@ -169,8 +172,12 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5) 
 
     from .matching import coverage
 
-    cov = coverage(tsize, areas)
-    covv = coverage(tsize)
+    # the reconstructed surface of the specimen: a mesh from the shape stage may also hold parts of
+    # the target plate or the clamp, which are no part of the specimen's surface
+    cov = coverage(tsize[near], None if areas is None else areas[near])
+    covv = coverage(tsize[near])
+    cov_all = coverage(tsize, areas)
+    off_area = float(100 * areas[~near].sum() / areas.sum()) if areas is not None and areas.sum() > 0 else None
     # deformed states only; covered = has a displacement
     err = (u - ut)[1:]
     sgm = sg[1:]
@@ -227,6 +234,8 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5) 
         "coverage_vertex_pct": covv["coverage_pct"],
         "coverage_4_vertex_pct": covv["coverage_4_pct"],
         "coverage_3_vertex_pct": covv["coverage_3_pct"],
+        "coverage_all_pct": cov_all["coverage_pct"],
+        "off_truth_area_pct": off_area,
         "rms_normal_nm": _rms(en[ok]),
         "rms_inplane_nm": _rms(etn[ok]),
         "rms_inplane_component_nm": _rms(etn[ok]) / np.sqrt(2.0),

@@ -38,8 +38,14 @@ def _displacement_cli(args) -> int:
     print(f"{path}: coverage {cov['coverage_pct']:.1f}% of the surface "
           f"({cov['coverage_4_pct']:.1f}% 4-tuples, {cov['coverage_3_pct']:.1f}% 3-tuples)")
     if cons.get("residual_ratio_median") is not None:
-        print(f"4-tuple residual / noise: median {cons['residual_ratio_median']:.2f}, "
-              f"max {cons['residual_ratio_max']:.2f} (about 1 when consistent)")
+        print(f"4-tuple residuals / the phase stage's noise_rad: median {cons['residual_ratio_median']:.2f}, "
+              f"max {cons['residual_ratio_max']:.2f} (about 1 when both are right)")
+    scale = [x for x in cons.get("noise_scale", [])[1:] if x != 1.0]
+    if scale:
+        print(f"noise used for sigma: {min(scale):.3g}-{max(scale):.3g} x noise_rad (measured by the 4-tuples)")
+    if cons.get("residual_coherence_max") is not None:
+        print(f"residual spatial coherence: max {cons['residual_coherence_max']:.2f} "
+              "(about 0 for noise, near 1 for a systematic camera inconsistency)")
     for msg in cons.get("flags", []):
         print(f"WARNING: consistency check failed: {msg}")
     return 0

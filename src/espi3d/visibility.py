@@ -25,7 +25,7 @@ from numba import njit
 
 from .camera import Camera
 
-__all__ = ["vertex_normals", "vertex_areas", "depth_buffer", "visible_vertices", "orient_normals"]
+__all__ = ["vertex_normals", "smooth_normals", "vertex_areas", "depth_buffer", "visible_vertices", "orient_normals"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,38 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         np.add.at(n, f[:, j], fn)
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def smooth_normals(normals: np.ndarray, faces: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """Average unit normals over the mesh's 1-ring neighbourhood, ``iterations`` times.
+
+    A reconstructed (Poisson) mesh is rough at the scale of its vertex spacing; its raw normals
+    scatter by tens of degrees and would fail the grazing test at random. Smoothing over a few
+    rings restores the orientation of the surface the cameras see.
+
+    Parameters
+    ----------
+    normals : (N, 3) ndarray
+    faces : (M, 3) int ndarray
+    iterations : int, optional
+        0 returns the normals unchanged.
+    """
+    from scipy import sparse
+
+    n = np.asarray(normals, dtype=np.float64)
+    if iterations <= 0 or len(faces) == 0:
+        return n.copy()
+    f = np.asarray(faces, dtype=np.int64)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    adj = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(n), len(n)))
+    adj.data[:] = 1.0  # an edge shared by two faces counts once
+    out = n.copy()
+    for _ in range(iterations):
+        out = adj @ out + out
+        norm = np.linalg.norm(out, axis=1, keepdims=True)
+        out = np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+    return out
 
 
 def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

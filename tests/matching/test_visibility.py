@@ -5,7 +5,14 @@ import pytest
 from conftest import R_MM, THETA_MAX, cap_mesh, rig_cameras
 
 from espi3d.camera import Camera, look_at
-from espi3d.visibility import depth_buffer, orient_normals, vertex_areas, vertex_normals, visible_vertices
+from espi3d.visibility import (
+    depth_buffer,
+    orient_normals,
+    smooth_normals,
+    vertex_areas,
+    vertex_normals,
+    visible_vertices,
+)
 
 H_MM, S_MM = 5.0, 1.0  # bump height and width: an optic-nerve-head-like stump that hides what is behind it
 
@@ -125,3 +132,15 @@ def test_bad_grazing_limit():
     V, F, N = cap_mesh(5)
     with pytest.raises(ValueError, match="max_view_angle_deg"):
         visible_vertices(rig_cameras()[0], V, F, N, max_view_angle_deg=120.0)
+
+
+def test_smoothing_restores_the_normals_of_a_rough_mesh():
+    V, F, N = cap_mesh(30)
+    rng = np.random.default_rng(3)
+    noisy = N + rng.normal(0, 0.3, N.shape)  # ~17 deg scatter, like a Poisson mesh at its vertex spacing
+    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    sm = smooth_normals(noisy, F, 10)
+    ang = lambda a: np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, N), -1, 1)))  # noqa: E731
+    assert np.median(ang(noisy)) > 12
+    assert np.median(ang(sm)) < 4  # deg; the 10-ring average spans ~1/6 of the cap's curvature radius
+    np.testing.assert_allclose(smooth_normals(noisy, F, 0), noisy)
