@@ -113,7 +113,13 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     import cv2
 
     for k, cam in enumerate(cams):
-        rays = pixel_rays(cam, supersampling=cfg.supersampling).astype(np.float32)
+        # Camera-frame rays, shared by all table positions (float32 and built in row blocks to
+        # bound memory: 1280x1024 pixels x 4 samples is 63 MB).
+        ss = cfg.supersampling
+        rays = np.empty((cam.height, cam.width, ss * ss, 3), dtype=np.float32)
+        for r0 in range(0, cam.height, 128):
+            rows = np.arange(r0, min(cam.height, r0 + 128))
+            rays[rows] = pixel_rays(cam, rows, ss)
         folder = out / "multiview" / cam.name
         folder.mkdir(parents=True, exist_ok=True)
         for j, ang in enumerate(angles):
@@ -195,6 +201,12 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
             "cross_half_width_mm": spec.cross_half_width_mm,
         },
         "markers_mm": {k: v.tolist() for k, v in spec.markers_mm.items()},
+        "cameras": {
+            "distance_mm": float(np.linalg.norm(cams[0].center_mm - [0.0, 0.0, spec.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm])),
+            "aim_z_mm": spec.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm,
+            "focal_px": [c.params[0] for c in cams],
+            "mm_per_px_at_aim": float(np.linalg.norm(cams[0].center_mm - [0.0, 0.0, spec.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm])) / cams[0].params[0],
+        },
         "noise": {
             "image_read_noise_dn": cfg.image_read_noise_dn,
             "image_full_well_e": cfg.image_full_well_e,
