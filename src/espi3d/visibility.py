@@ -176,6 +176,10 @@ def depth_buffer(camera: Camera, vertices: np.ndarray, faces: np.ndarray) -> np.
     well below the depth tolerance for the meshes espi3d works on.
     """
     xy, z = camera.project(np.asarray(vertices, dtype=np.float64))
+    return _depth_buffer(camera, xy, z, faces)
+
+
+def _depth_buffer(camera: Camera, xy: np.ndarray, z: np.ndarray, faces: np.ndarray) -> np.ndarray:
     zbuf = np.full((camera.height, camera.width), np.inf)
     _rasterise(
         np.ascontiguousarray(xy), np.ascontiguousarray(z),
@@ -249,7 +253,7 @@ def visible_vertices(
     v = np.asarray(vertices, dtype=np.float64)
     xy, z = camera.project(v)
     if zbuf is None:
-        zbuf = depth_buffer(camera, v, faces)
+        zbuf = _depth_buffer(camera, xy, z, faces)
     ray = camera.center_mm - v
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     cos_view = np.einsum("ij,ij->i", np.asarray(normals, dtype=np.float64), ray)
