@@ -175,8 +175,8 @@ def test_markers_project_where_they_are_drawn(small_sclera):
 
 
 def _tiny(seed, **kw):
-    return RigConfig.preset("ball", small=True, seed=seed, width_px=160, height_px=128, pixel_size_um=38.4,
-                            positions=3, states=3, **kw)
+    kw = {"positions": 3, "states": 3, **kw}
+    return RigConfig.preset("ball", small=True, seed=seed, width_px=160, height_px=128, pixel_size_um=38.4, **kw)
 
 
 def _tree_bytes(root):
@@ -201,3 +201,10 @@ def test_png_frames_and_refusing_a_non_empty_folder(tmp_path):
     with exp.espi_stack("cam3") as st:
         assert st.shape == (3, 4, 128, 160)
     assert main(["simulate", "--specimen", "ball", "--small", "--out", str(root)]) == 2
+
+
+def test_force_replaces_a_previous_simulation(tmp_path):
+    root = simulate(tmp_path / "f", _tiny(2))
+    simulate(root, _tiny(2, positions=4, states=2), force=True)
+    exp = load_experiment(root)
+    assert len(exp.multiview_images("cam1")) == 4 and exp.n_states == 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -83,6 +84,11 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     out = Path(out_dir)
     _check_out_dir(out, force)
     out.mkdir(parents=True, exist_ok=True)
+    # Overwriting: drop the previous simulation's data so that no stale image or state survives
+    # (results/ and anything else in the folder is left alone).
+    for sub in ("multiview", "espi", "truth"):
+        if (out / sub).is_dir():
+            shutil.rmtree(out / sub)
     t0 = time.perf_counter()
     spec = build_specimen(cfg.specimen)
     cams = make_cameras(cfg, spec)
