@@ -7,7 +7,7 @@ import os
 import h5py
 import numpy as np
 import pytest
-from conftest import make_scene, write_stage_inputs
+from matching_scene import make_scene, write_stage_inputs
 
 from espi3d.displacement import DisplacementConfig, prepare_solver, residual_ratio, run_displacement, solve_states
 from espi3d.errors import StageError
@@ -167,7 +167,7 @@ def test_fewer_than_three_cameras(scene, tmp_path):
 
 
 def test_camera_that_sees_nothing(tmp_path):
-    from conftest import rig_cameras
+    from matching_scene import rig_cameras
 
     from espi3d.camera import Camera, look_at
 

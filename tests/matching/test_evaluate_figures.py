@@ -5,7 +5,7 @@ import json
 import h5py
 import numpy as np
 import pytest
-from conftest import CENTER, R_MM, THETA_MAX, displacement_field, write_stage_inputs
+from matching_scene import CENTER, R_MM, THETA_MAX, displacement_field, write_stage_inputs
 
 from espi3d.cli import main
 from espi3d.displacement import run_displacement

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import ILLUM, WAVELENGTH_NM, displacement_field
+from matching_scene import ILLUM, WAVELENGTH_NM, displacement_field
 
 from espi3d.matching import coverage, match_vertices, sample_map, sampling_plan
 from espi3d.sensitivity import sensitivity_vectors

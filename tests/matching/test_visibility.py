@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import R_MM, THETA_MAX, cap_mesh, rig_cameras
+from matching_scene import R_MM, THETA_MAX, cap_mesh, rig_cameras
 
 from espi3d.camera import Camera, look_at
 from espi3d.visibility import (
