@@ -144,3 +144,26 @@ def test_smoothing_restores_the_normals_of_a_rough_mesh():
     assert np.median(ang(noisy)) > 12
     assert np.median(ang(sm)) < 4  # deg; the 10-ring average spans ~1/6 of the cap's curvature radius
     np.testing.assert_allclose(smooth_normals(noisy, F, 0), noisy)
+
+
+def test_precision_recall_against_the_rig_ray_caster():
+    """Visibility of the rig's sclera (with its optic nerve head stump) vs the rig's own ray caster."""
+    rig = pytest.importorskip("espi3d.rig")
+    from espi3d.rig.render import make_cameras
+    from espi3d.rig.specimens import build_specimen, cast_rays, specimen_mesh
+
+    spec = build_specimen("sclera")
+    cams = make_cameras(rig.RigConfig.preset("sclera", small=True), spec)
+    V, N, F = specimen_mesh(spec, 0.15)
+    for cam in cams:
+        vis, xy, cosv = visible_vertices(cam, V, F, N, max_view_angle_deg=80.0)
+        d = V - cam.center_mm
+        dist = np.linalg.norm(d, axis=1)
+        t, _, _ = cast_rays(spec, cam.center_mm, d / dist[:, None])
+        unoccluded = t >= dist - 0.01  # mm: the first hit is the vertex itself
+        truth = unoccluded & (cosv >= np.cos(np.deg2rad(80.0))) & cam.in_image(xy, 1.0)
+        assert np.sum(~unoccluded & (cosv > 0.3)) > 300  # the stump hides surface that faces the camera
+        tp = np.sum(vis & truth)
+        # measured: precision >= 0.9990, recall >= 0.9983 for the four cameras
+        assert tp / vis.sum() > 0.997, cam.name
+        assert tp / truth.sum() > 0.995, cam.name
