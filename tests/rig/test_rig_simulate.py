@@ -12,7 +12,7 @@ import pytest
 
 from espi3d.camera import load_cameras
 from espi3d.experiment import load_experiment
-from espi3d.rig import RigConfig, simulate, true_displacement
+from espi3d.rig import RigConfig, simulate, true_displacement, true_phase
 from espi3d.rig.espi import pixel_geometry
 from espi3d.rig.specimens import build_specimen, cast_rays
 
@@ -119,6 +119,10 @@ def test_espi_phase_matches_truth(small_sclera):
                 # states); decorrelation adds a little at the last state.
                 assert np.median(err) < 0.06, (name, s, np.median(err))
                 assert np.percentile(err, 95) < 0.3, (name, s, np.percentile(err, 95))
+        # The public per-pixel truth agrees with the one computed here.
+        tp = true_phase(root, name, exp.n_states - 1)
+        np.testing.assert_allclose(tp[m], truth, rtol=1e-9, atol=1e-9)
+        assert np.all(np.isnan(tp[~m]))
         # Pixels that see no specimen carry no fringes: the phase does not move there.
         bg = ~m & (b0 < 2)
         assert bg.mean() > 0.3

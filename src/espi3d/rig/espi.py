@@ -154,3 +154,43 @@ class EspiCamera:
         return out
 
 
+
+
+def true_phase(rig, camera: str, states) -> np.ndarray:
+    """Truth phase change (rad) vs state 0 of every pixel of a camera: what Eq. (1) should give.
+
+    ``phase_sign * 2 pi / lambda * e_k . u(P)`` at the surface point ``P`` the pixel's centre
+    sees at the measuring position; NaN where the pixel sees no specimen.
+
+    Parameters
+    ----------
+    rig : RigConfig, dict, str or Path
+        As for :func:`espi3d.rig.true_displacement` (the experiment folder works).
+    camera : str
+        Camera name (``cam1`` ...).
+    states : int or (S,) int array
+
+    Returns
+    -------
+    (H, W) float64 ndarray for a scalar state, (S, H, W) for an array.
+    """
+    from .loading import _as_config, schedule
+    from .render import make_cameras
+    from .specimens import build_specimen
+
+    cfg = _as_config(rig)
+    spec = build_specimen(cfg.specimen)
+    cams = {c.name: c for c in make_cameras(cfg, spec)}
+    if camera not in cams:
+        raise ValueError(f"camera must be one of {sorted(cams)}, got {camera!r}")
+    geo = pixel_geometry(cfg, spec, cams[camera])
+    m = geo.specimen
+    _, iop = schedule(cfg)
+    st = np.asarray(states)
+    g = np.atleast_1d(load_factor(cfg, iop[st]))
+    u1 = amplitude_nm(cfg) * unit_field(spec, geo.points_mm[m]) + cfg.rigid_body_nm * _RIGID_DIRECTION
+    k_wave = cfg.phase_sign * 2.0 * math.pi / cfg.wavelength_nm
+    ph1 = k_wave * np.sum(geo.sensitivity[m] * u1, axis=1)
+    out = np.full((len(g),) + m.shape, np.nan)
+    out[:, m] = g[:, None] * ph1[None, :]
+    return out[0] if st.ndim == 0 else out
