@@ -48,6 +48,7 @@ class DenseOptions:
     max_angle_deg: float = 40.0  # largest triangulation angle of a stereo pair
     max_pairs: int = 40  # pairs used at most (spread evenly over the selected ones)
     block_size: int = 5  # SGBM matching block (px, odd)
+    min_texture_dn: float = 3.0  # pixels whose local std (block window, DN) is below this are not matched (dark room, flat areas)
     uniqueness_ratio: int = 10  # SGBM: best cost must beat the second by this many percent
     disp12_max_diff: int = 1  # left-right check tolerance (px)
     speckle_window: int = 100  # speckle filter: blobs smaller than this (px) are removed
@@ -266,6 +267,10 @@ def stereo_pair_points(
     )
     disp = sgbm.compute(im1, im2).astype(np.float32) / 16.0
     ok = (disp > min_disp) & valid1
+    g = im1.astype(np.float32)
+    mu = cv2.blur(g, (bs, bs))
+    sd = np.sqrt(np.maximum(cv2.blur(g * g, (bs, bs)) - mu * mu, 0))
+    ok &= sd >= options.min_texture_dn
     if options.stride > 1:
         sub = np.zeros_like(ok)
         sub[:: options.stride, :: options.stride] = True

@@ -55,7 +55,7 @@ class MarkerOptions:
     max_level_dn: float = 200.0  # and darker than this (a red disk on a monochrome sensor)
     fill_ratio: float = 0.5  # uniform quadrants cover at least this fraction of the disk
     inner_fraction: float = 0.8  # fit the cross inside this fraction of the disk radius
-    max_line_rms_ratio: float = 0.15  # arm pixels' scatter about their lines, relative to the disk radius (thin arms)
+    max_line_rms_ratio: float = 0.1  # arm pixels' scatter about their lines, relative to the disk radius (thin arms)
     close_radii_px: tuple[int, ...] = (2, 3, 5, 8, 12, 18)  # closings tried to bridge the cross (its width varies with scale)
 
 
@@ -133,7 +133,7 @@ def refine_cross_center(
 
     Returns
     -------
-    (centre_xy (2,), rms_px) or None when two arms are not found.
+    (centre_xy (2,), rms_px, (u1, u2) unit arm directions) or None when two arms are not found.
     """
     H, W = image.shape
     r_in = options.inner_fraction * radius_px
@@ -196,7 +196,7 @@ def refine_cross_center(
         nrm = np.array([-u[1], u[0]])
         res.append(((pts[m] - p) @ nrm))
     rms = float(np.sqrt(np.mean(np.concatenate(res) ** 2)))
-    return xc, rms
+    return xc, rms, (u1, u2)
 
 
 def detect_markers(image: np.ndarray, options: MarkerOptions = MarkerOptions()) -> list[dict]:
@@ -291,8 +291,17 @@ def _disk_from_seed(img, same, seed_mask, rc, origin, level, options):
     ref = refine_cross_center(img, np.array([cx, cy]), b, level, options)
     if ref is None:
         return None
-    xy, rms = ref
+    xy, rms, (u1, u2) = ref
     if np.hypot(xy[0] - cx, xy[1] - cy) > 0.3 * b or rms > options.max_line_rms_ratio * b:
+        return None
+    # The two arms cut the disk into four uniform sectors: each must hold its share of the
+    # blob's raw (unclosed) pixels, which a corner of a blotchy print does not.
+    sy, sx = np.nonzero(same & blob)
+    v = np.stack([sx + c0 + 0.5 - xy[0], sy + r0 + 0.5 - xy[1]], 1)
+    s1 = np.sign(v @ np.array([-u1[1], u1[0]]))
+    s2 = np.sign(v @ np.array([-u2[1], u2[0]]))
+    sectors = np.bincount(((s1 > 0) * 2 + (s2 > 0)).astype(int), minlength=4) / max(len(v), 1)
+    if sectors.min() < 0.12:
         return None
     return xy, float(b), rms, blob
 

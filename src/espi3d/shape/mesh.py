@@ -1,7 +1,8 @@
 """Surface: screened Poisson reconstruction (COLMAP's, via pycolmap), trimmed, coloured.
 
 ``pycolmap.poisson_meshing`` with its default ``trim`` (10) returned an empty mesh on our
-clouds; a trim of about 7 keeps the surface where the points are. The mesh is then trimmed
+clouds; a trim of about 7 at depth 10 (depth - 3 in general) keeps the surface where the
+points are. The depth follows the cloud's point spacing unless given. The mesh is then trimmed
 again geometrically (vertices farther than ``trim_distance_factor`` times the cloud's spacing
 from every point are dropped, with their triangles), so Poisson's extrapolation over holes and
 beyond the cloud's rim does not pass for measured surface. Grey levels go to the vertices from
@@ -35,11 +36,11 @@ class MeshOptions:
 
     depth: int | None = None  # octree depth of the Poisson solver (None: cells about the cloud's point spacing)
     max_depth: int = 11  # upper bound of the automatic depth
-    trim: float = 7.0  # Poisson density trim (COLMAP's default 10 gave an empty mesh)
+    trim: float | None = None  # Poisson density trim (None: depth - 3, i.e. 7 at depth 10; COLMAP's default 10 gave an empty mesh)
     point_weight: float = 1.0  # screening weight of the points
     trim_distance_factor: float = 3.0  # drop vertices farther than this times the cloud spacing from any point
     subdivisions: int = 0  # midpoint subdivisions after trimming (each about quadruples the vertices)
-    num_threads: int = -1  # threads of the Poisson solver
+    num_threads: int = 1  # threads of the Poisson solver (all cores: 17x slower on a shared 2-core machine, measured)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -121,7 +122,7 @@ def poisson_mesh(
         write_ply(tmp / "in.ply", points, normals=normals, grey=grey)
         opts = pycolmap.PoissonMeshingOptions()
         opts.depth = depth
-        opts.trim = options.trim
+        opts.trim = float(depth - 3) if options.trim is None else options.trim
         opts.point_weight = options.point_weight
         opts.color = True
         opts.num_threads = options.num_threads
@@ -132,7 +133,7 @@ def poisson_mesh(
     v = m["vertices"]
     f = m.get("faces", np.zeros((0, 3), np.int64))
     if len(f) == 0:
-        raise StageError(f"Poisson meshing gave an empty mesh (trim={options.trim}; try a lower trim)")
+        raise StageError(f"Poisson meshing gave an empty mesh (depth {depth}, trim {opts.trim}; try a lower trim)")
     d, idx = tree.query(v, workers=-1)
     keep = d <= options.trim_distance_factor * max(spacing, 1e-9) + 1e-12
     v, f, _ = trim_mesh(v, f, keep)

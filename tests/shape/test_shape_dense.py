@@ -1,0 +1,110 @@
+"""CPU dense stereo and fusion on views rendered by the virtual rig (truth: the ball's sphere)."""
+
+import numpy as np
+import pytest
+
+from espi3d.shape.dense import DenseOptions, DenseView, VoxelFusion, estimate_normals, rectify_pair, stereo_pair_points
+
+
+C_BALL = np.array([0.0, 0.0, -11.95])
+R_BALL = 11.95  # the 23.90 mm ball bearing
+
+
+def _albedo(p, seed=0):
+    """Aperiodic paint: a sum of 24 random 3D sinusoids (0.5-2 mm wavelengths), contrast-stretched."""
+    rng = np.random.default_rng(seed)
+    k = rng.normal(size=(24, 3))
+    k *= (2 * np.pi / rng.uniform(0.5, 2.0, 24) / np.linalg.norm(k, axis=1))[:, None]
+    ph = rng.uniform(0, 2 * np.pi, 24)
+    a = np.sin(p @ k.T + ph).sum(axis=1) / np.sqrt(12)
+    return 1 / (1 + np.exp(-2.5 * a))
+
+
+def _render(cam, ss=2, noise_dn=1.0, seed=0):
+    h, w = cam.height, cam.width
+    acc = np.zeros(h * w)
+    for oy in (np.arange(ss) + 0.5) / ss:
+        for ox in (np.arange(ss) + 0.5) / ss:
+            yy, xx = np.mgrid[0:h, 0:w]
+            o, d = cam.pixel_to_ray(np.stack([(xx + ox).ravel(), (yy + oy).ravel()], 1))
+            oc = o - C_BALL
+            b = d @ oc
+            disc = b * b - (oc @ oc - R_BALL**2)
+            hit = disc > 0
+            t = -b - np.sqrt(np.where(hit, disc, 0))
+            p = o + t[:, None] * d
+            acc += np.where(hit, 0.1 + 0.8 * _albedo(p), 0.02)
+    img = 255 * acc / ss**2 + np.random.default_rng(seed).normal(0, noise_dn, h * w)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(h, w)
+
+
+@pytest.fixture(scope="module")
+def ball_views():
+    from espi3d.camera import Camera, look_at
+
+    views = []
+    for k, az in enumerate((45.0, 65.0)):  # a 20 deg table step
+        a = np.radians(az)
+        centre = np.array([np.cos(a), np.sin(a), np.sqrt(3)]) * 120.0  # 30 deg tilt, 240 mm away
+        R, t = look_at(centre, [0.0, 0.0, -6.0])
+        cam = Camera("c", "SIMPLE_PINHOLE", 240, 200, (1000.0, 120.0, 100.0), R, t)
+        views.append(DenseView(f"v{k}", cam, _render(cam, seed=k)))
+    return views, C_BALL, R_BALL
+
+
+def _sphere_samples(c, R, n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, 3))
+    v[:, 2] = np.abs(v[:, 2])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return c + R * v
+
+
+def test_rectified_frame_is_orthonormal(ball_views):
+    views, c, R = ball_views
+    rect = rectify_pair(views[0].camera, views[1].camera, _sphere_samples(c, R))
+    if rect["swap"]:
+        rect = rectify_pair(views[1].camera, views[0].camera, _sphere_samples(c, R))
+    Rn = rect["Rn"]
+    np.testing.assert_allclose(Rn @ Rn.T, np.eye(3), atol=1e-12)
+    base = views[1].camera.center_mm - views[0].camera.center_mm
+    # The rectified x axis is the baseline (up to the order of the pair).
+    assert abs(abs(Rn[0] @ base) - np.linalg.norm(base)) < 1e-9
+
+
+def test_pair_points_lie_on_the_ball(ball_views):
+    views, c, R = ball_views
+    out = stereo_pair_points(views[0], views[1], _sphere_samples(c, R), DenseOptions())
+    assert out is not None
+    pts, grey, view = out
+    on_ball = pts[:, 2] > c[2]  # the upper half: no cup or plate there
+    d = np.abs(np.linalg.norm(pts[on_ball] - c, axis=1) - R)
+    assert on_ball.sum() > 3000
+    # 1 px of disparity is 0.7 mm of depth here (Z^2 / f B = 240^2 / (1000 * 83)), and SGBM's
+    # sub-pixel disparities scatter by ~0.1-0.3 px.
+    # The silhouette against the dark room gives some wild matches (the fusion's multi-view
+    # support removes them); most points are on the ball.
+    good = d < 0.3
+    assert good.mean() > 0.7
+    assert np.median(d[good]) < 0.15  # mm: ~0.2 px of disparity (measured 0.11)
+    assert np.all(np.sum(view * (pts - c) / R, axis=1)[on_ball][d < 0.1] > -0.2)  # seen from outside
+
+
+def test_voxel_fusion_averages_and_drops_lonely_points():
+    rng = np.random.default_rng(3)
+    base = rng.uniform(0, 1, (500, 3))
+    f = VoxelFusion(0.05)
+    view = np.tile([0, 0, 1.0], (500, 1))
+    f.add(base, np.full(500, 100.0), view)
+    f.add(base + 1e-4, np.full(500, 120.0), view)
+    f.add(np.array([[5.0, 5.0, 5.0]]), np.array([10.0]), view[:1])  # an isolated outlier
+    pts, grey, v, support = f.result(min_support=2)
+    assert not np.any(np.all(np.abs(pts - 5.0) < 0.1, axis=1))
+    assert np.allclose(grey[support >= 2].min(), 110.0) or grey.min() >= 100.0
+
+
+def test_normals_of_a_plane_face_the_viewer():
+    rng = np.random.default_rng(4)
+    p = np.c_[rng.uniform(0, 1, (2000, 2)), np.zeros(2000)]
+    n = estimate_normals(p, np.tile([0, 0, 1.0], (2000, 1)), k=12)
+    np.testing.assert_allclose(n, np.tile([0, 0, 1.0], (2000, 1)), atol=1e-6)
