@@ -480,7 +480,8 @@ def run_displacement(
         The written ``displacement.h5``. Datasets: ``points_mm`` (N, 3) f8, ``normals`` (N, 3),
         ``faces`` (M, 3), ``u_nm`` (S, N, 3) f4 (NaN where no tuple), ``sigma_nm`` (S, N, 3) f4,
         ``tuple_size`` (N,) u1, ``matched`` (K, N) u1, ``pixels_xy`` (K, N, 2) f4, ``condition``
-        (N,) f4, ``residual_chi2`` (S, N) f4, ``residual_dof`` (S, N) i1, ``residual_ratio`` (S,),
+        (N,) f4, ``residual_chi2`` (S, N) f4, ``residual_dof`` (S, N) i1, ``residual_ratio`` (S,)
+        (vs ``noise_rad``), ``residual_coherence`` (S,), ``noise_scale`` (S,),
         ``vertex_area_mm2`` (N,), ``time_s`` (S,), ``iop_mmhg`` (S,); attributes ``wavelength_nm``,
         ``phase_sign``, ``camera_names``, ``units_json``, ``coverage_json``, ``consistency_json``,
         ``consistency_ok``, ``config_json``, ``version``, ``complete``.
