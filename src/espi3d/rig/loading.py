@@ -43,10 +43,18 @@ def schedule(cfg: RigConfig) -> tuple[np.ndarray, np.ndarray]:
     iop_mmhg : (S,) ndarray
     """
     ticks = _full_rate_ticks(cfg)
-    if not cfg.full_rate:
-        idx = np.rint(np.linspace(0, len(ticks) - 1, cfg.states)).astype(int)
-        ticks = ticks[idx]
     ramp_s = (cfg.iop_end_mmhg - cfg.iop_start_mmhg) / cfg.iop_rate_mmhg_s
+    if not cfg.full_rate:
+        last = len(ticks) - 1
+        if cfg.unload:  # sample both halves so that the peak is a state
+            peak = int(np.argmin(np.abs(ticks - ramp_s)))
+            n_up = (cfg.states + 1) // 2
+            up_idx = np.linspace(0, peak, n_up)
+            down_idx = np.linspace(peak, last, cfg.states - n_up + 1)[1:]
+            idx = np.rint(np.concatenate([up_idx, down_idx])).astype(int)
+        else:
+            idx = np.rint(np.linspace(0, last, cfg.states)).astype(int)
+        ticks = ticks[idx]
     t = np.asarray(ticks, dtype=np.float64)
     up = cfg.iop_start_mmhg + cfg.iop_rate_mmhg_s * np.minimum(t, ramp_s)
     if cfg.unload:
