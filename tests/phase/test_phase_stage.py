@@ -74,7 +74,10 @@ def test_reference_refresh_on_decorrelation_keeps_unwrapping(tmp_path):
     p_no = phase_camera(frames, tmp_path / "b.h5", PhaseConfig(refresh_correlation=0), camera="c", phase_step_rad=STEP)
     rms_ref, worst_ref, _ = _errors(p_ref, truth)
     rms_no, _, _ = _errors(p_no, truth)
+    with h5py.File(p_no) as f:
+        lost_no = f["lost_fraction"][:]
     with h5py.File(p_ref) as f:
+        lost_ref = f["lost_fraction"][:]
         refresh = f["refresh_states"][:]
         refstate = f["reference_state"][:]
         corr = f["correlation"][:]
@@ -82,7 +85,10 @@ def test_reference_refresh_on_decorrelation_keeps_unwrapping(tmp_path):
     assert len(refresh) >= 2
     assert refstate[-1] == refresh[-1] and refstate[0] == 0
     assert corr[1] > 0.95 and corr[6] < corr[1]  # the speckle correlation falls with decorrelation
-    assert rms_ref[-1] < 0.6 * rms_no[-1], (rms_ref[-1], rms_no[-1])  # chaining beats the old reference
+    # Against the old reference the decorrelated pixels lose their fringe coherence and are
+    # dropped (most of the map by the end); chaining keeps them, and is more accurate.
+    assert lost_no[-1] > 0.3 and lost_ref[-1] < 0.1, (lost_no[-1], lost_ref[-1])
+    assert rms_ref[-1] < rms_no[-1], (rms_ref[-1], rms_no[-1])
     assert np.all(worst_ref < np.pi)  # no 2-pi slips after the refreshes
     # the noise estimate includes the error frozen in at each refresh
     assert 0.67 < noise[-1] / rms_ref[-1] < 1.5

@@ -155,7 +155,7 @@ def _weight(t, wmode):
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode):
+def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt):
     f0 = frames[0]
     f1 = frames[1]
     f2 = frames[2]
@@ -178,6 +178,7 @@ def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, C
         cr = Cre[i]
         ci = Cim[i]
         bd = bad[i]
+        wr = Wt[i]
         for j in range(w):
             v0 = np.float32(a0[j])
             v1 = np.float32(a1[j])
@@ -197,13 +198,15 @@ def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, C
             cr[j] = re * sc if ok else np.float32(0.0)
             ci[j] = im * sc if ok else np.float32(0.0)
             bd[j] = np.uint8(0) if ok else np.uint8(1)
-            row += t * sc if ok else np.float32(0.0)
+            wt = t * sc if ok else np.float32(0.0)
+            wr[j] = wt
+            row += wt
         acc += row
     return acc
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode):
+def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt):
     n, h, w = frames.shape
     sat = np.float32(sat_level)
     dark = np.float32(dark_level) * np.float32(n)
@@ -235,6 +238,7 @@ def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
         cr = Cre[i]
         ci = Cim[i]
         bd = bad[i]
+        wr = Wt[i]
         for j in range(w):
             xr = xr_[j]
             yr = yr_[j]
@@ -246,12 +250,15 @@ def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
             cr[j] = re * sc if ok else np.float32(0.0)
             ci[j] = im * sc if ok else np.float32(0.0)
             bd[j] = np.uint8(0) if ok else np.uint8(1)
-            row += t * sc if ok else np.float32(0.0)
+            wt = t * sc if ok else np.float32(0.0)
+            wr[j] = wt
+            row += wt
         acc += row
     return acc
 
 
-def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, weight_power=1.0):
+def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, weight_power=1.0,
+                      weights=None):
     """Complex phase difference ``c = z_cur conj(z_ref)`` of a state against the reference.
 
     Fused: the current phasor is formed from the frames in registers and never stored
@@ -274,6 +281,9 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
     Cre, Cim : (H, W) float32, out
         Real and imaginary part of ``c``, rescaled to the amplitude ``|c| ** weight_power``.
     bad : (H, W) uint8, out
+    weights : (H, W) float32, out, optional
+        The weight ``|c| ** weight_power`` of each pixel (0 where bad): its box filter over the
+        box filter's amplitude is the local fringe coherence.
     weight_power : {1, 0.5, 0.25, 0}
         Filter weight of a pixel as a power of ``|c| = B_cur B_ref``: 1 = amplitude-weighted,
         0 = unit phasor (the sin/cos filter).
@@ -287,14 +297,16 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
     modes = {1.0: 0, 0.0: 1, 0.25: 2, 0.5: 3}
     if wp not in modes:
         raise ValueError(f"weight_power must be one of {sorted(modes)}, got {weight_power}")
-    args = (frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, modes[wp])
+    if weights is None:
+        weights = np.empty(Cre.shape, np.float32)
+    args = (frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, modes[wp], weights)
     if frames.shape[0] == 4:
         return _difference4(*args)
     return _difference_n(*args)
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2):
+def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2, Fw, min_coherence):
     """Wrapped phase change of a state, temporal unwrapping, mask and NaN fill in one pass.
 
     The wrapped phase change against the current reference is ``atan2(Fim, Fre)`` of the
@@ -319,16 +331,24 @@ def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, mi
     out_mask : (H, W) uint8, out
     min_amp2 : float
         Squared amplitude of the filtered phasor below which a pixel is invalid (no fringe).
+    Fw : (H, W) float32
+        The same filter applied to the weights ``|c|``: ``|F| / Fw`` is the local fringe
+        coherence (1 = all phases in the window agree; low for fringes denser than the window
+        resolves, decorrelated speckle or noise).
+    min_coherence : float
+        Below it a pixel is dropped for good (``alive = 0``): skipping it and coming back later
+        could slip by 2 pi.
 
     Returns
     -------
     n_valid : int
     sum_abs : float
-        Sum of ``|F|`` over the valid pixels (numerator of the correlation).
+        Sum of ``|F|`` over the valid pixels.
     """
     h, w = Fre.shape
     nan = np.float32(np.nan)
     thr = np.float32(min_amp2)
+    cmin = np.float32(min_coherence)
     n_valid = 0
     acc = 0.0
     for i in range(h):
@@ -342,11 +362,15 @@ def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, mi
         ac = accum[i]
         op = out_phase[i]
         om = out_mask[i]
+        fw = Fw[i]
         for j in range(w):
             re = fre[j]
             im = fim[j]
             a2 = re * re + im * im
-            ok = (al[j] != 0) & (bd[j] == 0) & (a2 > thr)
+            coh_ok = a2 >= (cmin * fw[j]) * (cmin * fw[j])
+            live = (al[j] != 0) & coh_ok
+            al[j] = np.uint8(1) if live else np.uint8(0)
+            ok = live & (bd[j] == 0) & (a2 > thr)
             d = atan2_poly(im, re)
             p = pv[j]
             inc = d - p

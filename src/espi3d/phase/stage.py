@@ -85,8 +85,17 @@ class PhaseConfig:
     best against camera noise; 0: unit phasor, unbiased on steep fringes; 0.25 balances both)."""
     unwrap: str = "temporal"
     """'temporal' (along the states, with reference refresh) or spatial per map: 'quality', 'wls'."""
-    min_modulation: float = 0.05
-    """Reference pixels with fringe contrast B/A below this are invalid."""
+    min_modulation: float = 0.15
+    """Reference pixels with fringe contrast B/A below this are invalid (camera noise alone
+    gives B/A ~ 0.04 on a reference beam of 40 DN with 2 DN noise; a speckle with 1/100 of the
+    reference intensity still has 0.2)."""
+    min_coherence: float = 0.5
+    """Pixels whose local fringe coherence |sum w exp(i phi)| / sum w in the filter window
+    drops below this are dropped for good (fringes denser than the window resolves, or
+    decorrelated speckle: where temporal unwrapping could slip by 2 pi). Box/gauss only."""
+    min_support: float = 0.75
+    """A filtered pixel is valid where at least this fraction of its window is valid in the
+    reference (edge pixels, measured from a few speckles only, are noisier)."""
     dark_level: float = 2.0
     """Mean grey level below which a pixel is under-exposed."""
     saturation: float | None = None
@@ -180,6 +189,17 @@ class _MappedStack:
         return self.frames(s0 * n, s1 * n).reshape((s1 - s0,) + self.shape[1:])
 
 
+def _filter_weights(a, config: PhaseConfig):
+    """The stage's box/gauss filter applied to one real map (the weights)."""
+    k = (int(config.window),) * 2
+    for _ in range(int(config.passes)):
+        if config.filter == "box":
+            a = cv2.boxFilter(a, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        else:
+            a = cv2.GaussianBlur(a, k, config.window / 4.0, borderType=cv2.BORDER_CONSTANT)
+    return a
+
+
 def _filter(re, im, config: PhaseConfig):
     return filter_phasor(
         re, im, method=config.filter, window=config.window, passes=config.passes,
@@ -205,11 +225,11 @@ class _Reference:
             self.support = self.ok.copy()
         else:
             # A filtered pixel is measured by its window, not by its own speckle: it is valid
-            # where at least half of the window carries fringes (saturated or dark speckles
-            # in it only lower its weight).
+            # where most of the window carries fringes (saturated or dark speckles in it only
+            # lower its weight).
             k = config.window if config.filter in ("box", "gauss") else _CORR_WINDOW
             frac = cv2.blur(self.ok.astype(np.float32), (k, k), borderType=cv2.BORDER_CONSTANT)
-            self.support = (frac >= 0.5).astype(np.uint8)
+            self.support = (frac >= config.min_support - 1e-6).astype(np.uint8)
         self.saturated_fraction = float(np.mean(flags & 1))
         self.dark_fraction = float(np.mean((flags & 2) >> 1))
         self._sig = self._signature(frames)
@@ -402,9 +422,12 @@ def phase_camera(
     # Filtered maps are valid by their window (see _Reference.support): a pixel's own bad
     # frames only remove its weight. Unfiltered maps need the pixel itself.
     no_bad = np.zeros((H, W), np.uint8)
+    alive_before = np.empty((H, W), np.uint8)
     min_amp2 = (1e-6 * max(ref0.typical_amp, 1e-12)) ** 2
     Cre = np.empty((H, W), np.float32)
     Cim = np.empty((H, W), np.float32)
+    Wt = np.empty((H, W), np.float32)
+    use_coh = config.filter in ("box", "gauss") and config.min_coherence > 0 and config.window > 1
     bad = np.empty((H, W), np.uint8)
     out_phase = np.empty((config.chunk_states, H, W), np.float32)
     out_mask = np.empty((config.chunk_states, H, W), np.uint8)
@@ -430,10 +453,12 @@ def phase_camera(
         nonlocal spatial_prev
         wr, wi = _weights_for(m if sliding else 0, N, w_re, w_im)
         kernels.phasor_difference(frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad,
-                                  config.weight_power)
+                                  config.weight_power, Wt)
         Fre, Fim = _filter(Cre, Cim, config)
+        Fw = _filter_weights(Wt, config) if use_coh else Wt
         if config.unwrap == "temporal":
-            n_valid, sum_f = kernels.unwrap_accumulate(Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k], min_amp2)
+            n_valid, sum_f = kernels.unwrap_accumulate(Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k], min_amp2,
+                Fw, config.min_coherence if use_coh else 0.0)
         else:
             wrapped = kernels.atan2_map(Fim, Fre, np.empty((H, W), np.float32))
             ok = (alive != 0) & ((bad == 0) | (config.filter != "none")) & (Fre * Fre + Fim * Fim > min_amp2)
@@ -504,6 +529,7 @@ def phase_camera(
                     out_mask[k] = alive
                     g, sig, n_valid = 1.0, 0.0, int(alive.sum())
                 else:
+                    np.copyto(alive_before, alive)
                     g, sig, n_valid = one_map(mm, frames, k)
                     if ref_index == mm - 1:
                         g_first = g  # the correlation of a fresh reference's first map
@@ -518,6 +544,7 @@ def phase_camera(
                         else:
                             last_phase, last_mask = f["phase_rad"][mm - 1], f["mask"][mm - 1]
                         new_index = mm - 1
+                        np.copyto(alive, alive_before)  # undo the drops made against the old reference
                         new_ref = _Reference(prev_frames, *_weights_for(new_index if sliding else 0, N, w_re, w_im, w_a),
                                              config, sat)
                         alive &= new_ref.support & last_mask
