@@ -305,8 +305,8 @@ class Camera:
 def look_at(center_mm, target_mm, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
     """``cam_from_world`` (R, t) of a camera at ``center_mm`` looking at ``target_mm``.
 
-    Image rows (camera +y) point as much as possible along ``-up``, so the world's up is
-    the top of the image.
+    The image's x axis (camera +x) is horizontal, ``z x (-up)``, and image rows (camera +y)
+    run towards ``+up``, so the world's up is at the bottom of the image.
     """
     c = np.asarray(center_mm, dtype=np.float64)
     z = np.asarray(target_mm, dtype=np.float64) - c

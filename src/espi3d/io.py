@@ -37,6 +37,8 @@ def atomic_path(path: str | Path, suffix: str | None = None):
     tmp = Path(tmp)
     try:
         yield tmp
+        if tmp.exists():
+            os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are for everyone to read
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -122,7 +124,13 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
 
     path = Path(path)
     try:
-        ply = PlyData.read(str(path))
+        try:
+            # Telling plyfile that faces are triangles reads a large mesh ~1000x faster.
+            ply = PlyData.read(str(path), known_list_len={"face": {"vertex_indices": 3}})
+        except FileNotFoundError:
+            raise
+        except Exception:
+            ply = PlyData.read(str(path))
     except FileNotFoundError:
         raise Espi3dError("file not found (expected a PLY mesh or cloud)", path) from None
     except Exception as exc:  # plyfile raises several types on malformed files

@@ -70,7 +70,11 @@ def test_truth_points_are_seen_where_they_project(small_sclera):
         # Visible points are hit exactly, never a few microns off; back-facing points are only
         # seen on the rim where the stump's side meets its top (a shared edge).
         assert seen.sum() > 0.4 * inside.sum()
-        assert np.mean(seen & ~facing) < 1e-3
+        odd = pts[inside][seen & ~facing]
+        onh = spec.features["onh"]
+        r_edge = np.hypot(odd[:, 0] - onh["center_xy_mm"][0], odd[:, 1] - onh["center_xy_mm"][1])
+        assert np.all(np.abs(r_edge - onh["radius_mm"]) < 0.1)  # mm: on the stump's top edge
+        assert np.all(np.abs(odd[:, 2] - onh["top_z_mm"]) < 0.1)
         near_miss = (dist >= 1e-6) & (dist < 1e-2)  # only at occluding edges
         assert np.mean(near_miss) < 2e-3, np.mean(near_miss)
 

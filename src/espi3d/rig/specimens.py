@@ -84,7 +84,9 @@ def build_specimen(name: str) -> Specimen:
     prims: list[Primitive] = []
     features: dict = {}
     if name == "sclera":
-        R, cz, half = 12.0, -12.0, 68.0
+        # The conical washer clamps the shell 60 deg from the posterior pole: what lies
+        # below is inside the chamber and seen by no camera.
+        R, cz, half = 12.0, -12.0, 60.0
         zb = _cap_z(R, cz, half)
         rb = R * math.sin(math.radians(half))
         prims.append(Primitive("sphere", (0.0, 0.0, cz, R, zb, cz + R + 1.0), MATERIAL_PAINT, True))
@@ -138,11 +140,12 @@ def build_specimen(name: str) -> Specimen:
     else:
         raise ValueError(f"unknown specimen {name!r}; allowed: sclera, cornea, ball, pyramid")
     prims.append(Primitive("rect", (plate_z, plate_half, plate_half), MATERIAL_PLATE, False))
+    # Near the plate's corners but not 90 deg apart: a square layout would leave the GCP
+    # assignment (Eq. 4) four-fold ambiguous, as four identical markers are.
+    r_marker = math.sqrt(2.0) * marker_xy
     markers = {
-        "M1": np.array([-marker_xy, -marker_xy, plate_z]),
-        "M2": np.array([marker_xy, -marker_xy, plate_z]),
-        "M3": np.array([marker_xy, marker_xy, plate_z]),
-        "M4": np.array([-marker_xy, marker_xy, plate_z]),
+        f"M{i + 1}": np.array([r_marker * math.cos(math.radians(a)), r_marker * math.sin(math.radians(a)), plate_z])
+        for i, a in enumerate((225.0, 308.0, 45.0, 143.0))
     }
     return Specimen(
         name=name,
