@@ -56,6 +56,7 @@ class MarkerOptions:
     fill_ratio: float = 0.5  # uniform quadrants cover at least this fraction of the disk
     inner_fraction: float = 0.8  # fit the cross inside this fraction of the disk radius
     max_line_rms_ratio: float = 0.1  # arm pixels' scatter about their lines, relative to the disk radius (thin arms)
+    search_size_px: int = 480  # longest image side of the coarse search
     close_radii_px: tuple[int, ...] = (2, 3, 5, 8, 12, 18)  # closings tried to bridge the cross (its width varies with scale)
 
 
@@ -200,6 +201,33 @@ def refine_cross_center(
 
 
 def detect_markers(image: np.ndarray, options: MarkerOptions = MarkerOptions()) -> list[dict]:
+    """Find marker disks with a cross in a grey image (coarse search, full-resolution centre).
+
+    Large images are searched at a reduced size (longest side about ``options.search_size_px``,
+    an integer factor, area averaging), and every marker found there gets its sub-pixel centre
+    from the arms at full resolution.
+    """
+    img = np.asarray(image)
+    k = max(1, int(round(max(img.shape) / options.search_size_px)))
+    if k == 1:
+        return _detect(img, options)
+    H, W = img.shape
+    small = cv2.resize(img[: H - H % k, : W - W % k], (W // k, H // k), interpolation=cv2.INTER_AREA)
+    out = []
+    full = img.astype(np.float32)
+    for d in _detect(small, options):
+        # Pixel corners line up under integer area averaging: coordinates scale by k exactly.
+        ref = refine_cross_center(full, d["xy"] * k, d["radius_px"] * k, d["level"], options)
+        if ref is None:
+            continue
+        xy, rms, _ = ref
+        if np.linalg.norm(xy - d["xy"] * k) > 0.3 * d["radius_px"] * k or rms > options.max_line_rms_ratio * d["radius_px"] * k:
+            continue
+        out.append({"xy": xy, "radius_px": d["radius_px"] * k, "level": d["level"], "line_rms_px": rms})
+    return out
+
+
+def _detect(image: np.ndarray, options: MarkerOptions) -> list[dict]:
     """Find marker disks with a cross in a grey image.
 
     Uniform patches (local standard deviation at the noise level) are candidate quadrants of a

@@ -54,14 +54,16 @@ class SfmOptions:
 
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP model shared by all images of a camera (measured choice, see docs)
     max_image_size: int = 1280  # longest side (px) the SIFT extractor works on; keypoints come back in full-res pixels
-    max_num_features: int = 8192  # SIFT features kept per image
+    max_num_features: int = 4096  # SIFT features kept per image (matching cost grows with its square)
+    first_octave: int = 0  # SIFT's first octave (-1 upsamples the image 2x: 4x the extraction cost)
     peak_threshold: float = 0.004  # SIFT contrast threshold (COLMAP default 0.0067); lower finds more on plaster-like surfaces
     abs_pose_min_num_inliers: int = 30  # 2D-3D inliers needed to register a new image
     init_min_num_inliers: int = 100  # inliers needed by the initial image pair
     matching: str = "ring"  # "ring": pairs from the table order (linear cost); "exhaustive": every pair
-    overlap: int = 3  # ring matching: neighbours along the table sequence matched with each image
+    overlap: int = 2  # ring matching: neighbours along the table sequence matched with each image
     closed_ring: bool | None = None  # the sequence wraps around (None: decided from the table angles, else False)
-    cross_window: int = 1  # ring matching: positions either side of the probed cross-camera offset
+    cross_window: int = 0  # ring matching: positions either side of the probed cross-camera offset
+    probe_step: int = 2  # ring matching: probe every probe_step-th position of the other cameras
     min_cross_inliers: int = 30  # verified inliers that make a cross-camera probe count
     refine_principal_point: bool = False  # let the mapper's bundle adjustments move cx, cy (unstable while growing)
     final_ba_principal_point: bool = False  # one last global bundle adjustment that also refines cx, cy
@@ -219,7 +221,7 @@ def cross_camera_offsets(
     return out
 
 
-def _probe_pairs(images: Sequence[SfmImage]) -> list[tuple[str, str]]:
+def _probe_pairs(images: Sequence[SfmImage], step: int = 1) -> list[tuple[str, str]]:
     """The last (measuring) image of each camera against every image of every other camera."""
     by_cam: dict[str, dict[int, str]] = {}
     for im in images:
@@ -231,7 +233,9 @@ def _probe_pairs(images: Sequence[SfmImage]) -> list[tuple[str, str]]:
         for b in cams:
             if b == a:
                 continue
-            for nb in by_cam[b].values():
+            for q, nb in by_cam[b].items():
+                if q % step:
+                    continue
                 pairs.add((last, nb) if last < nb else (nb, last))
     return sorted(pairs)
 
@@ -296,10 +300,15 @@ def run_sfm(
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_num_features
     extraction.sift.peak_threshold = options.peak_threshold
+    extraction.sift.first_octave = options.first_octave
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     device = pycolmap.Device.cpu
 
+    import time
+
+    sec: dict[str, float] = {}
+    t0 = time.perf_counter()
     with colmap_log_to(log_path):
         prog(0.0, "SIFT features")
         pycolmap.extract_features(
@@ -311,6 +320,8 @@ def run_sfm(
             extraction_options=extraction,
             device=device,
         )
+        sec["features"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         cross: dict[tuple[str, str], int] = {}
         if options.matching == "exhaustive":
             prog(0.2, "matching (exhaustive)")
@@ -320,7 +331,7 @@ def run_sfm(
             cams = {im.camera for im in images}
             pairs = ring_pairs(images, options.overlap, closed)
             if len(cams) > 1:
-                probes = [p for p in _probe_pairs(images) if p not in set(pairs)]
+                probes = [p for p in _probe_pairs(images, options.probe_step) if p not in set(pairs)]
                 prog(0.2, f"matching ({len(pairs)} ring pairs, {len(probes)} cross-camera probes)")
                 _match_pairs(db_path, work_dir / "pairs_ring.txt", pairs + probes, matching, device)
                 cross = cross_camera_offsets(images, _pair_inliers(db_path), closed, options.min_cross_inliers)
@@ -335,6 +346,8 @@ def run_sfm(
                 _match_pairs(db_path, work_dir / "pairs_ring.txt", pairs, matching, device)
                 n_pairs = len(pairs)
 
+        sec["matching"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         mapper = pycolmap.IncrementalPipelineOptions()
         mapper.min_num_matches = options.min_num_matches
         mapper.num_threads = options.num_threads
@@ -361,6 +374,7 @@ def run_sfm(
             initial_image_pair_callback=_next,
             next_image_callback=_next,
         )
+    sec["mapping"] = time.perf_counter() - t0
     if not models:
         raise StageError(
             "structure from motion found no model: the images share too few features "
@@ -398,6 +412,7 @@ def run_sfm(
         "total_images": len(names),
         "num_points3D": int(rec.num_points3D()),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "seconds": sec,
     }
     prog(1.0, f"registered {len(registered)} of {len(names)} images")
     return rec, info
