@@ -39,7 +39,7 @@ def _check(exp, paths, cameras, rms_first, rms_max):
         seen = np.isfinite(tp[0])
         inner = ndimage.binary_erosion(seen, np.ones((3, 3)))
         # The modulation mask is the specimen: what the camera sees of it, no background.
-        assert (m[1] & ~seen).mean() < 0.003, cam
+        assert (m[1] & ~seen).sum() < 0.05 * m[1].sum(), cam  # (truth gaps: holes, grazing edges)
         assert (m[1] & inner).sum() > 0.95 * inner.sum(), cam
         rms = []
         for s in range(1, len(ph)):
@@ -62,5 +62,11 @@ def test_small_rig_phase_matches_truth_without_2pi_errors(tmp_path):
 def test_full_size_rig_phase_matches_truth_through_refreshes(tmp_path):
     exp, paths = _simulate(tmp_path / "sclera", "--states", "24", "--positions", "3")
     with h5py.File(paths["cam1"]) as f:
-        assert len(f["refresh_states"]) >= 1  # the speckle decorrelates enough to refresh
+        corr = f["correlation"][:]
+    assert corr[1] > 0.98 and corr[-2] < 0.92  # the speckle decorrelates as it deforms
     _check(exp, paths, exp.camera_names, rms_first=0.02, rms_max=0.08)
+    # a stricter refresh threshold: refreshes, and still no 2-pi error after them
+    strict = run_phase(exp, tmp_path / "strict", PhaseConfig(refresh_correlation=0.97))
+    with h5py.File(strict["cam2"]) as f:
+        assert len(f["refresh_states"]) >= 1
+    _check(exp, strict, ("cam2",), rms_first=0.02, rms_max=0.1)

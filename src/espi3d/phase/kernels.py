@@ -31,6 +31,7 @@ __all__ = [
     "phasor_difference",
     "unwrap_accumulate",
     "noise_samples",
+    "speckle_signature",
 ]
 
 # No 'nnan'/'ninf': NaN is written for invalid pixels and must survive.
@@ -155,7 +156,27 @@ def _weight(t, wmode):
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt):
+def _signature_row(srow, sr, sm, sig):
+    """Speckle-correlation sums of one row: adjacent-column differences of the frame sum
+    against the reference's (``sig`` += dot, current norm^2, reference norm^2)."""
+    w = srow.shape[0]
+    dd = np.float32(0.0)
+    cc = np.float32(0.0)
+    rr = np.float32(0.0)
+    for j in range(w - 1):
+        dc = srow[j + 1] - srow[j]
+        m = sm[j] != 0
+        dr = sr[j]
+        dd += dc * dr if m else np.float32(0.0)
+        cc += dc * dc if m else np.float32(0.0)
+        rr += dr * dr if m else np.float32(0.0)
+    sig[0] += dd
+    sig[1] += cc
+    sig[2] += rr
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt, sig_ref, sig_mask):
     f0 = frames[0]
     f1 = frames[1]
     f2 = frames[2]
@@ -166,6 +187,8 @@ def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, C
     dark = np.float32(dark_level) * np.float32(4)
     h, w = Xr.shape
     acc = 0.0
+    srow = np.empty(w, np.float32)
+    sig = np.zeros(3)
     for i in range(h):
         row = np.float32(0.0)
         a0 = f0[i]
@@ -187,6 +210,7 @@ def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, C
             x = v0 * c0 + v1 * c1 + v2 * c2 + v3 * c3
             y = v0 * s0 + v1 * s1 + v2 * s2 + v3 * s3
             s = v0 + v1 + v2 + v3
+            srow[j] = s
             mx = max(max(v0, v1), max(v2, v3))
             xr = xr_[j]
             yr = yr_[j]
@@ -202,11 +226,13 @@ def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, C
             wr[j] = wt
             row += wt
         acc += row
-    return acc
+        if i % 4 == 0:
+            _signature_row(srow, sig_ref[i // 4], sig_mask[i // 4], sig)
+    return acc, sig[0], sig[1], sig[2]
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt):
+def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt, sig_ref, sig_mask):
     n, h, w = frames.shape
     sat = np.float32(sat_level)
     dark = np.float32(dark_level) * np.float32(n)
@@ -214,6 +240,7 @@ def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
     y = np.empty(w, np.float32)
     s = np.empty(w, np.float32)
     mx = np.empty(w, np.float32)
+    sig = np.zeros(3)
     acc = 0.0
     for i in range(h):
         for j in range(w):
@@ -254,11 +281,13 @@ def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
             wr[j] = wt
             row += wt
         acc += row
-    return acc
+        if i % 4 == 0:
+            _signature_row(s, sig_ref[i // 4], sig_mask[i // 4], sig)
+    return acc, sig[0], sig[1], sig[2]
 
 
 def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, weight_power=1.0,
-                      weights=None):
+                      weights=None, signature=None):
     """Complex phase difference ``c = z_cur conj(z_ref)`` of a state against the reference.
 
     Fused: the current phasor is formed from the frames in registers and never stored
@@ -284,14 +313,20 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
     weights : (H, W) float32, out, optional
         The weight ``|c| ** weight_power`` of each pixel (0 where bad): its box filter over the
         box filter's amplitude is the local fringe coherence.
+    signature : tuple of (ceil(H/4), W-1) float32 and uint8 arrays, optional
+        The reference speckle signature (:func:`speckle_signature`) and its mask: the speckle
+        correlation sums of the state are formed in the same pass.
     weight_power : {1, 0.5, 0.25, 0}
         Filter weight of a pixel as a power of ``|c| = B_cur B_ref``: 1 = amplitude-weighted,
         0 = unit phasor (the sin/cos filter).
 
     Returns
     -------
-    sum_abs : float
+    sum_w : float
         Sum of the weights over the pixels kept.
+    sig_dot, sig_cc, sig_rr : float
+        Speckle correlation sums (0 without ``signature``): the correlation coefficient with
+        the reference is ``sig_dot / sqrt(sig_cc * sig_rr)``.
     """
     wp = float(weight_power)
     modes = {1.0: 0, 0.0: 1, 0.25: 2, 0.5: 3}
@@ -299,7 +334,11 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
         raise ValueError(f"weight_power must be one of {sorted(modes)}, got {weight_power}")
     if weights is None:
         weights = np.empty(Cre.shape, np.float32)
-    args = (frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, modes[wp], weights)
+    if signature is None:
+        h4 = (Cre.shape[0] + 3) // 4
+        signature = (np.zeros((h4, Cre.shape[1] - 1), np.float32), np.zeros((h4, Cre.shape[1] - 1), np.uint8))
+    args = (frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, modes[wp], weights,
+            signature[0], signature[1])
     if frames.shape[0] == 4:
         return _difference4(*args)
     return _difference_n(*args)
@@ -432,3 +471,23 @@ def noise_samples(Cre, Cim, Fre, Fim, valid, big, stride):
             acc += d * d
             n += 1
     return acc, n
+
+
+
+def speckle_signature(frames, valid):
+    """Reference speckle signature for :func:`phasor_difference`.
+
+    Adjacent-column differences of the sum of the frames on every 4th row: the smooth
+    reference beam drops out, the object speckle stays, and the correlation coefficient of two
+    states' signatures is their speckle intensity correlation.
+
+    Returns
+    -------
+    sig : (ceil(H/4), W-1) float32
+    mask : (ceil(H/4), W-1) uint8
+        Both pixels of the difference valid in ``valid``.
+    """
+    srows = np.asarray(frames)[:, ::4, :].sum(axis=0, dtype=np.float32)
+    sig = np.ascontiguousarray(srows[:, 1:] - srows[:, :-1])
+    v = np.asarray(valid)[::4].astype(bool)
+    return sig, np.ascontiguousarray((v[:, 1:] & v[:, :-1]).astype(np.uint8))

@@ -232,27 +232,12 @@ class _Reference:
             self.support = (frac >= config.min_support - 1e-6).astype(np.uint8)
         self.saturated_fraction = float(np.mean(flags & 1))
         self.dark_fraction = float(np.mean((flags & 2) >> 1))
-        self._sig = self._signature(frames)
+        # Speckle signature: the correlation of later states with this one is formed in
+        # the difference pass (kernels.speckle_signature).
+        self.sig, self.sig_mask = kernels.speckle_signature(frames, self.ok)
         # A filtered phasor below 1e-6 of a typical one carries no phase (all-zero window).
         typical = float(np.median(amp[::8, ::8])) if amp.size else 0.0
         self.typical_amp = typical
-
-
-    def _signature(self, frames):
-        """High-passed speckle intensity on every 4th row (adjacent-pixel differences of the sum
-        of the frames: the smooth reference beam drops out, the speckle stays)."""
-        srows = frames[:, ::4, :].sum(axis=0, dtype=np.float32)
-        d = srows[:, 1:] - srows[:, :-1]
-        if not hasattr(self, "_sig_mask"):
-            sup = self.ok[::4]
-            self._sig_mask = (sup[:, 1:] & sup[:, :-1]).astype(bool)
-        return d[self._sig_mask]
-
-    def correlation(self, frames) -> float:
-        """Speckle intensity correlation of a state with this reference (1 = same speckle)."""
-        d = self._signature(frames)
-        den = math.sqrt(float(np.dot(self._sig, self._sig)) * float(np.dot(d, d)))
-        return float(np.dot(self._sig, d)) / den if den > 0 else 0.0
 
 
 def _weights_for(offset: int, n: int, w_re, w_im, w_a=None):
@@ -452,8 +437,9 @@ def phase_camera(
         """Difference, filter, unwrap map m into out_phase[k], out_mask[k]; returns (corr, noise, n_valid)."""
         nonlocal spatial_prev
         wr, wi = _weights_for(m if sliding else 0, N, w_re, w_im)
-        kernels.phasor_difference(frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad,
-                                  config.weight_power, Wt)
+        _, sdot, scc, srr = kernels.phasor_difference(
+            frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad, config.weight_power, Wt,
+            (ref.sig, ref.sig_mask))
         Fre, Fim = _filter(Cre, Cim, config)
         Fw = _filter_weights(Wt, config) if use_coh else Wt
         if config.unwrap == "temporal":
@@ -473,7 +459,7 @@ def phase_camera(
             out_mask[k] = ok
             n_valid = int(ok.sum())
             sum_f = float(np.sqrt(Fre * Fre + Fim * Fim)[ok].sum())
-        g = ref.correlation(frames)
+        g = sdot / math.sqrt(scc * srr) if scc * srr > 0 else 0.0
         sig = estimate_noise(Cre, Cim, Fre, Fim, out_mask[k], window=config.window, method=config.filter,
                              stride=config.noise_stride) if n_valid else float("nan")
         return float(g), sig, n_valid
