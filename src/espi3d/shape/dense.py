@@ -49,6 +49,8 @@ class DenseOptions:
     max_pairs: int = 40  # pairs used at most (spread evenly over the selected ones)
     block_size: int = 5  # SGBM matching block (px, odd)
     min_texture_dn: float = 3.0  # pixels whose local std (block window, DN) is below this are not matched (dark room, flat areas)
+    refine_iterations: int = 3  # slant-following sub-pixel refinement of SGBM's disparities (0: off)
+    refine_window: int = 9  # window of that refinement (px)
     uniqueness_ratio: int = 10  # SGBM: best cost must beat the second by this many percent
     disp12_max_diff: int = 1  # left-right check tolerance (px)
     speckle_window: int = 100  # speckle filter: blobs smaller than this (px) are removed
@@ -138,6 +140,53 @@ def select_pairs(
         idx = np.round(np.linspace(0, len(pairs) - 1, max_pairs)).astype(int)
         pairs = [pairs[k] for k in idx]
     return pairs
+
+
+def refine_disparity(
+    im1: np.ndarray, im2: np.ndarray, disp: np.ndarray, valid: np.ndarray, window: int = 9, iterations: int = 3
+) -> np.ndarray:
+    """Sub-pixel disparity refinement that follows the surface's slant (1D Lucas-Kanade).
+
+    SGBM's smoothness terms and parabolic sub-pixel fit favour fronto-parallel surfaces: on
+    the slanted flanks of a ball its disparities were biased by -0.3 px, on the top by +0.14 px
+    (measured against ray-cast truth), i.e. tens of micrometres of depth. Here each pixel's
+    right-image sample is taken at its own current disparity (so the window follows the slant)
+    and a disparity correction constant over the window minimises the squared intensity
+    difference (Gauss-Newton, box-filter sums).
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) ndarray
+        Rectified left and right images.
+    disp : (H, W) float ndarray
+        Initial disparities (``x_right = x_left - d``).
+    valid : (H, W) bool ndarray
+    window : int
+        Side of the square window (px).
+    iterations : int
+
+    Returns
+    -------
+    (H, W) float32 ndarray
+    """
+    I1 = im1.astype(np.float32)
+    I2 = im2.astype(np.float32)
+    gx = cv2.Sobel(I2, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / 8.0)
+    H, W = I1.shape
+    cols = np.broadcast_to(np.arange(W, dtype=np.float32), (H, W))
+    rows = np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W))
+    d = np.where(valid, disp, 0).astype(np.float32)
+    m = valid.astype(np.float32)
+    for _ in range(iterations):
+        mx = (cols - d).astype(np.float32)
+        I2w = cv2.remap(I2, mx, rows.astype(np.float32), cv2.INTER_LINEAR)
+        G = cv2.remap(gx, mx, rows.astype(np.float32), cv2.INTER_LINEAR)
+        r = (I1 - I2w) * m
+        num = cv2.boxFilter(r * G, -1, (window, window), normalize=False)
+        den = cv2.boxFilter(G * G * m, -1, (window, window), normalize=False)
+        step = np.where(den > 1e-3, -num / np.maximum(den, 1e-3), 0.0)
+        d = d + np.clip(step, -0.5, 0.5).astype(np.float32) * m
+    return d
 
 
 def rectify_pair(c1: Camera, c2: Camera, sparse_points: np.ndarray, margin_px: float = 24.0, max_scale: float = 1.6):
@@ -267,6 +316,8 @@ def stereo_pair_points(
     )
     disp = sgbm.compute(im1, im2).astype(np.float32) / 16.0
     ok = (disp > min_disp) & valid1
+    if options.refine_iterations > 0:
+        disp = refine_disparity(im1, im2, disp, ok, options.refine_window, options.refine_iterations)
     g = im1.astype(np.float32)
     mu = cv2.blur(g, (bs, bs))
     sd = np.sqrt(np.maximum(cv2.blur(g * g, (bs, bs)) - mu * mu, 0))
@@ -308,6 +359,8 @@ class VoxelFusion:
         self._view = np.zeros((0, 3))
         self._count = np.zeros(0, np.int64)
         self._origin: np.ndarray | None = None
+        self._pending: list = []
+        self._n_pending = 0
 
     _BITS = 21  # per axis: 2 M voxels of 0.03 mm = 63 m, far more than any scene here
 
@@ -322,17 +375,33 @@ class VoxelFusion:
         return np.stack([(keys >> (2 * self._BITS)) & m, (keys >> self._BITS) & m, keys & m], axis=1) - off
 
     def add(self, points: np.ndarray, grey: np.ndarray, view_dir: np.ndarray) -> None:
-        """Accumulate (K, 3) points with their grey levels and viewing directions."""
+        """Accumulate (K, 3) points with their grey levels and viewing directions.
+
+        Points are buffered and merged into the grid in batches (one sort per few million
+        points, not one per pair).
+        """
         if self._origin is None:
             self._origin = np.floor(points.mean(axis=0) / self.voxel_mm) * self.voxel_mm
-        ijk = np.floor((points - self._origin) / self.voxel_mm).astype(np.int64)
+        self._pending.append((points, np.asarray(grey, float), np.asarray(view_dir, float)))
+        self._n_pending += len(points)
+        if self._n_pending > 4_000_000:
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        pts = np.concatenate([p for p, _, _ in self._pending])
+        g = np.concatenate([q for _, q, _ in self._pending])
+        v = np.concatenate([q for _, _, q in self._pending])
+        self._pending, self._n_pending = [], 0
+        ijk = np.floor((pts - self._origin) / self.voxel_mm).astype(np.int64)
         keys = np.concatenate([self._keys, self._encode(ijk)])
         uniq, inv = np.unique(keys, return_inverse=True)
         n = len(uniq)
-        s = np.concatenate([self._sum, points])
-        g = np.concatenate([self._grey, grey])
-        v = np.concatenate([self._view, view_dir])
-        c = np.concatenate([self._count, np.ones(len(points), np.int64)])
+        s = np.concatenate([self._sum, pts])
+        g = np.concatenate([self._grey, g])
+        v = np.concatenate([self._view, v])
+        c = np.concatenate([self._count, np.ones(len(pts), np.int64)])
         self._sum = np.stack([np.bincount(inv, s[:, k], n) for k in range(3)], axis=1)
         self._view = np.stack([np.bincount(inv, v[:, k], n) for k in range(3)], axis=1)
         self._grey = np.bincount(inv, g, n)
@@ -346,6 +415,7 @@ class VoxelFusion:
         -------
         points (K, 3), grey (K,), view (K, 3) unit, support (K,) int
         """
+        self._merge()
         if len(self._keys) == 0:
             return np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int64)
         ijk = self._decode(self._keys)

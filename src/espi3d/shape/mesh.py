@@ -35,7 +35,8 @@ class MeshOptions:
     """Options of the surface step."""
 
     depth: int | None = None  # octree depth of the Poisson solver (None: cells about the cloud's point spacing)
-    max_depth: int = 11  # upper bound of the automatic depth
+    max_depth: int = 10  # upper bound of the automatic depth (11 took > 5 min on 3.7 M points, one core)
+    max_points: int = 800_000  # the Poisson input is thinned to this many points (the cloud keeps all)
     trim: float | None = None  # Poisson density trim (None: depth - 3, i.e. 7 at depth 10; COLMAP's default 10 gave an empty mesh)
     point_weight: float = 1.0  # screening weight of the points
     trim_distance_factor: float = 3.0  # drop vertices farther than this times the cloud spacing from any point
@@ -113,13 +114,19 @@ def poisson_mesh(
         raise StageError(f"too few dense points ({len(points)}) to build a surface")
     tree = cKDTree(points)
     spacing = float(np.median(tree.query(points[:: max(1, len(points) // 20000)], k=2)[0][:, 1]))
+    if len(points) > options.max_points:
+        sel = np.random.default_rng(0).choice(len(points), options.max_points, replace=False)
+        pin, nin, gin = points[sel], normals[sel], grey[sel]
+    else:
+        pin, nin, gin = points, normals, grey
     depth = options.depth
     if depth is None:
         extent = float(np.max(points.max(0) - points.min(0)))
-        depth = int(np.clip(np.ceil(np.log2(extent / max(spacing, 1e-9))), 6, options.max_depth))
+        thin = spacing * np.sqrt(len(points) / len(pin))  # spacing of the thinned input
+        depth = int(np.clip(np.ceil(np.log2(extent / max(thin, 1e-9))), 6, options.max_depth))
     with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
         tmp = Path(tmp)
-        write_ply(tmp / "in.ply", points, normals=normals, grey=grey)
+        write_ply(tmp / "in.ply", pin, normals=nin, grey=gin)
         opts = pycolmap.PoissonMeshingOptions()
         opts.depth = depth
         opts.trim = float(depth - 3) if options.trim is None else options.trim
