@@ -16,6 +16,9 @@ Definitions (printed with ``--json``):
 - ``frames_mpx_per_s``: camera frames consumed per second, in megapixels.
 - ``peak_rss_mb``: the largest peak resident memory of a worker process; ``peak_rss_mb_short``
   is that of a run over a quarter of the states (memory must not grow with the test).
+- ``cpu_s``, ``cpu_share``, ``maps_per_cpu_s``, ``realtime_factor_idle_estimate``: the CPU time
+  the workers got (on a machine shared with other users the wall clock also counts their
+  processes); maps per CPU-second times the workers estimates the idle-machine rate.
 - ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy
   implementation of the same steps (NumPy arithmetic, ``np.arctan2``, ``cv2.boxFilter`` for the
   window sums, ``h5py`` I/O), measured on the same camera in the same run.
@@ -122,15 +125,22 @@ def _run_camera(args):
 
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
+    c0 = _cpu()
     st = _stack(src, states)
     try:
         phase_camera(st, out, PhaseConfig(mode=mode), camera=Path(src).stem, phase_step_rad=STEP)
     finally:
         st.close()
     dt = time.perf_counter() - t0
+    cpu = _cpu() - c0
     with h5py.File(out, "r") as f:
         maps = f["phase_rad"].shape[0]
-    return maps, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return maps, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, cpu
+
+
+def _cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
@@ -148,7 +158,7 @@ def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
         wall = time.perf_counter() - t0
     maps = sum(r[0] for r in res)
     return {"maps": maps, "wall_s": wall, "startup_s": startup, "peak_rss_mb": max(r[2] for r in res),
-            "per_camera_s": [round(r[1], 3) for r in res]}
+            "per_camera_s": [round(r[1], 3) for r in res], "cpu_s": sum(r[3] for r in res)}
 
 
 # --------------------------------------------------------------------------- NumPy baseline
@@ -205,15 +215,16 @@ def numpy_baseline(src: Path, out: Path, states: int, window: int = 5) -> float:
 def _single(args):
     src, out, states = args
     cv2.setNumThreads(1)
-    t0 = time.perf_counter()
-    maps, dt, rss = _run_camera((src, out, "classic", states))
-    return maps / dt, rss
+    maps, dt, rss, cpu = _run_camera((src, out, "classic", states))
+    return maps / dt, rss, maps / cpu
 
 
 def _numpy_single(args):
     src, out, states = args
     cv2.setNumThreads(1)
-    return numpy_baseline(Path(src), Path(out), states)
+    c0 = _cpu()
+    rate = numpy_baseline(Path(src), Path(out), states)
+    return rate, states / (_cpu() - c0)
 
 
 def main(argv=None) -> int:
@@ -268,6 +279,13 @@ def main(argv=None) -> int:
             "realtime_factor": round(maps_per_s / rig_rate, 3),
             "rig_maps_per_s": rig_rate,
             "frames_mpx_per_s": round(frames * H * W / 1e6 / r["wall_s"], 1),
+            # CPU time the workers got: on a shared machine the wall clock also counts the
+            # other users' processes; maps per CPU-second x workers is the idle-machine rate
+            # (if nothing else, e.g. memory bandwidth, saturates first).
+            "cpu_s": round(r["cpu_s"], 3),
+            "cpu_share": round(r["cpu_s"] / (r["wall_s"] * args.workers), 3),
+            "maps_per_cpu_s": round(r["maps"] / r["cpu_s"], 2),
+            "realtime_factor_idle_estimate": round(r["maps"] / r["cpu_s"] * args.workers / rig_rate, 3),
             "peak_rss_mb": round(r["peak_rss_mb"], 1),
             "per_camera_s": r["per_camera_s"],
         }
@@ -281,16 +299,19 @@ def main(argv=None) -> int:
     bs = min(args.baseline_states, args.states)
     with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init) as pool:
         list(pool.map(_warm, [0]))
-        ours, _ = pool.submit(_single, (str(stacks[0]), str(single_dir / "ours.h5"), bs)).result()
-        base = pool.submit(_numpy_single, (str(stacks[0]), str(single_dir / "numpy.h5"), bs)).result()
+        ours, _, ours_cpu = pool.submit(_single, (str(stacks[0]), str(single_dir / "ours.h5"), bs)).result()
+        base, base_cpu = pool.submit(_numpy_single, (str(stacks[0]), str(single_dir / "numpy.h5"), bs)).result()
     with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init) as pool:
-        _, rss_short = pool.submit(_single, (str(stacks[0]), str(single_dir / "short.h5"), max(args.states // 4, 2))).result()
+        _, rss_short, _ = pool.submit(_single, (str(stacks[0]), str(single_dir / "short.h5"), max(args.states // 4, 2))).result()
     shutil.rmtree(single_dir, ignore_errors=True)
     result["single_process"] = {
         "states": bs,
         "maps_per_s": round(ours, 2),
         "numpy_maps_per_s": round(base, 2),
         "speedup_vs_numpy": round(ours / base, 2),
+        "maps_per_cpu_s": round(ours_cpu, 2),
+        "numpy_maps_per_cpu_s": round(base_cpu, 2),
+        "speedup_vs_numpy_cpu": round(ours_cpu / base_cpu, 2),
     }
     c = result.get("classic") or result[modes[0]]
     result["maps_per_s"] = c["maps_per_s"]
@@ -299,8 +320,10 @@ def main(argv=None) -> int:
     result["peak_rss_mb"] = max(result[m]["peak_rss_mb"] for m in modes)
     result["peak_rss_mb_short"] = round(rss_short, 1)
     result["speedup_vs_numpy"] = result["single_process"]["speedup_vs_numpy"]
+    result["realtime_factor_idle_estimate"] = c["realtime_factor_idle_estimate"]
     if "sliding" in result:
         result["realtime_factor_sliding"] = result["sliding"]["realtime_factor"]
+        result["realtime_factor_sliding_idle_estimate"] = result["sliding"]["realtime_factor_idle_estimate"]
     result["load_avg_after"] = os.getloadavg()
     if args.json:
         print(json.dumps(result, indent=1))

@@ -107,8 +107,8 @@ class PhaseConfig:
     """States read and written per chunk."""
     checkpoint_states: int = 64
     """Maps between resume checkpoints."""
-    noise_stride: int = 4
-    """Row/column stride of the pixels used for the noise estimate."""
+    noise_stride: int = 8
+    """Row/column stride of the pixels used for the noise estimate (2e4 samples at 1280x1024)."""
     workers: int = 1
     """Processes (one camera each); 2 on a two-core machine."""
 
@@ -181,8 +181,21 @@ class _MappedStack:
 
     def frames(self, f0, f1):
         """Frames ``f0 .. f1-1`` counted state-major, shape (f1 - f0, H, W)."""
-        return np.memmap(self.path, dtype=self.dtype, mode="r", offset=self.offset + f0 * self.frame_bytes,
-                         shape=(f1 - f0,) + self.shape[2:])
+        import mmap
+
+        shape = (f1 - f0,) + self.shape[2:]
+        start = self.offset + f0 * self.frame_bytes
+        length = (f1 - f0) * self.frame_bytes
+        populate = getattr(mmap, "MAP_POPULATE", 0)
+        if not populate:
+            return np.memmap(self.path, dtype=self.dtype, mode="r", offset=start, shape=shape)
+        # MAP_POPULATE faults the whole range in with one call (page-cache pages are mapped,
+        # not copied), instead of one page fault per 4 KiB as the kernels touch it.
+        aligned = start // mmap.ALLOCATIONGRANULARITY * mmap.ALLOCATIONGRANULARITY
+        with open(self.path, "rb") as fh:
+            mp = mmap.mmap(fh.fileno(), start - aligned + length, flags=mmap.MAP_SHARED | populate,
+                           prot=mmap.PROT_READ, offset=aligned)
+        return np.frombuffer(mp, self.dtype, count=length // self.dtype.itemsize, offset=start - aligned).reshape(shape)
 
     def states(self, s0, s1):
         n = self.shape[1]
@@ -413,6 +426,11 @@ def phase_camera(
     Cim = np.empty((H, W), np.float32)
     Wt = np.empty((H, W), np.float32)
     use_coh = config.filter in ("box", "gauss") and config.min_coherence > 0 and config.window > 1
+    fast_box = config.filter == "box" and config.passes == 1 and config.window > 1
+    kbox = (int(config.window),) * 2
+    Fre_buf = np.empty((H, W), np.float32)
+    Fim_buf = np.empty((H, W), np.float32)
+    Fw_buf = np.empty((H, W), np.float32)
     bad = np.empty((H, W), np.uint8)
     out_phase = np.empty((config.chunk_states, H, W), np.float32)
     out_mask = np.empty((config.chunk_states, H, W), np.uint8)
@@ -440,8 +458,17 @@ def phase_camera(
         _, sdot, scc, srr = kernels.phasor_difference(
             frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad, config.weight_power, Wt,
             (ref.sig, ref.sig_mask))
-        Fre, Fim = _filter(Cre, Cim, config)
-        Fw = _filter_weights(Wt, config) if use_coh else Wt
+        if fast_box:
+            # preallocated outputs: no fresh 5 MB arrays (page faults) per map
+            cv2.boxFilter(Cre, -1, kbox, dst=Fre_buf, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            cv2.boxFilter(Cim, -1, kbox, dst=Fim_buf, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            Fre, Fim = Fre_buf, Fim_buf
+            if use_coh:
+                cv2.boxFilter(Wt, -1, kbox, dst=Fw_buf, normalize=False, borderType=cv2.BORDER_CONSTANT)
+            Fw = Fw_buf if use_coh else Wt
+        else:
+            Fre, Fim = _filter(Cre, Cim, config)
+            Fw = _filter_weights(Wt, config) if use_coh else Wt
         if config.unwrap == "temporal":
             n_valid, sum_f = kernels.unwrap_accumulate(Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k], min_amp2,
                 Fw, config.min_coherence if use_coh else 0.0)
