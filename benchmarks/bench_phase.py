@@ -108,11 +108,18 @@ def _stack(path, states=None):
 
 
 def _worker_init():
-    # Warm the imports and the JIT cache before the clock starts.
-    from espi3d.phase import PhaseConfig, phase_camera  # noqa: F401
-    from espi3d.phase import kernels  # noqa: F401
+    # Warm the imports and load the JIT cache (a tiny run of each mode) before the clock starts.
+    import tempfile
+
+    from espi3d.phase import PhaseConfig, phase_camera
+    from espi3d.phase.synthetic import SpeckleSimulator
 
     cv2.setNumThreads(1)
+    sim = SpeckleSimulator((48, 64), seed=0)
+    frames = sim.stack(np.zeros((3, 48, 64), np.float32))
+    with tempfile.TemporaryDirectory() as d:
+        for mode in ("classic", "sliding"):
+            phase_camera(frames, Path(d) / f"{mode}.h5", PhaseConfig(mode=mode), camera="warm", phase_step_rad=STEP)
 
 
 def _warm(_):
