@@ -256,6 +256,8 @@ def test_run_phase_skips_finished_cameras_and_cli_runs(tmp_path):
     run_phase(exp, exp.results_dir, PhaseConfig(chunk_states=2))
     assert paths["cam1"].stat().st_mtime_ns == mtime["cam1"]  # finished: skipped
     assert paths["cam2"].exists()
+    run_phase(exp, exp.results_dir, PhaseConfig(workers=2, chunk_states=5))  # same results: still skipped
+    assert paths["cam3"].stat().st_mtime_ns == mtime["cam3"]
     # the CLI, with another configuration, in two processes
     assert main(["phase", str(root), "--out", str(tmp_path / "r2"), "--window", "3", "--workers", "2"]) == 0
     with h5py.File(tmp_path / "r2" / "phase" / "cam3.h5") as f:

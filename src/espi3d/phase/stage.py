@@ -31,6 +31,18 @@ Output schema (HELPERS-COMMON.md, kept exactly; extra datasets marked +):
 - attrs ``camera``, ``wavelength_nm``, ``phase_sign``, ``config_json``, ``complete`` = 1,
   + ``mode``, ``phase_step_rad``, ``phase_steps``, ``warnings`` (JSON list).
 
+Sliding mode (``mode='sliding'``): map ``j`` is the N-frame window ``j .. j+N-1`` (frames counted
+state-major, the phase steps cycling), so a test gives ``S*N - N + 1`` maps, each the phase
+change at its window's centre time against the first window. Its error against that truth,
+measured: (a) continuous deformation, synthetic (``tests/phase``, 0.4 rad per frame at the
+peak): RMS < 0.2 rad, the four-step formula's ~delta/2 sin(2 phi) error under a drift of
+delta per frame; (b) the virtual rig at full rate (``--small --full-rate``, 3 s of loading,
+decorrelation off; the rig holds each state's displacement over its 4 frames, so a window
+straddles a step): at 0.03 and 0.55 rad per frame peak rate the sliding maps' RMS against
+the truth at the window centre equals that of the classic maps (0.024 vs 0.024 rad and
+0.12 vs 0.12 rad); at 1.4 rad per frame (5.5 rad per state, more than pi) both modes lose
+the temporal unwrapping. Sliding runs are not checkpointed: an interrupted one restarts.
+
 A file is written under a fixed partial name ``.<camera>.h5.part`` with a checkpoint
 ``.<camera>.resume.npz`` every ``checkpoint_states`` maps; an interrupted run resumes from the
 last checkpoint, and a finished file is renamed into place atomically.
@@ -129,6 +141,14 @@ class PhaseConfig:
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    def result_json(self) -> str:
+        """The options that change the results (not workers, chunking, checkpoints): a finished
+        file made with the same ones is reused."""
+        d = dataclasses.asdict(self)
+        for k in ("workers", "chunk_states", "checkpoint_states"):
+            d.pop(k)
+        return json.dumps(d, sort_keys=True)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -349,7 +369,7 @@ def phase_camera(
     if part.exists() and resume_file.exists():
         try:
             with np.load(resume_file) as z:
-                if str(z["config_json"]) == cfg_json and tuple(z["shape"]) == (S, N, H, W):
+                if str(z["config_json"]) == config.result_json() and tuple(z["shape"]) == (S, N, H, W):
                     resume = {k: z[k] for k in z.files}
         except Exception:  # a torn checkpoint: start again
             resume = None
@@ -372,9 +392,11 @@ def phase_camera(
             f"({valid_ref_fraction:.2%} of pixels have B/A >= {config.min_modulation})",
             out_path,
         )
-    if valid_ref_fraction < 0.5:
+    if valid_ref_fraction < 0.05:
         warnings.append(f"only {valid_ref_fraction:.1%} of the reference pixels are valid (modulation, saturation)")
         log.warning("camera %s: %s", camera, warnings[-1])
+    else:
+        log.info("camera %s: %.1f%% of the reference pixels are valid", camera, 100 * valid_ref_fraction)
 
     if resume is not None:
         start = int(resume["maps_done"])
@@ -413,7 +435,7 @@ def phase_camera(
         f.attrs.update(
             camera=camera, wavelength_nm=float(wavelength_nm), phase_sign=int(phase_sign),
             config_json=cfg_json, complete=0, mode=config.mode, phase_step_rad=float(phase_step_rad),
-            phase_steps=N,
+            phase_steps=N, valid_reference_fraction=valid_ref_fraction,
         )
 
     n_ref_valid = max(int(ref0.support.sum()), 1)
@@ -494,7 +516,7 @@ def phase_camera(
     def checkpoint(maps_done):
         f.flush()
         tmp = resume_file.with_name(resume_file.name + ".tmp.npz")
-        np.savez(tmp, config_json=np.array(cfg_json), shape=np.array((S, N, H, W)), maps_done=maps_done,
+        np.savez(tmp, config_json=np.array(config.result_json()), shape=np.array((S, N, H, W)), maps_done=maps_done,
                  prev=prev, accum=accum, alive=alive, ref_index=ref_index, refresh=np.array(refresh, np.int32),
                  warnings=np.array(warnings, dtype=str), g_first=g_first, chain_var=chain_var)
         os.replace(tmp, resume_file)
@@ -622,14 +644,17 @@ def _map_frames(read_states, index, N, sliding):
 # --------------------------------------------------------------------------- stage
 
 
-def _is_complete(path: Path, cfg_json: str) -> bool:
+def _is_complete(path: Path, config: PhaseConfig) -> bool:
     import h5py
 
     try:
         with h5py.File(path, "r") as f:
-            return int(f.attrs.get("complete", 0)) == 1 and f.attrs.get("config_json") == cfg_json
-    except OSError:
+            if int(f.attrs.get("complete", 0)) != 1:
+                return False
+            done = PhaseConfig(**json.loads(f.attrs.get("config_json", "{}")))
+    except (OSError, TypeError, ValueError):
         return False
+    return done.result_json() == config.result_json()
 
 
 def _camera_job(args):
@@ -674,11 +699,10 @@ def run_phase(
     """
     out_dir = Path(out_dir) / "phase"
     out_dir.mkdir(parents=True, exist_ok=True)
-    cfg_json = config.to_json()
     outputs = {c: out_dir / f"{c}.h5" for c in exp.camera_names}
     todo = []
     for c, p in outputs.items():
-        if p.exists() and not overwrite and _is_complete(p, cfg_json):
+        if p.exists() and not overwrite and _is_complete(p, config):
             log.info("camera %s: %s is complete, skipped", c, p)
             continue
         if overwrite:
