@@ -492,8 +492,9 @@ def phase_camera(
             Fre, Fim = _filter(Cre, Cim, config)
             Fw = _filter_weights(Wt, config) if use_coh else Wt
         if config.unwrap == "temporal":
-            n_valid, sum_f = kernels.unwrap_accumulate(Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k], min_amp2,
-                Fw, config.min_coherence if use_coh else 0.0)
+            n_valid, sum_f = kernels.unwrap_accumulate(
+                Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k],
+                min_amp2, Fw, config.min_coherence if use_coh else 0.0)
         else:
             wrapped = kernels.atan2_map(Fim, Fre, np.empty((H, W), np.float32))
             ok = (alive != 0) & ((bad == 0) | (config.filter != "none")) & (Fre * Fre + Fim * Fim > min_amp2)
@@ -529,7 +530,7 @@ def phase_camera(
         while m < n_maps:
             s0 = s_next
             s1 = min(S, s0 + cs)
-            block = read_states(s0, s1)
+            block = None if (sliding and mm_frames is not None) else read_states(s0, s1)
             s_next = s1
             if sliding and mm_frames is not None:
                 # zero-copy: the windows of this chunk's maps straight from the mapped stack
