@@ -492,7 +492,7 @@ def phase_camera(
             Fre, Fim = _filter(Cre, Cim, config)
             Fw = _filter_weights(Wt, config) if use_coh else Wt
         if config.unwrap == "temporal":
-            n_valid, sum_f = kernels.unwrap_accumulate(
+            n_valid, _ = kernels.unwrap_accumulate(
                 Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k],
                 min_amp2, Fw, config.min_coherence if use_coh else 0.0)
         else:
@@ -508,7 +508,6 @@ def phase_camera(
             out_phase[k] = spatial_prev
             out_mask[k] = ok
             n_valid = int(ok.sum())
-            sum_f = float(np.sqrt(Fre * Fre + Fim * Fim)[ok].sum())
         g = sdot / math.sqrt(scc * srr) if scc * srr > 0 else 0.0
         sig = estimate_noise(Cre, Cim, Fre, Fim, out_mask[k], window=config.window, method=config.filter,
                              stride=config.noise_stride) if n_valid else float("nan")
