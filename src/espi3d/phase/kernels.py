@@ -381,18 +381,14 @@ def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, mi
     Returns
     -------
     n_valid : int
-    sum_abs : float
-        Sum of ``|F|`` over the valid pixels.
     """
     h, w = Fre.shape
     nan = np.float32(np.nan)
     thr = np.float32(min_amp2)
     cmin = np.float32(min_coherence)
     n_valid = 0
-    acc = 0.0
     for i in range(h):
         cnt = 0
-        row = np.float32(0.0)
         fre = Fre[i]
         fim = Fim[i]
         bd = bad[i]
@@ -422,10 +418,8 @@ def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, mi
             op[j] = u if ok else nan
             om[j] = np.uint8(1) if ok else np.uint8(0)
             cnt += 1 if ok else 0
-            row += math.sqrt(a2) if ok else np.float32(0.0)
         n_valid += cnt
-        acc += row
-    return n_valid, acc
+    return n_valid
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)

@@ -492,7 +492,7 @@ def phase_camera(
             Fre, Fim = _filter(Cre, Cim, config)
             Fw = _filter_weights(Wt, config) if use_coh else Wt
         if config.unwrap == "temporal":
-            n_valid, _ = kernels.unwrap_accumulate(
+            n_valid = kernels.unwrap_accumulate(
                 Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k],
                 min_amp2, Fw, config.min_coherence if use_coh else 0.0)
         else:
