@@ -17,7 +17,8 @@ here from the registered images with OpenCV:
    voxels that several pairs agree on (the multi-view consistency that removes outliers), then a
    statistical outlier removal on k-nearest-neighbour distances (``scipy.spatial.cKDTree``).
    Points keep the mean grey level of the images; normals come from a local PCA, oriented
-   towards the cameras that saw them.
+   towards the cameras that saw them, and each point is projected onto that local plane
+   (one moving-least-squares step), which divides the stereo noise by about sqrt(k).
 
 Pixel convention: COLMAP's (pixel centre at +0.5) is used outside; OpenCV's (centre at 0) only
 inside, by shifting the principal point by 0.5 px.
@@ -61,7 +62,8 @@ class DenseOptions:
     min_support: int = 2  # observations (pair pixels) a voxel neighbourhood needs to be kept
     outlier_k: int = 12  # neighbours of the statistical outlier removal
     outlier_std: float = 2.5  # points farther than mean + this * std of the k-NN distances are dropped
-    normal_k: int = 20  # neighbours of the PCA normals
+    normal_k: int = 24  # neighbours of the PCA normals (and of the smoothing)
+    smooth_passes: int = 2  # projections of each point onto its neighbours' plane (0: off; 2 measured best on the ball)
     stride: int = 1  # use every stride-th pixel of a disparity map (1: all)
 
 
@@ -447,17 +449,40 @@ def remove_statistical_outliers(points: np.ndarray, k: int, std_ratio: float) ->
     return md <= md.mean() + std_ratio * md.std()
 
 
-def estimate_normals(points: np.ndarray, view_dir: np.ndarray, k: int = 20) -> np.ndarray:
-    """(N, 3) unit normals by PCA of the k nearest neighbours, turned towards ``view_dir``."""
+def estimate_normals(
+    points: np.ndarray, view_dir: np.ndarray, k: int = 20, *, smooth: bool = False, chunk: int = 200_000
+) -> tuple[np.ndarray, np.ndarray] | np.ndarray:
+    """Unit normals by PCA of the k nearest neighbours, turned towards ``view_dir``.
+
+    With ``smooth`` each point is also projected onto its neighbourhood's best-fit plane (a
+    one-step moving-least-squares projection): the stereo noise along the normal drops by
+    about sqrt(k) while the points stay where they are along the surface; the plane's bias
+    on a curved surface is a^2 / (8 R) for a neighbourhood of radius a (0.1 um for the ball).
+
+    Returns
+    -------
+    normals (N, 3), or (points (N, 3), normals (N, 3)) with ``smooth``.
+    """
     tree = cKDTree(points)
-    _, idx = tree.query(points, k=min(k, len(points)), workers=-1)
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb)
-    _, vecs = np.linalg.eigh(cov)
-    n = vecs[:, :, 0]
-    flip = np.sum(n * view_dir, axis=1) < 0
-    n[flip] *= -1
-    return n
+    k = min(k, len(points))
+    normals = np.empty_like(points)
+    out = points.copy() if smooth else None
+    for a in range(0, len(points), chunk):
+        b = min(len(points), a + chunk)
+        _, idx = tree.query(points[a:b], k=k, workers=-1)
+        nbp = points[idx]
+        cen = nbp.mean(axis=1, keepdims=True)
+        nb = nbp - cen
+        cov = np.einsum("nki,nkj->nij", nb, nb)
+        _, vecs = np.linalg.eigh(cov)
+        n = vecs[:, :, 0]
+        flip = np.sum(n * view_dir[a:b], axis=1) < 0
+        n[flip] *= -1
+        normals[a:b] = n
+        if smooth:
+            off = np.sum((points[a:b] - cen[:, 0]) * n, axis=1)
+            out[a:b] = points[a:b] - off[:, None] * n
+    return (out, normals) if smooth else normals
 
 
 def dense_cloud(
@@ -510,7 +535,14 @@ def dense_cloud(
     if len(pts):
         m = remove_statistical_outliers(pts, options.outlier_k, options.outlier_std)
         pts, grey, view, support = pts[m], grey[m], view[m], support[m]
-    normals = estimate_normals(pts, view, options.normal_k) if len(pts) > 3 else np.zeros_like(pts)
+    if len(pts) > options.normal_k:
+        normals = view
+        for _ in range(options.smooth_passes):
+            pts, normals = estimate_normals(pts, normals, options.normal_k, smooth=True)
+        if options.smooth_passes == 0:
+            normals = estimate_normals(pts, view, options.normal_k)
+    else:
+        normals = np.zeros_like(pts)
     prog(1.0, f"dense cloud: {len(pts)} points from {used} pairs")
     return {
         "points": pts,
