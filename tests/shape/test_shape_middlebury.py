@@ -14,7 +14,10 @@ from espi3d.shape.validate import align_cameras, load_middlebury
 
 # Middlebury's sparse rings are not in ring order in their file names (latitude flips), and
 # 16 views are cheap: match every pair.
-OPTIONS = SfmOptions(matching="exhaustive", abs_pose_min_num_inliers=15, init_min_num_inliers=50)
+# 640x480 photographs: SIFT on the 2x upsampled image (first octave -1) finds enough features.
+OPTIONS = SfmOptions(
+    matching="exhaustive", first_octave=-1, max_num_features=8192, abs_pose_min_num_inliers=15, init_min_num_inliers=50
+)
 
 
 def test_temple_cameras_match_ground_truth(middlebury_temple, tmp_path):
