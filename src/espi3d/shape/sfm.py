@@ -13,6 +13,25 @@ camera is matched with every image of the other (linear in the number of positio
 offset with the most verified inliers is used for all positions, with ``cross_window`` positions
 either side.
 
+Lens model (measured on the default rig, ball, 80 images 1280x1024, whose true lenses are OPENCV
+with 11-14 px principal-point offsets; the same SfM model refined by a global bundle adjustment
+with the candidate model, cameras then put in the world by the GCPs):
+
+=================  =================  ============  ==========  ============
+model              principal point    centre error  focal err   GCP reproj.
+=================  =================  ============  ==========  ============
+SIMPLE_RADIAL      fixed (centre)     0.11-0.70 mm  <= 0.22 %   0.042 px
+SIMPLE_RADIAL      refined            0.53-0.69 mm  <= 0.24 %   0.029 px
+RADIAL             refined            1.2-1.5 mm    <= 0.59 %   0.029 px
+OPENCV             refined            3.2-3.3 mm    <= 1.26 %   0.029 px
+=================  =================  ============  ==========  ============
+
+With a 7 deg half field of view the extra terms trade against focal length and distance (the
+OPENCV fit also bent the sparse ball by +119 um), so the default is SIMPLE_RADIAL with the
+principal point fixed, as the paper's VisualSFM (one radial coefficient). The fixed principal
+point is absorbed by the pose (rotation errors 0.14-0.19 deg), which leaves the projection of
+the GCPs at the measuring position at 0.05 px.
+
 COLMAP's own log goes to a file (its stderr is redirected there while it runs); the mapper's
 callbacks drive the ``progress`` callback.
 """
