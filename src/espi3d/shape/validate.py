@@ -60,10 +60,13 @@ def _dist_primitive(kind: str, p: list[float], X: np.ndarray) -> np.ndarray:
         rho = np.hypot(x - ax, y - ay)
         rc = np.clip(rho, r_in, r_out)
         return np.hypot(rho - rc, z - zd)
+    if kind == "rect":
+        zr, hx, hy = p
+        return np.sqrt(np.maximum(np.abs(x) - hx, 0) ** 2 + np.maximum(np.abs(y) - hy, 0) ** 2 + (z - zr) ** 2)
     raise ValueError(f"no distance for primitive kind {kind!r}")
 
 
-def cad_distance(points_mm: np.ndarray, rig: dict) -> np.ndarray:
+def cad_distance(points_mm: np.ndarray, rig: dict, *, specimen: bool = True) -> np.ndarray:
     """(N,) unsigned distance (mm) of points to the specimen's analytic surface.
 
     Parameters
@@ -71,11 +74,13 @@ def cad_distance(points_mm: np.ndarray, rig: dict) -> np.ndarray:
     points_mm : (N, 3) ndarray, world frame
     rig : dict
         Parsed ``truth/rig.json`` (``specimen.primitives``).
+    specimen : bool
+        False: the distance to the rest of the scene (mount, plate) instead.
     """
     X = np.asarray(points_mm, float)
     d = np.full(len(X), np.inf)
     for prim in rig["specimen"]["primitives"]:
-        if prim["specimen"]:
+        if bool(prim["specimen"]) == specimen:
             d = np.minimum(d, _dist_primitive(prim["kind"], prim["params"], X))
     return d
 
@@ -119,19 +124,20 @@ def cloud_metrics(
     """Table 1 of the paper for a cloud (or mesh vertices) against the specimen's CAD.
 
     The specimen is segmented as the paper did in CloudCompare: points within the specimen's
-    height range and within ``gate_mm`` of the CAD (the mount and the plate are not the
-    specimen); the number left out is reported.
+    height range, within ``gate_mm`` of the CAD and nearer to it than to the mount or the
+    plate (those are not the specimen); the number left out is reported.
     """
     X = np.asarray(points_mm, float)
     zlo, zhi = _specimen_z_range(rig)
     d = cad_distance(X, rig)
     seg = (X[:, 2] >= zlo - 0.05) & (X[:, 2] <= zhi + gate_mm) & (d < gate_mm)
+    seg &= d < cad_distance(X, rig, specimen=False)
     Xs, ds = X[seg], d[seg]
     size, what = specimen_size_mm(rig)
     out = {
         "n_points": int(len(Xs)),
         "n_points_excluded": int(len(X) - len(Xs)),
-        "segmentation": f"z in specimen range and distance to CAD < {gate_mm} mm",
+        "segmentation": f"z in specimen range, distance to CAD < {gate_mm} mm and nearer to it than to the mount/plate",
     }
     if len(Xs) == 0:
         return out | {"neighbours_1mm": 0.0, "mu_abs_um": None, "sigma_um": None, "e_mu_pct": None, "e_sigma_pct": None}
