@@ -44,7 +44,6 @@ def main(argv=None) -> int:
 
     from espi3d.experiment import load_experiment
     from espi3d.shape import ShapeConfig, run_shape
-    from espi3d.shape.cli import nearest_marker_to_first_camera
     from espi3d.shape.sfm import SfmImage, SfmOptions, run_sfm
 
     work = Path(tempfile.mkdtemp(prefix="bench-shape-"))
@@ -75,8 +74,6 @@ def main(argv=None) -> int:
             base[matching] = {"seconds": time.perf_counter() - t0, "error": str(exc)}
 
     cfg = ShapeConfig()
-    if exp.truth_dir is not None:
-        cfg = ShapeConfig(marker_nearest_first_camera=nearest_marker_to_first_camera(exp.root))
     t0 = time.perf_counter()
     out = run_shape(exp, work / "results", cfg, overwrite=True)
     total = time.perf_counter() - t0

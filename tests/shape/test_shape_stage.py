@@ -65,11 +65,10 @@ def test_shape_end_to_end_small_ball(small_ball, tmp_path):
     from espi3d.camera import load_cameras
     from espi3d.experiment import load_experiment
     from espi3d.shape import ShapeConfig, run_shape
-    from espi3d.shape.cli import nearest_marker_to_first_camera
     from espi3d.shape.validate import validate_experiment
 
     exp = load_experiment(small_ball)
-    cfg = ShapeConfig(marker_nearest_first_camera=nearest_marker_to_first_camera(small_ball))
+    cfg = ShapeConfig()  # the rig's asymmetric marker layout identifies the markers
     out = run_shape(exp, tmp_path / "results", cfg)
     for name in ("points.ply", "mesh.ply", "summary.json", "colmap.log"):
         assert (out / name).exists()

@@ -97,19 +97,6 @@ def run_cli(args) -> int:
     return 0
 
 
-def nearest_marker_to_first_camera(exp_root: Path) -> str:
-    """From the truth of a simulated experiment: the marker nearest to the first camera."""
-    import numpy as np
-
-    from ..camera import load_cameras
-    from ..experiment import load_experiment
-
-    exp = load_experiment(exp_root)
-    cams = load_cameras(exp.root / "truth" / "cameras.json")
-    c = cams[exp.camera_names[0]].center_mm
-    return min(exp.gcp_mm, key=lambda k: float(np.linalg.norm(exp.gcp_mm[k] - c)))
-
-
 def validate(specimen: str = "ball", *, small: bool = False, experiment: Path | None = None, config=None, work: Path | None = None) -> dict:
     """Simulate (unless ``experiment``), reconstruct and compare with the truth."""
     from ..experiment import load_experiment
@@ -125,14 +112,13 @@ def validate(specimen: str = "ball", *, small: bool = False, experiment: Path | 
         simulate(experiment, RigConfig.preset(specimen, small=small, states=2), force=True)
     exp = load_experiment(experiment)
     cfg = config or ShapeConfig()
-    if cfg.marker_nearest_first_camera is None:
-        # The rig's marker layout is a square: name the marker nearest the first camera (from
-        # the rig's truth, as a lab would from its set-up), see the report of the GCP step.
-        cfg = dataclasses.replace(cfg, marker_nearest_first_camera=nearest_marker_to_first_camera(exp.root))
     results = Path(tempfile.mkdtemp(prefix="results-", dir=work)) if work else exp.results_dir
     run_shape(exp, results, cfg, overwrite=True)
     out = validate_experiment(exp.root, results)
-    out["marker_identity"] = f"{cfg.marker_nearest_first_camera} nearest to the first camera (from the rig truth: symmetric layout)"
+    out["marker_identity"] = (
+        "layout match" if cfg.marker_nearest_first_camera is None
+        else f"{cfg.marker_nearest_first_camera} named nearest to the first camera"
+    )
     return out
 
 
