@@ -11,10 +11,17 @@ deformed states 1..S-1 — the reference state 0 is zero by construction and lef
 
 * ``coverage_pct`` / ``coverage_4_pct`` / ``coverage_3_pct``: *area-weighted* share of the
   reconstructed specimen surface (the mesh's vertices within ``max_dist_mm`` of the truth
-  surface; vertex areas, a third of each adjacent triangle) whose vertices have a tuple of
+  surface *and* not beyond its edge, see below; vertex areas, a third of each adjacent triangle) whose vertices have a tuple of
   >= 3 / >= 4 / exactly 3 cameras (``*_vertex_pct``: the same as vertex shares;
   ``coverage_all_pct``: over the whole mesh, plate included; ``off_truth_area_pct``: the mesh
   area farther than ``max_dist_mm`` from the specimen);
+* "beyond the edge": a mesh may continue past the specimen's rim onto the clamp or the plate,
+  whose surface touches the rim; such vertices are within ``max_dist_mm`` of the truth's rim
+  points but not over the truth surface. The truth's rim points are those whose 12 nearest
+  neighbours leave an angular gap > 150 deg in their tangent plane; a vertex whose nearest
+  truth point is a rim point is past the edge when it lies more than ``edge_tol`` truth
+  spacings outward of it in the tangent plane, or farther than one spacing from it (a flange
+  leaving the rim at an angle is off partly along the normal). ``n_vertices_beyond_edge`` / ``beyond_edge_area_pct`` report them;
 * ``rms_normal_nm``: RMS of the error along the surface normal (out-of-plane);
 * ``rms_inplane_nm``: RMS length of the error's in-plane (tangential) part, both in-plane
   components together (``rms_inplane_component_nm`` = that / sqrt 2, per component);
@@ -95,7 +102,44 @@ def interpolate_truth(
     return u, n, dist[:, 0]
 
 
-def _truth_at(exp, points: np.ndarray, n_states: int):
+def _rim_points(tree, truth_points: np.ndarray, truth_normals: np.ndarray, k: int = 12):
+    """Rim of a sampled surface: (T,) bool and (T, 3) outward unit directions in the tangent plane.
+
+    A truth point is on the rim when its ``k`` nearest neighbours, seen in its tangent plane,
+    leave an angular gap wider than 150 deg (inside a sampled surface they surround it).
+    """
+    _, idx = tree.query(truth_points, k=k + 1)
+    n = truth_normals
+    off = truth_points[idx[:, 1:]] - truth_points[:, None, :]
+    off -= np.einsum("tkj,tj->tk", off, n)[..., None] * n[:, None, :]
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t1 = np.cross(n, a)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    ang = np.sort(np.arctan2(np.einsum("tkj,tj->tk", off, t2), np.einsum("tkj,tj->tk", off, t1)), axis=1)
+    gaps = np.diff(np.concatenate([ang, ang[:, :1] + 2 * np.pi], axis=1), axis=1)
+    rim = gaps.max(axis=1) > np.deg2rad(150.0)
+    out = -off.mean(axis=1)
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+    return rim, out
+
+
+def _over_surface(truth_points: np.ndarray, truth_normals: np.ndarray, points: np.ndarray,
+                  edge_tol: float = 0.5) -> np.ndarray:
+    """(N,) bool: the point lies over the sampled truth surface, not past its edge (see module doc)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(truth_points)
+    spacing = float(np.median(tree.query(truth_points[:: max(len(truth_points) // 20000, 1)], k=2)[0][:, 1]))
+    rim, outward = _rim_points(tree, truth_points, truth_normals)
+    dist, nearest = tree.query(points)
+    past = np.einsum("ij,ij->i", points - truth_points[nearest], outward[nearest])
+    # a surface leaving the rim at an angle (a clamp flange) is off partly along the normal, which
+    # the outward offset does not see: next to the rim the vertex must also be within a spacing
+    return ~(rim[nearest] & ((past > edge_tol * spacing) | (dist > spacing)))
+
+
+def _truth_at(exp, points: np.ndarray, n_states: int, edge_tol: float = 0.5):
     import h5py
 
     tdir = exp.truth_dir
@@ -126,7 +170,8 @@ def _truth_at(exp, points: np.ndarray, n_states: int):
         if u is None:
             u, normals, dist = interpolate_truth(tp, tn, f["u_nm"][...].astype(np.float64), points)
             method = "local linear fit on truth/displacement.h5"
-    return u, normals, dist, method
+        over = _over_surface(tp, tn, points, edge_tol)
+    return u, normals, dist, method, over
 
 
 def _rms(x) -> float:
@@ -135,7 +180,7 @@ def _rms(x) -> float:
     return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
 
 
-def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5) -> dict:
+def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5) -> dict:
     """Compare ``results/displacement.h5`` with the truth of a simulated experiment.
 
     Parameters
@@ -147,6 +192,9 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5) 
     max_dist_mm : float, optional
         Vertices farther than this from the truth surface are left out of the error figures
         (their count is reported).
+    edge_tol : float, optional
+        Vertices whose 8 nearest truth points are centred more than this many truth spacings
+        away in the tangent plane are past the specimen's edge (clamp, plate) and left out too.
 
     Returns
     -------
@@ -167,8 +215,9 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5) 
         areas = f["vertex_area_mm2"][...] if "vertex_area_mm2" in f else None
         consistency = json.loads(f.attrs.get("consistency_json", "{}"))
     n_s, n_p, _ = u.shape
-    ut, nrm, dist, method = _truth_at(exp, pts, n_s)
-    near = dist <= max_dist_mm
+    ut, nrm, dist, method, over = _truth_at(exp, pts, n_s, edge_tol)
+    beyond = (dist <= max_dist_mm) & ~over
+    near = (dist <= max_dist_mm) & over
 
     from .matching import coverage
 
@@ -227,6 +276,9 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5) 
         "n_states": int(n_s),
         "n_vertices": int(n_p),
         "n_vertices_off_truth": int((~near).sum()),
+        "n_vertices_beyond_edge": int(beyond.sum()),
+        "beyond_edge_area_pct": (float(100 * areas[beyond].sum() / areas.sum())
+                                 if areas is not None and areas.sum() > 0 else None),
         "coverage_weighting": "area",
         "coverage_pct": cov["coverage_pct"],
         "coverage_4_pct": cov["coverage_4_pct"],

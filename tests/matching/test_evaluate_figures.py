@@ -13,9 +13,9 @@ from espi3d.evaluate import evaluate, interpolate_truth
 
 
 def _truth_samples(spacing_mm=0.1):
-    """Points on the analytic cap at about ``spacing_mm`` (the rig's truth density)."""
+    """Points on the analytic cap at about ``spacing_mm`` (the rig's truth density), the rim ring included."""
     pts = []
-    for th in np.arange(0.0, THETA_MAX + 1e-9, spacing_mm / R_MM):
+    for th in np.linspace(0.0, THETA_MAX, int(np.ceil(THETA_MAX * R_MM / spacing_mm)) + 1):
         n_phi = max(1, int(np.ceil(2 * np.pi * R_MM * np.sin(th) / spacing_mm)))
         ph = np.arange(n_phi) * 2 * np.pi / n_phi
         pts.append(np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.full(n_phi, np.cos(th))], 1))
@@ -115,3 +115,27 @@ def test_cli_commands_are_registered(capsys, tmp_path):
     assert main(["evaluate", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and err.count("\n") == 1
+
+
+def test_mesh_past_the_specimen_edge_is_not_specimen_surface():
+    from espi3d.evaluate import _over_surface
+
+    tp, tn = _truth_samples(0.1)
+    rng = np.random.default_rng(3)
+    # points on the cap between the samples, up to one spacing from the rim, and points on the
+    # last sampled ring between its samples: over the surface
+    th = rng.uniform(0.0, THETA_MAX - 0.1 / R_MM, 3000)
+    ph = rng.uniform(0.0, 2 * np.pi, 3000)
+    dirs = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
+    inside = CENTER + R_MM * dirs
+    th_rim = np.arccos(np.min(tn[:, 2]))  # the last sampled ring
+    rim = CENTER + R_MM * np.stack([np.sin(th_rim) * np.cos(ph), np.sin(th_rim) * np.sin(ph),
+                                    np.full(3000, np.cos(th_rim))], 1)
+    assert _over_surface(tp, tn, inside).all()
+    assert _over_surface(tp, tn, rim).mean() > 0.99
+    # a flange in the rim's plane, 0.15-0.5 mm outside it (a clamp touching the specimen): within
+    # 0.5 mm of the truth, but no part of the specimen. The cap meets it at 60 deg, so its offset in
+    # the cap's tangent plane is half its distance past the rim: past ~1 spacing (0.1 mm) it is out
+    ring = np.sin(th_rim) * R_MM + rng.uniform(0.15, 0.5, 3000)
+    flange = np.stack([ring * np.cos(ph), ring * np.sin(ph), np.full(3000, R_MM * np.cos(th_rim))], 1) + CENTER
+    assert not _over_surface(tp, tn, flange).any()
