@@ -78,6 +78,7 @@ class DisplacementConfig:
     border_px: float = 1.0  # vertices closer than this to the image border are not matched
     jump_rad: float = math.pi  # neighbouring pixels differing by more are never interpolated across
     max_condition: float = 50.0  # tuples whose sensitivity matrix has a larger condition number are rejected
+    max_chi2_per_dof: float = 25.0  # a 4-tuple whose cameras disagree more (chi2/dof vs the calibrated noise; 5 sigma for 1 dof) gets no displacement in that state
     noise_model: str = "uniform"  # "uniform": noise_rad per camera and state; "modulation": also x median(m)/m
     interp_noise: str = "correlated"  # "correlated" (filtered phase: bilinear keeps the noise) or "white"
     noise_source: str = "auto"  # "auto": per-state noise scale measured by the 4-tuple residuals (else noise_rad); "phase": noise_rad only
@@ -481,7 +482,8 @@ def run_displacement(
         ``faces`` (M, 3), ``u_nm`` (S, N, 3) f4 (NaN where no tuple), ``sigma_nm`` (S, N, 3) f4,
         ``tuple_size`` (N,) u1, ``matched`` (K, N) u1, ``pixels_xy`` (K, N, 2) f4, ``condition``
         (N,) f4, ``residual_chi2`` (S, N) f4, ``residual_dof`` (S, N) i1, ``residual_ratio`` (S,)
-        (vs ``noise_rad``), ``residual_coherence`` (S,), ``noise_scale`` (S,),
+        (vs ``noise_rad``), ``residual_coherence`` (S,), ``noise_scale`` (S,), ``rejected_inconsistent`` (S,)
+        (vertices whose 4-tuple disagreed beyond ``max_chi2_per_dof``: NaN in that state),
         ``vertex_area_mm2`` (N,), ``time_s`` (S,), ``iop_mmhg`` (S,); attributes ``wavelength_nm``,
         ``phase_sign``, ``camera_names``, ``units_json``, ``coverage_json``, ``consistency_json``,
         ``consistency_ok``, ``config_json``, ``version``, ``complete``.
@@ -654,6 +656,7 @@ def run_displacement(
                 ratios = np.full(n_s, np.nan)
                 coherence = np.full(n_s, np.nan)
                 noise_scale = np.ones(n_s)
+                rejected = np.zeros(n_s, dtype=np.int64)
                 mean_un = []
                 for s0 in range(0, n_s, cs):
                     s1 = min(s0 + cs, n_s)
@@ -681,6 +684,16 @@ def run_displacement(
                                 chi2[b] /= c * c
                             if cell_of is not None:
                                 su[b] *= _local_inflation(cell_of, n_cells, chi2[b], dof[b])[:, None]
+                        if config.max_chi2_per_dof > 0:
+                            # one camera's phase is off by far more than the noise (a phase error at a
+                            # sharp feature, a vertex off the true surface seen at a grazing angle): with
+                            # one redundant equation the culprit cannot be told apart, so the vertex is
+                            # left without a displacement in this state rather than given a wrong one
+                            with np.errstate(invalid="ignore", divide="ignore"):
+                                bad = (dof[b] > 0) & (chi2[b] / np.maximum(dof[b], 1) > config.max_chi2_per_dof)
+                            u[b, bad] = np.nan
+                            su[b, bad] = np.nan
+                            rejected[s] = int(bad.sum())
                     du[s0:s1] = u.astype(np.float32)
                     dsg[s0:s1] = su.astype(np.float32)
                     dchi[s0:s1] = chi2.astype(np.float32)
@@ -691,6 +704,11 @@ def run_displacement(
                 out["residual_ratio"] = ratios.astype(np.float32)
                 out["residual_coherence"] = coherence.astype(np.float32)
                 out["noise_scale"] = noise_scale.astype(np.float32)
+                out["rejected_inconsistent"] = rejected.astype(np.int32)
+                if rejected.any():
+                    log.info("%d vertex-states left without displacement: their 4-tuple disagrees by chi2/dof > %g "
+                             "(at most %d vertices in one state)", rejected.sum(), config.max_chi2_per_dof,
+                             rejected.max())
                 if config.noise_source == "auto" and np.any(noise_scale[1:] != 1.0):
                     log.info("4-tuple residuals put the phase noise at %.2f-%.2f x the phase stage's noise_rad",
                              np.min(noise_scale[1:]), np.max(noise_scale[1:]))

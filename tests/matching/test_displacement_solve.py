@@ -257,3 +257,41 @@ def test_modulation_noise_model_scales_sigma(scene, tmp_path):
     assert np.median(sg[left & ok]) / np.median(sg[right & ok]) == pytest.approx(2.0, rel=0.15)
     with pytest.raises(ValueError, match="noise_model"):
         DisplacementConfig(noise_model="bogus")
+
+
+def test_grossly_inconsistent_4_tuples_get_no_displacement(scene, tmp_path):
+    """One camera's phase off by 2.5 rad in a patch (a phase error at a feature): those vertices are
+    rejected in that state instead of given a displacement ~100 nm wrong; elsewhere nothing is."""
+    import dataclasses
+
+    import h5py
+    from matching_scene import write_stage_inputs
+
+    from espi3d.displacement import run_displacement
+
+    phase = [p.copy() for p in scene.phase]
+    h, w = phase[0].shape[1:]
+    r0, c0 = h // 2 - 15, w // 2 - 15
+    phase[0][-1, r0:r0 + 30, c0:c0 + 30] += 2.5
+    sc = dataclasses.replace(scene, phase=phase)
+    exp = write_stage_inputs(sc, tmp_path)
+    run_displacement(exp, exp.results_dir)
+    with h5py.File(exp.results_dir / "displacement.h5", "r") as f:
+        u = f["u_nm"][-1]
+        u_prev = f["u_nm"][-2]
+        xy = f["pixels_xy"][0]
+        tsize = f["tuple_size"][...]
+        rejected = f["rejected_inconsistent"][...]
+        matched = f["matched"][...].astype(bool)
+    # vertices of 4-tuples sampling the patch well inside its border (bilinear support inside)
+    inpatch = ((xy[:, 0] > c0 + 2) & (xy[:, 0] < c0 + 28) & (xy[:, 1] > r0 + 2) & (xy[:, 1] < r0 + 28)
+               & matched[0] & (tsize == 4))
+    assert inpatch.sum() >= 5
+    assert np.isnan(u[inpatch]).all()
+    assert rejected[-1] >= inpatch.sum()
+    # pure noise (0.05 rad) is never that inconsistent: no rejection in the other states
+    assert rejected[:-1].sum() == 0
+    # outside the patch's support the state loses (almost) no vertex more than the previous one
+    near = ((xy[:, 0] > c0 - 3) & (xy[:, 0] < c0 + 33) & (xy[:, 1] > r0 - 3) & (xy[:, 1] < r0 + 33))
+    out = (tsize >= 3) & ~near
+    assert np.isnan(u[out, 0]).sum() <= np.isnan(u_prev[out, 0]).sum() + 2
