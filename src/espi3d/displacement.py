@@ -31,6 +31,12 @@ A *global* sign or scale error (``phase_sign``, ``phase_step_rad`` sign, ``wavel
 ``d`` for all cameras alike and is invisible to residuals (``E (c u) = c d``): those are checked
 against the phase files' attributes and, for an inflation test, against the sign of the normal
 displacement as the pressure rises.
+
+Outliers: a 4-tuple whose calibrated ``chi2 / dof`` exceeds ``max_chi2_per_dof`` (25: 5 sigma for
+one degree of freedom) has one phase far off (a phase error at a sharp feature, or a vertex off
+the true surface seen at a grazing angle, so that the cameras sample different surface points).
+With one redundant equation the faulty camera cannot be identified, so the vertex gets NaN in
+that state (counted in ``rejected_inconsistent``); 3-tuples have no such check.
 """
 
 from __future__ import annotations
