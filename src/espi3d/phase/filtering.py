@@ -33,6 +33,7 @@ __all__ = [
     "filter_phase",
     "wff_filter",
     "estimate_noise",
+    "noise_from_sums",
 ]
 
 FILTER_METHODS = ("none", "box", "gauss", "wff")
@@ -254,8 +255,7 @@ def estimate_noise(
     float
         Estimated standard deviation of the filtered phase, rad (NaN if no valid pixel).
     """
-    w_eff = 1 if method == "none" else int(window)
-    big = int(big) if big else (w_eff + 2 if w_eff > 1 else 7)
+    big = _noise_box(window, method, big)
     from .kernels import noise_samples
 
     s2, n = noise_samples(
@@ -263,9 +263,39 @@ def estimate_noise(
         np.ascontiguousarray(filtered_re, np.float32), np.ascontiguousarray(filtered_im, np.float32),
         np.ascontiguousarray(valid, np.uint8), big, int(stride),
     )
+    return noise_from_sums(s2, n, window=window, method=method, big=big)
+
+
+def _noise_box(window: int, method: str, big: int | None = None) -> int:
+    """Side of the larger box of the noise estimate, px."""
+    w_eff = 1 if method == "none" else int(window)
+    return int(big) if big else (w_eff + 2 if w_eff > 1 else 7)
+
+
+def noise_from_sums(sum_d2: float, n: int, *, window: int, method: str = "box", big: int | None = None) -> float:
+    """Finish :func:`estimate_noise` from its sample sums.
+
+    Parameters
+    ----------
+    sum_d2 : float
+        Sum of the squared wrapped differences ``phi_w - phi_W`` over the samples, rad^2
+        (:func:`espi3d.phase.kernels.noise_samples`, or the fused kernel
+        :func:`espi3d.phase.kernels.fused_box_map`).
+    n : int
+        Number of samples.
+    window, method, big
+        As in :func:`estimate_noise`.
+
+    Returns
+    -------
+    float
+        Estimated standard deviation of the filtered phase, rad (NaN if ``n == 0``).
+    """
     if n == 0:
         return float("nan")
-    var = s2 / n
+    w_eff = 1 if method == "none" else int(window)
+    big = _noise_box(window, method, big)
+    var = sum_d2 / n
     if w_eff > 1:
         if method == "gauss":
             # Gaussian with sigma = w/4 has the noise-equivalent area of a box of side w*sqrt(pi)/2.
