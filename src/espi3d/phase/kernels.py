@@ -32,6 +32,7 @@ __all__ = [
     "unwrap_accumulate",
     "noise_samples",
     "speckle_signature",
+    "fused_box_map",
 ]
 
 # No 'nnan'/'ninf': NaN is written for invalid pixels and must survive.
@@ -175,114 +176,99 @@ def _signature_row(srow, sr, sm, sig):
     sig[2] += rr
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference4(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt, sig_ref, sig_mask):
-    f0 = frames[0]
-    f1 = frames[1]
-    f2 = frames[2]
-    f3 = frames[3]
-    c0, c1, c2, c3 = cos_d[0], cos_d[1], cos_d[2], cos_d[3]
-    s0, s1, s2, s3 = msin_d[0], msin_d[1], msin_d[2], msin_d[3]
-    sat = np.float32(sat_level)
-    dark = np.float32(dark_level) * np.float32(4)
-    h, w = Xr.shape
-    acc = 0.0
-    srow = np.empty(w, np.float32)
-    sig = np.zeros(3)
-    for i in range(h):
-        row = np.float32(0.0)
-        a0 = f0[i]
-        a1 = f1[i]
-        a2 = f2[i]
-        a3 = f3[i]
-        xr_ = Xr[i]
-        yr_ = Yr[i]
-        ok_ = ref_ok[i]
-        cr = Cre[i]
-        ci = Cim[i]
-        bd = bad[i]
-        wr = Wt[i]
+@nb.njit(inline="always", fastmath=_FM)
+def _diff_pixel(x, y, sm, mx, xr, yr, okr, sat, dark, wmode):
+    """``c = z_cur conj(z_ref)`` of one pixel scaled to its weight: (re, im, bad, weight).
+
+    ``x, y``: current phasor; ``sm``, ``mx``: sum and maximum of its frames; ``xr, yr, okr``:
+    the reference phasor and validity.
+    """
+    re = x * xr + y * yr
+    im = y * xr - x * yr
+    ok = (okr != 0) & (mx < sat) & (sm >= dark)
+    t = math.sqrt(re * re + im * im)
+    sc = _weight(t, wmode)
+    cre = re * sc if ok else np.float32(0.0)
+    cim = im * sc if ok else np.float32(0.0)
+    bad = np.uint8(0) if ok else np.uint8(1)
+    wt = t * sc if ok else np.float32(0.0)
+    return cre, cim, bad, wt
+
+
+@nb.njit(inline="always", fastmath=_FM)
+def _diff_row4(f0, f1, f2, f3, c, s, xr_, yr_, ok_, sat, dark, wmode, cr, ci, bd, wr, srow):
+    """One row of the four-step difference (steps unrolled) into the rows ``cr, ci, bd, wr``
+    of ``Cre, Cim, bad, Wt`` (:func:`phasor_difference`) and ``srow`` (the frame sum); returns
+    the row's sum of weights (float32)."""
+    w = xr_.shape[0]
+    c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
+    s0, s1, s2, s3 = s[0], s[1], s[2], s[3]
+    row = np.float32(0.0)
+    for j in range(w):
+        v0 = np.float32(f0[j])
+        v1 = np.float32(f1[j])
+        v2 = np.float32(f2[j])
+        v3 = np.float32(f3[j])
+        x = v0 * c0 + v1 * c1 + v2 * c2 + v3 * c3
+        y = v0 * s0 + v1 * s1 + v2 * s2 + v3 * s3
+        sm = v0 + v1 + v2 + v3
+        srow[j] = sm
+        mx = max(max(v0, v1), max(v2, v3))
+        cr[j], ci[j], bd[j], wt = _diff_pixel(x, y, sm, mx, xr_[j], yr_[j], ok_[j], sat, dark, wmode)
+        wr[j] = wt
+        row += wt
+    return row
+
+
+@nb.njit(inline="always", fastmath=_FM)
+def _diff_row_n(frames, i, c, s, xr_, yr_, ok_, sat, dark, wmode, cr, ci, bd, wr, x, y, srow, mx):
+    """Row ``i`` of the difference for any number of steps, as :func:`_diff_row4`
+    (``x, y, mx``: scratch rows)."""
+    n = frames.shape[0]
+    w = xr_.shape[0]
+    for j in range(w):
+        x[j] = np.float32(0.0)
+        y[j] = np.float32(0.0)
+        srow[j] = np.float32(0.0)
+        mx[j] = np.float32(0.0)
+    for k in range(n):
+        a = frames[k, i]
+        ck = c[k]
+        sk = s[k]
         for j in range(w):
-            v0 = np.float32(a0[j])
-            v1 = np.float32(a1[j])
-            v2 = np.float32(a2[j])
-            v3 = np.float32(a3[j])
-            x = v0 * c0 + v1 * c1 + v2 * c2 + v3 * c3
-            y = v0 * s0 + v1 * s1 + v2 * s2 + v3 * s3
-            s = v0 + v1 + v2 + v3
-            srow[j] = s
-            mx = max(max(v0, v1), max(v2, v3))
-            xr = xr_[j]
-            yr = yr_[j]
-            re = x * xr + y * yr
-            im = y * xr - x * yr
-            ok = (ok_[j] != 0) & (mx < sat) & (s >= dark)
-            t = math.sqrt(re * re + im * im)
-            sc = _weight(t, wmode)
-            cr[j] = re * sc if ok else np.float32(0.0)
-            ci[j] = im * sc if ok else np.float32(0.0)
-            bd[j] = np.uint8(0) if ok else np.uint8(1)
-            wt = t * sc if ok else np.float32(0.0)
-            wr[j] = wt
-            row += wt
-        acc += row
-        if i % 4 == 0:
-            _signature_row(srow, sig_ref[i // 4], sig_mask[i // 4], sig)
-    return acc, sig[0], sig[1], sig[2]
+            v = np.float32(a[j])
+            x[j] += v * ck
+            y[j] += v * sk
+            srow[j] += v
+            mx[j] = max(mx[j], v)
+    row = np.float32(0.0)
+    for j in range(w):
+        cr[j], ci[j], bd[j], wt = _diff_pixel(x[j], y[j], srow[j], mx[j], xr_[j], yr_[j], ok_[j], sat, dark, wmode)
+        wr[j] = wt
+        row += wt
+    return row
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _difference_n(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt, sig_ref, sig_mask):
+def _difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, wmode, Wt, sig_ref, sig_mask):
     n, h, w = frames.shape
     sat = np.float32(sat_level)
     dark = np.float32(dark_level) * np.float32(n)
     x = np.empty(w, np.float32)
     y = np.empty(w, np.float32)
-    s = np.empty(w, np.float32)
     mx = np.empty(w, np.float32)
+    srow = np.empty(w, np.float32)
     sig = np.zeros(3)
     acc = 0.0
     for i in range(h):
-        for j in range(w):
-            x[j] = np.float32(0.0)
-            y[j] = np.float32(0.0)
-            s[j] = np.float32(0.0)
-            mx[j] = np.float32(0.0)
-        for k in range(n):
-            a = frames[k, i]
-            c = cos_d[k]
-            sn = msin_d[k]
-            for j in range(w):
-                v = np.float32(a[j])
-                x[j] += v * c
-                y[j] += v * sn
-                s[j] += v
-                mx[j] = max(mx[j], v)
-        row = np.float32(0.0)
-        xr_ = Xr[i]
-        yr_ = Yr[i]
-        ok_ = ref_ok[i]
-        cr = Cre[i]
-        ci = Cim[i]
-        bd = bad[i]
-        wr = Wt[i]
-        for j in range(w):
-            xr = xr_[j]
-            yr = yr_[j]
-            re = x[j] * xr + y[j] * yr
-            im = y[j] * xr - x[j] * yr
-            ok = (ok_[j] != 0) & (mx[j] < sat) & (s[j] >= dark)
-            t = math.sqrt(re * re + im * im)
-            sc = _weight(t, wmode)
-            cr[j] = re * sc if ok else np.float32(0.0)
-            ci[j] = im * sc if ok else np.float32(0.0)
-            bd[j] = np.uint8(0) if ok else np.uint8(1)
-            wt = t * sc if ok else np.float32(0.0)
-            wr[j] = wt
-            row += wt
-        acc += row
+        if n == 4:
+            acc += _diff_row4(frames[0, i], frames[1, i], frames[2, i], frames[3, i], cos_d, msin_d, Xr[i], Yr[i],
+                              ref_ok[i], sat, dark, wmode, Cre[i], Cim[i], bad[i], Wt[i], srow)
+        else:
+            acc += _diff_row_n(frames, i, cos_d, msin_d, Xr[i], Yr[i], ref_ok[i], sat, dark, wmode, Cre[i], Cim[i],
+                               bad[i], Wt[i], x, y, srow, mx)
         if i % 4 == 0:
-            _signature_row(s, sig_ref[i // 4], sig_mask[i // 4], sig)
+            _signature_row(srow, sig_ref[i // 4], sig_mask[i // 4], sig)
     return acc, sig[0], sig[1], sig[2]
 
 
@@ -339,9 +325,39 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
         signature = (np.zeros((h4, Cre.shape[1] - 1), np.float32), np.zeros((h4, Cre.shape[1] - 1), np.uint8))
     args = (frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, Cre, Cim, bad, modes[wp], weights,
             signature[0], signature[1])
-    if frames.shape[0] == 4:
-        return _difference4(*args)
-    return _difference_n(*args)
+    return _difference(*args)
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _unwrap_row(fre, fim, fw, bd, al, pv, ac, op, om, thr, cmin):
+    """One row of :func:`unwrap_accumulate`; returns its valid count.
+
+    A function of its own (not inlined): inside the fused kernel's loop nest LLVM did not
+    vectorise this loop (5x slower).
+    """
+    nan = np.float32(np.nan)
+    cnt = np.int32(0)
+    for j in range(fre.shape[0]):
+        re = fre[j]
+        im = fim[j]
+        a2 = re * re + im * im
+        cf = cmin * fw[j]
+        live = (al[j] != 0) & (a2 >= cf * cf)
+        al[j] = np.uint8(1) if live else np.uint8(0)
+        ok = live & (bd[j] == 0) & (a2 > thr)
+        d = atan2_poly(im, re)
+        p = pv[j]
+        inc = d - p
+        inc = inc - _TWO_PI if inc > _PI else inc
+        inc = inc + _TWO_PI if inc < -_PI else inc
+        u0 = ac[j]
+        u = u0 + inc
+        ac[j] = u if ok else u0
+        pv[j] = d if ok else p
+        op[j] = u if ok else nan
+        om[j] = np.uint8(1) if ok else np.uint8(0)
+        cnt += np.int32(1) if ok else np.int32(0)
+    return cnt
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
@@ -383,42 +399,12 @@ def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, mi
     n_valid : int
     """
     h, w = Fre.shape
-    nan = np.float32(np.nan)
     thr = np.float32(min_amp2)
     cmin = np.float32(min_coherence)
     n_valid = 0
     for i in range(h):
-        cnt = 0
-        fre = Fre[i]
-        fim = Fim[i]
-        bd = bad[i]
-        al = alive[i]
-        pv = prev[i]
-        ac = accum[i]
-        op = out_phase[i]
-        om = out_mask[i]
-        fw = Fw[i]
-        for j in range(w):
-            re = fre[j]
-            im = fim[j]
-            a2 = re * re + im * im
-            coh_ok = a2 >= (cmin * fw[j]) * (cmin * fw[j])
-            live = (al[j] != 0) & coh_ok
-            al[j] = np.uint8(1) if live else np.uint8(0)
-            ok = live & (bd[j] == 0) & (a2 > thr)
-            d = atan2_poly(im, re)
-            p = pv[j]
-            inc = d - p
-            inc = inc - _TWO_PI if inc > _PI else inc
-            inc = inc + _TWO_PI if inc < -_PI else inc
-            a = ac[j]
-            u = a + inc
-            ac[j] = u if ok else a
-            pv[j] = d if ok else p
-            op[j] = u if ok else nan
-            om[j] = np.uint8(1) if ok else np.uint8(0)
-            cnt += 1 if ok else 0
-        n_valid += cnt
+        n_valid += _unwrap_row(Fre[i], Fim[i], Fw[i], bad[i], alive[i], prev[i], accum[i], out_phase[i], out_mask[i],
+                               thr, cmin)
     return n_valid
 
 
@@ -485,3 +471,218 @@ def speckle_signature(frames, valid):
     sig = np.ascontiguousarray(srows[:, 1:] - srows[:, :-1])
     v = np.asarray(valid)[::4].astype(bool)
     return sig, np.ascontiguousarray((v[:, 1:] & v[:, :-1]).astype(np.uint8))
+
+
+# --------------------------------------------------------------------------- fused box map
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _box_row(ring, t0, win, v, f, o):
+    """Unnormalised ``win`` x ``win`` box sum of one row from a ring of zero-padded rows.
+
+    ``v`` (padded width) gets the vertical sum of ring rows ``t0 .. t0 + win - 1`` (row ``t``
+    in slot ``t % len(ring)``), ``f`` (image width) its horizontal sums ``v[o + j .. o + j +
+    win - 1]``. One plane per call keeps each loop's aliasing checks few enough for LLVM to
+    vectorise them; the default 5 px window sums in one pass per direction (twice as fast as
+    a pass per row).
+    """
+    nring, wp = ring.shape
+    w = f.shape[0]
+    if win == 5:
+        a0 = ring[t0 % nring]
+        a1 = ring[(t0 + 1) % nring]
+        a2 = ring[(t0 + 2) % nring]
+        a3 = ring[(t0 + 3) % nring]
+        a4 = ring[(t0 + 4) % nring]
+        for j in range(wp):
+            v[j] = ((a0[j] + a1[j]) + (a2[j] + a3[j])) + a4[j]
+        b0 = v[o:]
+        b1 = v[o + 1:]
+        b2 = v[o + 2:]
+        b3 = v[o + 3:]
+        b4 = v[o + 4:]
+        for j in range(w):
+            f[j] = ((b0[j] + b1[j]) + (b2[j] + b3[j])) + b4[j]
+        return
+    a = ring[t0 % nring]
+    for j in range(wp):
+        v[j] = a[j]
+    for q in range(1, win):
+        a = ring[(t0 + q) % nring]
+        for j in range(wp):
+            v[j] += a[j]
+    a = v[o:]
+    for j in range(w):
+        f[j] = a[j]
+    for q in range(1, win):
+        a = v[o + q:]
+        for j in range(w):
+            f[j] += a[j]
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
+               alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride):
+    n, h, w = frames.shape
+    r = win // 2
+    R = r + 1  # half side of the noise estimate's box (win + 2)
+    nring = 2 * R + 1
+    pad = R
+    wp = w + 2 * pad
+    # Ring of the difference rows t - R .. t + R, zero-padded by R columns on both sides
+    # (BORDER_CONSTANT: no data outside the image).
+    ring_re = np.zeros((nring, wp), np.float32)
+    ring_im = np.zeros((nring, wp), np.float32)
+    ring_w = np.zeros((nring, wp), np.float32)
+    vre = np.empty(wp, np.float32)
+    vim = np.empty(wp, np.float32)
+    vw = np.empty(wp, np.float32)
+    fre = np.empty(w, np.float32)
+    fim = np.empty(w, np.float32)
+    fw = np.empty(w, np.float32)
+    srow = np.empty(w, np.float32)
+    xs = np.empty(w, np.float32)
+    ys = np.empty(w, np.float32)
+    mxs = np.empty(w, np.float32)
+    bdrow = np.empty(w, np.uint8)  # unused: filtered maps are valid by their window
+    nobad = np.zeros(w, np.uint8)
+    sat = np.float32(sat_level)
+    dark = np.float32(dark_level) * np.float32(n)
+    thr = np.float32(min_amp2)
+    cmin = np.float32(min_coherence)
+    sig = np.zeros(3)
+    acc = 0.0
+    n_valid = 0
+    s2 = 0.0
+    n_noise = 0
+    # Rows -R .. -1 are the zero rows of the ring as allocated; rows 0 .. R - 1 come first.
+    for t in range(0, R + h):
+        # difference row t (zero past the last row) into its ring slot
+        if t < h:
+            sl = t % nring
+            # slices, not offsets: a non-negative loop index keeps the loops vectorised
+            cr = ring_re[sl, pad:]
+            ci = ring_im[sl, pad:]
+            wr = ring_w[sl, pad:]
+            if n == 4:
+                row = _diff_row4(frames[0, t], frames[1, t], frames[2, t], frames[3, t], cos_d, msin_d, Xr[t], Yr[t],
+                                 ref_ok[t], sat, dark, wmode, cr, ci, bdrow, wr, srow)
+            else:
+                row = _diff_row_n(frames, t, cos_d, msin_d, Xr[t], Yr[t], ref_ok[t], sat, dark, wmode, cr, ci,
+                                  bdrow, wr, xs, ys, srow, mxs)
+            acc += row
+            if t % 4 == 0:
+                _signature_row(srow, sig_ref[t // 4], sig_mask[t // 4], sig)
+        else:
+            sl = t % nring
+            for j in range(wp):
+                ring_re[sl, j] = np.float32(0.0)
+                ring_im[sl, j] = np.float32(0.0)
+                ring_w[sl, j] = np.float32(0.0)
+        i = t - R  # the output row: rows i - R .. i + R are in the ring
+        if i < 0:
+            continue
+        # box sums of the window rows i - r .. i + r (direct sums: no running-sum drift)
+        _box_row(ring_re, i - r, win, vre, fre, pad - r)
+        _box_row(ring_im, i - r, win, vim, fim, pad - r)
+        _box_row(ring_w, i - r, win, vw, fw, pad - r)
+        # unwrap_accumulate with no bad pixels (filtered maps are valid by their window)
+        om = out_mask[i]
+        cnt = _unwrap_row(fre, fim, fw, nobad, alive[i], prev[i], accum[i], out_phase[i], om, thr, cmin)
+        n_valid += cnt
+        # noise_samples: (win + 2)^2 box of the unfiltered field against the filtered phasor
+        if i >= R and i < h - R and (i - R) % stride == 0:
+            lo = (i - R) % nring
+            hi = (i + R) % nring
+            for j in range(R, w - R, stride):
+                if om[j] == 0:
+                    continue
+                br = np.float32(0.0)
+                bi = np.float32(0.0)
+                for q in range(pad + j - R, pad + j + R + 1):
+                    br += vre[q] + ring_re[lo, q] + ring_re[hi, q]
+                    bi += vim[q] + ring_im[lo, q] + ring_im[hi, q]
+                fr = fre[j]
+                fi = fim[j]
+                dn = atan2_poly(fi * br - fr * bi, fr * br + fi * bi)
+                s2 += dn * dn
+                n_noise += 1
+    return acc, sig[0], sig[1], sig[2], n_valid, s2, n_noise
+
+
+def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, weight_power, signature, window,
+                  alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, noise_stride):
+    """One classic box-filtered map in one pass: difference, box filter, temporal unwrapping,
+    speckle correlation and noise sums.
+
+    The same result as :func:`phasor_difference`, three unnormalised ``window`` x ``window``
+    ``cv2.boxFilter`` calls (``BORDER_CONSTANT``) of ``Cre``, ``Cim`` and the weights,
+    :func:`unwrap_accumulate` without bad pixels (filtered maps are valid by their window) and
+    :func:`noise_samples` with the ``window + 2`` box, to float32 rounding of the sums.
+
+    Why fused: the chain is memory-bound. At 1280x1024 it moves about 120 MB of (H, W) planes
+    per map (the difference writes four planes, each box filter reads one and writes one,
+    the unwrapping reads four and updates four, the noise pass reads four again), of which
+    about 47 MB are essential (the 5 MB of 8-bit frames, the reference phasor and validity,
+    alive/prev/accum read and written, the phase and mask written). Here the complex
+    difference and the weights live only in a ring of ``window + 3`` rows and their vertical
+    sums (about 0.1 MB, in L2 cache); the box sums are direct (not running) sums, so they do
+    not drift.
+
+    Parameters
+    ----------
+    frames : (N, H, W) uint8 or uint16
+        Frames of the current state (or window), C-contiguous rows; a four-step fast path
+        unrolls the steps, other N use the general form.
+    cos_d, msin_d : (N,) float32
+        ``cos d_h`` and ``-sin d_h`` of the frames, in the order given.
+    Xr, Yr : (H, W) float32
+        Reference phasor.
+    ref_ok : (H, W) uint8
+        1 where the reference pixel is valid.
+    sat_level, dark_level : float
+        Saturation level (any frame) and under-exposure level (mean of the frames), grey levels.
+    weight_power : {1, 0.5, 0.25, 0}
+        Filter weight ``|c| ** weight_power`` (see :func:`phasor_difference`).
+    signature : tuple of (ceil(H/4), W-1) float32 and uint8 arrays
+        Reference speckle signature and its mask (:func:`speckle_signature`).
+    window : int
+        Box side, px (odd, >= 1).
+    alive, prev, accum, out_phase, out_mask
+        As in :func:`unwrap_accumulate` (``alive``, ``prev`` and ``accum`` updated in place;
+        ``out_phase`` in rad, NaN where invalid).
+    min_amp2 : float
+        Squared filtered amplitude below which a pixel is invalid.
+    min_coherence : float
+        Local fringe coherence below which a pixel is dropped for good (0 = no test).
+    noise_stride : int
+        Row/column stride of the noise samples, px.
+
+    Returns
+    -------
+    sum_w : float
+        Sum of the weights over the pixels kept.
+    sig_dot, sig_cc, sig_rr : float
+        Speckle correlation sums (as :func:`phasor_difference`).
+    n_valid : int
+        Valid pixels of the map.
+    sum_d2 : float
+        Sum of the squared noise-sample differences, rad^2 (as :func:`noise_samples`).
+    n_noise : int
+        Number of noise samples.
+    """
+    wp = float(weight_power)
+    modes = {1.0: 0, 0.0: 1, 0.25: 2, 0.5: 3}
+    if wp not in modes:
+        raise ValueError(f"weight_power must be one of {sorted(modes)}, got {weight_power}")
+    window = int(window)
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window must be odd and >= 1, got {window}")
+    stride = int(noise_stride)
+    if stride < 1:
+        raise ValueError(f"noise_stride must be >= 1, got {noise_stride}")
+    h, w = Xr.shape
+    if frames.shape[1:] != (h, w):
+        raise ValueError(f"frames {frames.shape} do not match the reference's shape {(h, w)}")
+    return _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, modes[wp], signature[0],
+                      signature[1], window, alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride)
