@@ -65,7 +65,7 @@ import numpy as np
 
 from ..errors import StageError
 from . import kernels
-from .filtering import FILTER_METHODS, estimate_noise, filter_phasor
+from .filtering import FILTER_METHODS, estimate_noise, filter_phasor, noise_from_sums
 from .retrieval import saturation_level, step_weights
 from .unwrap import SPATIAL_METHODS, unwrap_spatial
 
@@ -295,6 +295,7 @@ def phase_camera(
     time_s: np.ndarray | None = None,
     frame_rate_hz: float | None = None,
     progress: Callable[[float, str], None] | None = None,
+    _fused: bool = True,
 ) -> Path:
     """Process the frames of one camera into ``out_path`` (the schema of the module docstring).
 
@@ -313,6 +314,9 @@ def phase_camera(
         State times (recorded; in sliding mode interpolated per frame).
     frame_rate_hz : float, optional
         Frame rate, for the per-frame times of sliding mode.
+    _fused : bool
+        Private (tests): False forces the unfused kernel chain where the fused one
+        (:func:`~espi3d.phase.kernels.fused_box_map`) would run; the results are the same.
 
     Returns
     -------
@@ -449,6 +453,8 @@ def phase_camera(
     Wt = np.empty((H, W), np.float32)
     use_coh = config.filter in ("box", "gauss") and config.min_coherence > 0 and config.window > 1
     fast_box = config.filter == "box" and config.passes == 1 and config.window > 1
+    # One pass per map, no full-size intermediate planes (kernels.fused_box_map).
+    fused = _fused and fast_box and config.unwrap == "temporal"
     kbox = (int(config.window),) * 2
     Fre_buf = np.empty((H, W), np.float32)
     Fim_buf = np.empty((H, W), np.float32)
@@ -477,6 +483,14 @@ def phase_camera(
         """Difference, filter, unwrap map m into out_phase[k], out_mask[k]; returns (corr, noise, n_valid)."""
         nonlocal spatial_prev
         wr, wi = _weights_for(m if sliding else 0, N, w_re, w_im)
+        if fused:
+            _, sdot, scc, srr, n_valid, s2, n_noise = kernels.fused_box_map(
+                frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, config.weight_power,
+                (ref.sig, ref.sig_mask), config.window, alive, prev, accum, out_phase[k], out_mask[k], min_amp2,
+                config.min_coherence if use_coh else 0.0, config.noise_stride)
+            g = sdot / math.sqrt(scc * srr) if scc * srr > 0 else 0.0
+            sig = noise_from_sums(s2, n_noise, window=config.window, method=config.filter) if n_valid else float("nan")
+            return float(g), sig, n_valid
         _, sdot, scc, srr = kernels.phasor_difference(
             frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad, config.weight_power, Wt,
             (ref.sig, ref.sig_mask))

@@ -1,0 +1,165 @@
+"""The fused one-pass box map (kernels.fused_box_map) against the unfused kernel chain."""
+
+import math
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from espi3d.phase import PhaseConfig, kernels, phase_camera
+from espi3d.phase.filtering import estimate_noise, noise_from_sums
+from espi3d.phase.retrieval import step_weights
+from espi3d.phase.synthetic import SpeckleSimulator
+
+STEP = -math.pi / 2
+
+
+def _bump(h, w, peak):
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    return peak * np.exp(-((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / (2 * (0.3 * w) ** 2))
+
+
+def _scene(h, w, n_steps, dtype=np.uint8, seed=0, n_states=4):
+    """Speckle frames of a reference and a few loaded states, with a dark (no object) region,
+    saturated speckles, a dead reference block and a reference invalid along the image edges."""
+    step = STEP if n_steps == 4 else 2 * math.pi / n_steps
+    obj = np.ones((h, w), bool)
+    obj[h // 3:h // 3 + 9, w // 4:w // 4 + 13] = False  # no object light: no fringes
+    grey = 40.0 if dtype == np.uint8 else 40.0 * 16
+    sim = SpeckleSimulator((h, w), n_steps=n_steps, phase_step_rad=step, reference_grey=grey,
+                           object_grey=grey * 0.6, noise_grey=1.5, object_mask=obj, dtype=dtype, seed=seed)
+    stack = sim.stack(np.stack([_bump(h, w, 1.2 * s) for s in range(n_states)]))
+    sat = float(np.iinfo(dtype).max)
+    rng = np.random.default_rng(seed + 1)
+    hot = rng.random((h, w)) < 0.01
+    stack[1:, 0][:, hot] = np.iinfo(dtype).max  # saturated pixels in the loaded states
+    w_re, w_im, w_a = step_weights(n_steps, step, with_mean=True)
+    X = np.empty((h, w), np.float32)
+    Y = np.empty_like(X)
+    A = np.empty_like(X)
+    flags = np.empty((h, w), np.uint8)
+    kernels.state_phasor(stack[0], w_re, w_im, w_a, sat, 2.0, X, Y, A, flags)
+    ok = ((flags == 0) & (np.hypot(X, Y) > 0.15 * A)).astype(np.uint8)
+    ok[2 * h // 3:2 * h // 3 + 6, w // 2:w // 2 + 30] = 0  # dead block in the reference
+    ok[:, :2] = 0
+    ok[-1, :] = 0
+    return stack, w_re, w_im, X, Y, ok, sat, kernels.speckle_signature(stack[0], ok), float(np.median(np.hypot(X, Y)))
+
+
+def _old_chain(frames, wr, wi, X, Y, ok, sat, dark, wpow, sig, win, state, min_amp2, cmin, stride):
+    """The unfused chain of the stage: difference planes, three box filters, unwrap, noise."""
+    alive, prev, accum, op, om = state
+    h, w = X.shape
+    Cre, Cim, Wt = (np.empty((h, w), np.float32) for _ in range(3))
+    bad = np.empty((h, w), np.uint8)
+    sw, sd, sc, sr = kernels.phasor_difference(frames, wr, wi, X, Y, ok, sat, dark, Cre, Cim, bad, wpow, Wt, sig)
+    box = (lambda a: cv2.boxFilter(a, -1, (win, win), normalize=False, borderType=cv2.BORDER_CONSTANT))
+    Fre, Fim, Fw = box(Cre), box(Cim), box(Wt)
+    nv = kernels.unwrap_accumulate(Fre, Fim, np.zeros((h, w), np.uint8), alive, prev, accum, op, om, min_amp2, Fw, cmin)
+    s2, n = kernels.noise_samples(Cre, Cim, Fre, Fim, om, win + 2, stride)
+    sig_old = estimate_noise(Cre, Cim, Fre, Fim, om, window=win, method="box", stride=stride) if n else float("nan")
+    return (sw, sd, sc, sr, nv, s2, n), sig_old
+
+
+def _state(ok):
+    h, w = ok.shape
+    return [ok.copy(), np.zeros((h, w), np.float32), np.zeros((h, w), np.float32), np.empty((h, w), np.float32),
+            np.empty((h, w), np.uint8)]
+
+
+def _compare(shape, n_steps, win, wpow, cmin, dtype, amp_frac, stride=4, seed=0):
+    """Run both paths over the loaded states of a scene; return the fraction of mask pixels
+    that differ (alive or output mask) over all maps."""
+    h, w = shape
+    stack, wr, wi, X, Y, ok, sat, sig, typ = _scene(h, w, n_steps, dtype, seed)
+    min_amp2 = (amp_frac * typ) ** 2
+    old, new = _state(ok), _state(ok)
+    n_diff = 0
+    for s in range(1, len(stack)):
+        a, sig_old = _old_chain(stack[s], wr, wi, X, Y, ok, sat, 2.0, wpow, sig, win, old, min_amp2, cmin, stride)
+        b = kernels.fused_box_map(stack[s], wr, wi, X, Y, ok, sat, 2.0, wpow, sig, win, *new, min_amp2, cmin, stride)
+        both = (old[4] != 0) & (new[4] != 0)
+        n_diff += int(np.sum(old[4] != new[4])) + int(np.sum(old[0] != new[0]))
+        assert both.sum() > 0.5 * ok.sum()
+        # float32 box sums in another order than OpenCV's (double running sums): ~1e-7 rad
+        np.testing.assert_allclose(new[3][both], old[3][both], rtol=0, atol=1e-4)
+        assert np.all(np.isnan(new[3][new[4] == 0]))
+        np.testing.assert_allclose(new[2][both], old[2][both], rtol=0, atol=1e-4)  # accum, rad
+        np.testing.assert_allclose(new[1][both], old[1][both], rtol=0, atol=1e-4)  # prev, rad
+        np.testing.assert_allclose(b[0], a[0], rtol=1e-5)  # sum of weights (float32 row sums)
+        np.testing.assert_allclose(b[1:4], a[1:4], rtol=1e-6)  # speckle signature sums, same order
+        assert abs(b[4] - a[4]) <= 1e-5 * h * w + 2  # n_valid: only threshold ties may differ
+        if n_diff == 0:
+            assert b[4] == a[4] and b[6] == a[6]
+            np.testing.assert_allclose(b[5], a[5], rtol=1e-4)  # sum of squared noise samples, rad^2
+        # the stage's noise estimate from the fused sums
+        np.testing.assert_allclose(noise_from_sums(b[5], b[6], window=win, method="box"), sig_old, rtol=1e-3)
+    return n_diff / (h * w * (len(stack) - 1))
+
+
+@pytest.mark.parametrize("n_steps,win,wpow,dtype", [
+    (4, 5, 0.25, np.uint8),   # the default configuration
+    (4, 3, 1.0, np.uint8),    # generic window path
+    (4, 7, 0.0, np.uint16),   # unit phasors, 16-bit frames
+    (5, 5, 0.5, np.uint8),    # the N-step form
+    (3, 9, 0.25, np.uint16),
+])
+def test_fused_map_matches_the_kernel_chain(n_steps, win, wpow, dtype):
+    # odd sizes: the borders (zero padding) are not aligned to anything
+    frac = _compare((61, 83), n_steps, win, wpow, cmin=0.5, dtype=dtype, amp_frac=1e-6, seed=n_steps + win)
+    assert frac <= 1e-5 * 50  # a handful of pixels at exact coherence/amplitude ties at most
+
+
+def test_fused_map_masks_equal_without_threshold_ties():
+    # No coherence test and a far amplitude threshold: no pixel sits near a threshold, so the
+    # masks must be identical (and then so are n_valid and the noise sample counts).
+    frac = _compare((64, 96), 4, 5, 0.25, cmin=0.0, dtype=np.uint8, amp_frac=1e-6, seed=7)
+    assert frac == 0
+
+
+def test_fused_map_on_a_full_size_row_has_few_tie_pixels():
+    # 1280 px rows as on the rig; many pixels near the coherence threshold.
+    frac = _compare((48, 1280), 4, 5, 0.25, cmin=0.5, dtype=np.uint8, amp_frac=1e-6, stride=8, seed=3)
+    assert frac <= 1e-5
+
+
+def test_fused_map_rejects_bad_arguments():
+    stack, wr, wi, X, Y, ok, sat, sig, _ = _scene(20, 24, 4)
+    st = _state(ok)
+    with pytest.raises(ValueError, match="odd"):
+        kernels.fused_box_map(stack[1], wr, wi, X, Y, ok, sat, 2.0, 0.25, sig, 4, *st, 0.0, 0.5, 4)
+    with pytest.raises(ValueError, match="weight_power"):
+        kernels.fused_box_map(stack[1], wr, wi, X, Y, ok, sat, 2.0, 0.3, sig, 5, *st, 0.0, 0.5, 4)
+    with pytest.raises(ValueError, match="shape"):
+        kernels.fused_box_map(stack[1][:, :10], wr, wi, X, Y, ok, sat, 2.0, 0.25, sig, 5, *st, 0.0, 0.5, 4)
+
+
+def _rig_stack(S=14, shape=(72, 100), seed=11):
+    h, w = shape
+    rho = np.ones(S)
+    rho[5:] = 0.95  # speckle decorrelation: the reference is refreshed (one_map runs twice)
+    sim = SpeckleSimulator(shape, seed=seed, noise_grey=2.0)
+    return sim.stack(np.stack([_bump(h, w, 1.5 * s) for s in range(S)]).astype(np.float32), decorrelation=rho)
+
+
+@pytest.mark.parametrize("mode", ["classic", "sliding"])
+def test_phase_camera_fused_gives_the_same_file(tmp_path, mode):
+    frames = _rig_stack(S=14 if mode == "classic" else 5)
+    cfg = PhaseConfig(mode=mode, chunk_states=3)
+    kw = dict(camera="c", phase_step_rad=STEP, phase_sign=-1, wavelength_nm=532.0)
+    pf = phase_camera(frames, tmp_path / "fused" / "c.h5", cfg, **kw)
+    po = phase_camera(frames, tmp_path / "old" / "c.h5", cfg, **kw, _fused=False)
+    with h5py.File(pf) as a, h5py.File(po) as b:
+        assert sorted(a.keys()) == sorted(b.keys())
+        assert dict(a.attrs) == dict(b.attrs)  # config_json, warnings, ... unchanged
+        if mode == "classic":
+            assert len(a["refresh_states"]) > 0  # the refresh path was exercised
+        ma, mb = a["mask"][:], b["mask"][:]
+        assert np.mean(ma != mb) <= 1e-5  # threshold ties only
+        both = (ma != 0) & (mb != 0)
+        np.testing.assert_allclose(a["phase_rad"][:][both], b["phase_rad"][:][both], rtol=0, atol=1e-4)  # rad
+        for k in ("modulation", "mean_intensity", "refresh_states", "reference_state", "time_s"):
+            np.testing.assert_array_equal(a[k][:], b[k][:], err_msg=k)
+        for k in ("noise_rad", "correlation", "lost_fraction"):
+            np.testing.assert_allclose(a[k][:], b[k][:], rtol=1e-4, atol=1e-6, err_msg=k)
