@@ -625,9 +625,10 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
     the unwrapping reads four and updates four, the noise pass reads four again), of which
     about 47 MB are essential (the 5 MB of 8-bit frames, the reference phasor and validity,
     alive/prev/accum read and written, the phase and mask written). Here the complex
-    difference and the weights live only in a ring of ``window + 3`` rows and their vertical
-    sums (about 0.1 MB, in L2 cache); the box sums are direct (not running) sums, so they do
-    not drift.
+    difference and the weights live only in a ring of ``window + 2`` rows and their vertical
+    sums (about 0.1 MB at 1280 px, in L2 cache); the box sums are direct (not running) sums,
+    so they do not drift. Measured at 1280x1024 on the two-core development machine: about
+    6 ms per map against about 8-9 ms for the chain.
 
     Parameters
     ----------

@@ -4,8 +4,10 @@ Per camera, the states are streamed in chunks: for each state (or, in ``sliding`
 frame) one fused pass forms the complex phase change against the reference
 (:func:`~espi3d.phase.kernels.phasor_difference`), a wrap-respecting filter smooths it, and
 one more pass takes its argument, unwraps it in time and writes the mask
-(:func:`~espi3d.phase.kernels.unwrap_accumulate`). Memory holds one chunk of frames and a few
-(H, W) maps, whatever the number of states.
+(:func:`~espi3d.phase.kernels.unwrap_accumulate`). With the default single box filter and
+temporal unwrapping all of it is one pass over the rows
+(:func:`~espi3d.phase.kernels.fused_box_map`, no full-size intermediate maps). Memory holds
+one chunk of frames and a few (H, W) maps, whatever the number of states.
 
 When the speckle correlation with the reference (``correlation``, below) drops under
 ``PhaseConfig.refresh_correlation`` times its value for the first state after the reference, the reference is refreshed: the previous state becomes
