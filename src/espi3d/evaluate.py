@@ -7,7 +7,11 @@ points in their tangent plane (exact for a linear field; the truth spacing is <=
 surface normal of each vertex is that of the nearest truth point.
 
 Definitions (all over the covered vertices, i.e. those with a displacement, and over the
-deformed states 1..S-1 — the reference state 0 is zero by construction and left out):
+deformed states 1..S-1 — the reference state 0 is zero by construction and left out). Means,
+RMS values and shares are surface integrals: each vertex weighs by its area
+(``vertex_area_mm2``; equal weights when the file has none), so the figures do not depend on
+where a mesh happens to be denser (a truth mesh sampled finer at the pole made a vertex mean of
+|u| 37 % above the surface mean):
 
 * ``coverage_pct`` / ``coverage_4_pct`` / ``coverage_3_pct``: *area-weighted* share of the
   reconstructed specimen surface (the mesh's vertices within ``max_dist_mm`` of the truth
@@ -174,10 +178,13 @@ def _truth_at(exp, points: np.ndarray, n_states: int, edge_tol: float = 0.5):
     return u, normals, dist, method, over
 
 
-def _rms(x) -> float:
+def _rms(x, w=None) -> float:
+    """RMS of the finite values of ``x``, weighted by ``w`` (same shape) when given."""
     x = np.asarray(x, dtype=np.float64)
-    x = x[np.isfinite(x)]
-    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+    w = np.ones_like(x) if w is None else np.broadcast_to(np.asarray(w, dtype=np.float64), x.shape)
+    f = np.isfinite(x)
+    x, w = x[f], w[f]
+    return float(np.sqrt(np.sum(w * x**2) / np.sum(w))) if x.size and np.sum(w) > 0 else float("nan")
 
 
 def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5) -> dict:
@@ -239,6 +246,12 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
     okc = np.broadcast_to(ok[..., None], err.shape) & np.isfinite(sgm)
     within = np.abs(err) <= sgm
     within2 = np.abs(err) <= 2 * sgm
+    # every figure is a surface integral: vertices weigh by their area, so that a mesh denser in
+    # one region (Poisson's octree, a truth mesh sampled finer at the pole) does not tilt the means
+    wv = (np.asarray(areas, np.float64) if areas is not None and np.all(np.isfinite(areas)) and areas.sum() > 0
+          else np.ones(n_p))
+    W = np.broadcast_to(wv[None], ok.shape)
+    Wc = np.broadcast_to(wv[None, :, None], err.shape)
 
     states = []
     worst = 0.0
@@ -248,8 +261,9 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
             states.append({"state": 0, "reference": True})
             continue
         m = ok[s - 1]
-        mean_true = float(np.mean(np.linalg.norm(ut[s][m], axis=1))) if m.any() else float("nan")
-        rabs = _rms(mag[s - 1][m])
+        mean_true = (float(np.average(np.linalg.norm(ut[s][m], axis=1), weights=wv[m]))
+                     if m.any() and wv[m].sum() > 0 else float("nan"))
+        rabs = _rms(mag[s - 1][m], wv[m])
         rel = 100 * rabs / mean_true if mean_true > 0 else float("nan")
         limit = max(0.02 * mean_true, 3.0) if np.isfinite(mean_true) else float("nan")
         passed = bool(rabs <= limit)
@@ -261,9 +275,9 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
             "covered_vertices": int(m.sum()),
             "mean_abs_true_nm": mean_true,
             "rms_abs_nm": rabs,
-            "rms_vector_nm": _rms(vec[s - 1][m]),
-            "rms_normal_nm": _rms(en[s - 1][m]),
-            "rms_inplane_nm": _rms(etn[s - 1][m]),
+            "rms_vector_nm": _rms(vec[s - 1][m], wv[m]),
+            "rms_normal_nm": _rms(en[s - 1][m], wv[m]),
+            "rms_inplane_nm": _rms(etn[s - 1][m], wv[m]),
             "rel_err_pct": rel,
             "limit_nm": limit,
             "pass": passed,
@@ -280,6 +294,7 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         "beyond_edge_area_pct": (float(100 * areas[beyond].sum() / areas.sum())
                                  if areas is not None and areas.sum() > 0 else None),
         "coverage_weighting": "area",
+        "error_weighting": "area" if areas is not None else "vertex",
         "coverage_pct": cov["coverage_pct"],
         "coverage_4_pct": cov["coverage_4_pct"],
         "coverage_3_pct": cov["coverage_3_pct"],
@@ -288,16 +303,16 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         "coverage_3_vertex_pct": covv["coverage_3_pct"],
         "coverage_all_pct": cov_all["coverage_pct"],
         "off_truth_area_pct": off_area,
-        "rms_normal_nm": _rms(en[ok]),
-        "rms_inplane_nm": _rms(etn[ok]),
-        "rms_inplane_component_nm": _rms(etn[ok]) / np.sqrt(2.0),
-        "rms_abs_nm": _rms(mag[ok]),
-        "rms_vector_nm": _rms(vec[ok]),
-        "rms_xyz_nm": [_rms(err[..., c][ok]) for c in range(3)],
+        "rms_normal_nm": _rms(en[ok], W[ok]),
+        "rms_inplane_nm": _rms(etn[ok], W[ok]),
+        "rms_inplane_component_nm": _rms(etn[ok], W[ok]) / np.sqrt(2.0),
+        "rms_abs_nm": _rms(mag[ok], W[ok]),
+        "rms_vector_nm": _rms(vec[ok], W[ok]),
+        "rms_xyz_nm": [_rms(err[..., c][ok], W[ok]) for c in range(3)],
         "worst_state_rel_err_pct": float(worst),
         "all_states_within_limit": bool(all_pass),
-        "sigma_coverage_pct": float(100 * within[okc].mean()) if n_sig else float("nan"),
-        "sigma2_coverage_pct": float(100 * within2[okc].mean()) if n_sig else float("nan"),
+        "sigma_coverage_pct": float(100 * np.average(within[okc], weights=Wc[okc])) if n_sig else float("nan"),
+        "sigma2_coverage_pct": float(100 * np.average(within2[okc], weights=Wc[okc])) if n_sig else float("nan"),
         "median_sigma_nm": [float(np.median(sgm[..., c][okc[..., c]])) if n_sig else float("nan") for c in range(3)],
         "consistency_ok": bool(consistency.get("ok", True)),
         "consistency_flags": consistency.get("flags", []),

@@ -65,15 +65,29 @@ def test_figures_match_a_direct_computation(evaluated):
     err = u - sc.u_true(sc.verts)[1:]
     en = np.einsum("sni,ni->sn", err, sc.normals)
     ok = np.isfinite(en)
-    assert ev["rms_normal_nm"] == pytest.approx(np.sqrt(np.mean(en[ok] ** 2)), rel=0.02)
+    # the figures are surface integrals: area-weighted (the scene's vertex areas differ enough for
+    # a vertex mean to be distinguishable)
+    assert np.std(area) / np.mean(area) > 0.05
+    W = np.broadcast_to(area[None], ok.shape)
+
+    def wrms(x):
+        return np.sqrt(np.sum(W[ok] * x[ok] ** 2) / np.sum(W[ok]))
+
+    assert ev["error_weighting"] == "area"
+    assert ev["rms_normal_nm"] == pytest.approx(wrms(en), rel=0.02)
     et = np.linalg.norm(err - en[..., None] * sc.normals, axis=2)
-    assert ev["rms_inplane_nm"] == pytest.approx(np.sqrt(np.mean(et[ok] ** 2)), rel=0.02)
+    assert ev["rms_inplane_nm"] == pytest.approx(wrms(et), rel=0.02)
     mag = np.linalg.norm(u, axis=2) - np.linalg.norm(sc.u_true(sc.verts)[1:], axis=2)
-    assert ev["rms_abs_nm"] == pytest.approx(np.sqrt(np.mean(mag[ok] ** 2)), rel=0.05)
+    assert ev["rms_abs_nm"] == pytest.approx(wrms(mag), rel=0.05)
+    s_last = ev["states"][-1]
+    m = ok[-1]
+    ut_last = np.linalg.norm(sc.u_true(sc.verts)[-1], axis=1)
+    assert s_last["mean_abs_true_nm"] == pytest.approx(np.average(ut_last[m], weights=area[m]), rel=1e-3)
     assert ev["coverage_pct"] == pytest.approx(100 * area[tsize >= 3].sum() / area.sum())
     assert ev["coverage_pct"] == pytest.approx(ev["coverage_3_pct"] + ev["coverage_4_pct"])
     okc = np.isfinite(err) & np.isfinite(sg)
-    assert ev["sigma_coverage_pct"] == pytest.approx(100 * np.mean(np.abs(err[okc]) <= sg[okc]), abs=1.0)
+    Wc = np.broadcast_to(area[None, :, None], err.shape)
+    assert ev["sigma_coverage_pct"] == pytest.approx(100 * np.average(np.abs(err[okc]) <= sg[okc], weights=Wc[okc]), abs=0.5)
     assert 64 < ev["sigma_coverage_pct"] < 72 and 93 < ev["sigma2_coverage_pct"] < 97.5
     assert ev["truth_method"].startswith("local linear")
     assert ev["n_vertices_off_truth"] == 0
