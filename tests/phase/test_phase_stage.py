@@ -42,7 +42,9 @@ def _errors(path, truth, border=4):
 
 def test_classic_stream_follows_many_fringes_at_the_noise_floor(tmp_path):
     truth, frames = _stack(S=16, rate=2.5)  # 37 rad = 6 fringes at the peak, 2.5 rad per state
-    p = phase_camera(frames, tmp_path / "cam1.h5", PhaseConfig(chunk_states=3), camera="cam1",
+    # 6 fringes over 120 px: a 5-px window resolves them (the default 7 drops the densest part,
+    # see test_dense_fringes_beyond_the_window_are_dropped_not_wrapped)
+    p = phase_camera(frames, tmp_path / "cam1.h5", PhaseConfig(chunk_states=3, window=5), camera="cam1",
                      phase_step_rad=STEP, phase_sign=-1, wavelength_nm=532.0)
     rms, worst, m = _errors(p, truth)
     with h5py.File(p) as f:
@@ -63,6 +65,20 @@ def test_classic_stream_follows_many_fringes_at_the_noise_floor(tmp_path):
     assert np.all(rms[1:] < 0.1), rms
     # the recorded noise estimate follows the true error (within a factor 1.5)
     assert np.all((noise[1:] > rms[1:] / 1.5) & (noise[1:] < rms[1:] * 1.5)), (noise, rms)
+
+
+def test_dense_fringes_beyond_the_window_are_dropped_not_wrapped(tmp_path):
+    # the default window on fringes denser than it resolves: the coherence test drops those
+    # pixels for good instead of letting a slipped 2 pi through
+    truth, frames = _stack(S=16, rate=2.5)
+    p = phase_camera(frames, tmp_path / "c.h5", PhaseConfig(), camera="c", phase_step_rad=STEP)
+    rms, worst, m = _errors(p, truth)
+    assert PhaseConfig().window > 5
+    assert m[-1].mean() < 0.9  # the steep flanks of the bump are lost at the end
+    assert m[-1].mean() > 0.3
+    assert np.all(worst < np.pi)  # and what is kept is right
+    # the window's bias on the fringe curvature grows with the density: 0.10 rad at the end
+    assert np.all(rms[1:] < 0.12), rms
 
 
 def test_reference_refresh_on_decorrelation_keeps_unwrapping(tmp_path):

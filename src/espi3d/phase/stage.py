@@ -88,8 +88,13 @@ class PhaseConfig:
     """'classic': one map per state (N frames); 'sliding': one map per frame (N-frame window)."""
     filter: str = "box"
     """Wrap-respecting filter of the complex phase change: 'none', 'box', 'gauss' or 'wff'."""
-    window: int = 5
-    """Filter window side, px (WFF: block side)."""
+    window: int = 7
+    """Filter window side, px (WFF: block side). 7 measured on the default sclera run with the
+    reconstructed shape (evaluate, area-weighted): RMS |u| error 2.84 nm, worst state 0.86 of its
+    limit; window 5: 3.57 nm, 1.13 (fails); window 9: 2.80 nm, 0.85 for a window 1.65x the area.
+    7 px are 0.29 mm on the rig's specimen (41 um/px at 213 mm), under the 0.35 mm width of
+    its sharpest feature (the ring at the nerve head). Fringes denser than the window resolves
+    are dropped by the coherence test, not wrapped (``tests/phase``); use 5 for them."""
     passes: int = 1
     """Repetitions of the box/gauss filter (2 = triangle window, 3 ~ Gaussian)."""
     wff_threshold: float = 3.0
