@@ -78,7 +78,7 @@ class DisplacementConfig:
     """Options of the matching and displacement stage (defaults fit the paper's rig)."""
 
     min_modulation: float = 0.05  # a camera's phase enters a tuple only where the reference modulation B/A >= this
-    max_view_angle_deg: float = 80.0  # grazing limit: largest angle between normal and view ray
+    max_view_angle_deg: float = 82.0  # grazing limit: largest angle between normal and view ray (default sclera, window 7: 82 -> coverage 94.7 %, RMS |u| 2.94 nm, worst state 0.90 of its limit; 80 -> 93.2 %, 2.84 nm, 0.86)
     normal_smoothing: int = 10  # 1-ring averaging passes on the vertex normals before the grazing test (rough meshes)
     depth_tol_px: float = 2.0  # visibility depth tolerance, in pixel footprints (x (1 + tan view angle))
     border_px: float = 1.0  # vertices closer than this to the image border are not matched

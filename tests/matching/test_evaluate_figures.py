@@ -88,7 +88,7 @@ def test_figures_match_a_direct_computation(evaluated):
     okc = np.isfinite(err) & np.isfinite(sg)
     Wc = np.broadcast_to(area[None, :, None], err.shape)
     assert ev["sigma_coverage_pct"] == pytest.approx(100 * np.average(np.abs(err[okc]) <= sg[okc], weights=Wc[okc]), abs=0.5)
-    assert 64 < ev["sigma_coverage_pct"] < 72 and 93 < ev["sigma2_coverage_pct"] < 97.5
+    assert 64 < ev["sigma_coverage_pct"] < 73 and 93 < ev["sigma2_coverage_pct"] < 97.5
     assert ev["truth_method"].startswith("local linear")
     assert ev["n_vertices_off_truth"] == 0
 
