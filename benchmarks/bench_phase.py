@@ -171,8 +171,12 @@ def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
 # --------------------------------------------------------------------------- NumPy baseline
 
 
-def numpy_baseline(src: Path, out: Path, states: int, window: int = 5) -> float:
+def numpy_baseline(src: Path, out: Path, states: int, window: int | None = None) -> float:
     """The same steps in plain NumPy (+ cv2.boxFilter): returns maps per second."""
+    if window is None:
+        from espi3d.phase import PhaseConfig
+
+        window = PhaseConfig().window  # the stage's own default, so both do the same work
     k = (window, window)
     t0 = time.perf_counter()
     with h5py.File(src, "r") as fin, h5py.File(out, "w") as fout:
