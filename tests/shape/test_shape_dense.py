@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from espi3d.shape.dense import DenseOptions, DenseView, VoxelFusion, estimate_normals, rectify_pair, stereo_pair_points
+from espi3d.shape.dense import (
+    DenseOptions,
+    DenseView,
+    VoxelFusion,
+    discontinuity_mask,
+    estimate_normals,
+    rectify_pair,
+    stereo_pair_points,
+)
 
 
 C_BALL = np.array([0.0, 0.0, -11.95])
@@ -108,3 +116,34 @@ def test_normals_of_a_plane_face_the_viewer():
     p = np.c_[rng.uniform(0, 1, (2000, 2)), np.zeros(2000)]
     n = estimate_normals(p, np.tile([0, 0, 1.0], (2000, 1)), k=12)
     np.testing.assert_allclose(n, np.tile([0, 0, 1.0], (2000, 1)), atol=1e-6)
+
+
+def test_discontinuity_mask_flags_steps_and_unmatched_pixels_only():
+    H, W = 40, 60
+    cols = np.arange(W, dtype=np.float32)
+    disp = np.broadcast_to(20.0 + 0.3 * cols, (H, W)).copy()  # a slanted plane: 0.3 px/px, no jump
+    disp[:, 30:] += 5.0  # an occluding edge between columns 29 and 30
+    valid = np.ones((H, W), bool)
+    valid[5:10, 5:10] = False  # an unmatched blob
+    m = discontinuity_mask(disp, valid, jump_px=1.0, radius_px=2)
+    assert m[:, 27:33].all() and not m[:, 33:].any()  # the two pixels of the step, each grown by 2 px
+    assert not m[:, 12:27].any()  # the slant itself is no discontinuity
+    assert not m[3:12, 3:12].any()  # unmatched pixels count only with invalid=True
+    mi = discontinuity_mask(disp, valid, jump_px=1.0, radius_px=2, invalid=True)
+    # the blob's rim (rows 4-10, its pixels and their valid neighbours) grown by 2 px
+    assert mi[2:13, 5:10].all() and not mi[1, 5] and not mi[13, 8] and not mi[20, 5]
+    assert not mi[20:, 12:27].any()
+
+
+def test_edge_erosion_drops_the_silhouette_mismatches(ball_views):
+    # Against the dark room the ball's silhouette is an occluding edge: SGBM fattens it
+    # (background pixels get the ball's disparity), which the erosion of the default options
+    # removes, so fewer points lie off the sphere than without it.
+    views, c, R = ball_views
+    frac_off = []
+    for erode in (0, DenseOptions().edge_erode_px):
+        pts, _, _ = stereo_pair_points(views[0], views[1], _sphere_samples(c, R), DenseOptions(edge_erode_px=erode))
+        d = np.abs(np.linalg.norm(pts - c, axis=1) - R)
+        frac_off.append(np.mean(d > 0.3))  # mm: > 0.4 px of disparity off the ball
+    assert DenseOptions().edge_erode_px > 0
+    assert frac_off[1] < 0.5 * frac_off[0], frac_off  # measured 0.098 -> 0.030

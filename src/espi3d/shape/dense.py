@@ -11,7 +11,9 @@ here from the registered images with OpenCV:
    one remap per image, the window sized to the sparse points the pair shares.
 3. ``cv2.StereoSGBM`` with a disparity search range set by the sparse points the pair shares;
    its ``disp12MaxDiff`` does the left-right consistency check (SGBM computes the right-image
-   disparity internally), plus OpenCV's speckle filter.
+   disparity internally), plus OpenCV's speckle filter. Pixels within a few pixels of a
+   disparity jump or an unmatched pixel are dropped (:func:`discontinuity_mask`: foreground
+   fattening at occluding edges), then a slant-following sub-pixel refinement.
 4. Triangulation with the rectification's ``Q`` matrix, back to the common frame.
 5. Fusion (:class:`VoxelFusion`): points of all pairs averaged in a voxel grid, keeping only the
    voxels that several pairs agree on (the multi-view consistency that removes outliers), then a
@@ -38,7 +40,7 @@ from ..camera import Camera
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DenseOptions", "DenseView", "select_pairs", "stereo_pair_points", "VoxelFusion", "estimate_normals", "dense_cloud"]
+__all__ = ["DenseOptions", "DenseView", "select_pairs", "stereo_pair_points", "discontinuity_mask", "VoxelFusion", "estimate_normals", "dense_cloud"]
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,13 @@ class DenseOptions:
     normal_k: int = 24  # neighbours of the PCA normals (and of the smoothing)
     smooth_passes: int = 2  # projections of each point onto its neighbours' plane (0: off; 2 measured best on the ball)
     stride: int = 1  # use every stride-th pixel of a disparity map (1: all)
+    edge_jump_px: float = 1.0  # a disparity step larger than this (px) between neighbouring pixels is a depth discontinuity (0.5 measured the same)
+    # Pixels this close (px) to a depth discontinuity or an unmatched pixel are dropped before the
+    # refinement (0: off). Pyramid, full rig, cloud e_mu / e_sigma: 0.100 / 0.158 % off,
+    # 0.064 / 0.075 % at 1, 0.059 / 0.065 % at 2, 0.057 / 0.062 % at 3 (-16 % points);
+    # ball: 0.048 / 0.063 % off, 0.043 / 0.040 % at 2 and at 3. Jumps alone (no edge_invalid) at 2: 0.073 / 0.102 %.
+    edge_erode_px: int = 3
+    edge_invalid: bool = True  # also treat unmatched (occluded, filtered, outside the image) pixels as discontinuities
 
 
 @dataclass(frozen=True)
@@ -189,6 +198,52 @@ def refine_disparity(
         step = np.where(den > 1e-3, -num / np.maximum(den, 1e-3), 0.0)
         d = d + np.clip(step, -0.5, 0.5).astype(np.float32) * m
     return d
+
+
+def discontinuity_mask(disp: np.ndarray, valid: np.ndarray, jump_px: float, radius_px: int, invalid: bool = False) -> np.ndarray:
+    """Pixels near a depth discontinuity of a disparity map (to be left out of the cloud).
+
+    Block matching assigns the pixels beside an occluding edge the foreground's disparity
+    (foreground fattening: the block there is dominated by the foreground's texture), and the
+    slant-following refinement's window then mixes both surfaces, so creases come out rounded
+    by 0.1-0.2 mm and the walls next to them scattered. The surface near such an edge is seen
+    head-on by other pairs of the ring, so dropping a few pixels there loses little coverage
+    and removes most of that error (measured on the pyramid: cloud e_mu 0.100 -> 0.057 %).
+    Where the matcher gave up (occlusions, the left-right check, the speckle filter, the image
+    border) the neighbouring pixels are as suspect as at a measured jump, hence ``invalid``.
+
+    Parameters
+    ----------
+    disp : (H, W) float ndarray
+        Disparities (px).
+    valid : (H, W) bool ndarray
+        Matched pixels.
+    jump_px : float
+        A disparity difference larger than this between 4-neighbours is a discontinuity.
+    radius_px : int
+        Half side (px) of the square neighbourhood flagged around each discontinuity.
+    invalid : bool
+        Also count a valid pixel next to an invalid one as a discontinuity.
+
+    Returns
+    -------
+    (H, W) bool ndarray
+        True within ``radius_px`` of a discontinuity.
+    """
+    v = valid
+    edge = np.zeros(disp.shape, bool)
+    dx = np.abs(np.diff(disp, axis=1)) > jump_px
+    vx = v[:, 1:] & v[:, :-1]
+    ex = dx & vx if not invalid else (dx & vx) | (v[:, 1:] ^ v[:, :-1])
+    edge[:, 1:] |= ex
+    edge[:, :-1] |= ex
+    dy = np.abs(np.diff(disp, axis=0)) > jump_px
+    vy = v[1:] & v[:-1]
+    ey = dy & vy if not invalid else (dy & vy) | (v[1:] ^ v[:-1])
+    edge[1:] |= ey
+    edge[:-1] |= ey
+    k = 2 * int(radius_px) + 1
+    return cv2.dilate(edge.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
 
 
 def rectify_pair(c1: Camera, c2: Camera, sparse_points: np.ndarray, margin_px: float = 24.0, max_scale: float = 1.6):
@@ -318,6 +373,8 @@ def stereo_pair_points(
     )
     disp = sgbm.compute(im1, im2).astype(np.float32) / 16.0
     ok = (disp > min_disp) & valid1
+    if options.edge_erode_px > 0:
+        ok &= ~discontinuity_mask(disp, ok, options.edge_jump_px, options.edge_erode_px, options.edge_invalid)
     if options.refine_iterations > 0:
         disp = refine_disparity(im1, im2, disp, ok, options.refine_window, options.refine_iterations)
     g = im1.astype(np.float32)
@@ -458,6 +515,11 @@ def estimate_normals(
     one-step moving-least-squares projection): the stereo noise along the normal drops by
     about sqrt(k) while the points stay where they are along the surface; the plane's bias
     on a curved surface is a^2 / (8 R) for a neighbourhood of radius a (0.1 um for the ball).
+    At creases the plane rounds the edge, but the stereo had rounded it more (pyramid crease
+    bands: 60 um mean error before, 50 um after smoothing); an edge-preserving variant (the plane
+    of the neighbour with the least surface variation wherever a point's variation exceeds 1.5-3
+    times the median) was measured no better (cloud e_mu 0.059 -> 0.060-0.065 %): with k = 24 at
+    this noise a flat patch's variation (about 0.14) hardly differs from a crease's.
 
     Returns
     -------
