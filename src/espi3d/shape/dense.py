@@ -72,6 +72,7 @@ class DenseOptions:
     # refinement (0: off). Pyramid, full rig, cloud e_mu / e_sigma: 0.100 / 0.158 % off,
     # 0.064 / 0.075 % at 1, 0.059 / 0.065 % at 2, 0.057 / 0.062 % at 3 (-16 % points);
     # ball: 0.048 / 0.063 % off, 0.043 / 0.040 % at 2 and at 3. Jumps alone (no edge_invalid) at 2: 0.073 / 0.102 %.
+    # End to end (validate-shape) at 3: pyramid 0.057 / 0.061 % (mesh 0.044 / 0.050 %), ball 0.044 / 0.040 %.
     edge_erode_px: int = 3
     edge_invalid: bool = True  # also treat unmatched (occluded, filtered, outside the image) pixels as discontinuities
 
