@@ -292,3 +292,24 @@ def test_mapped_hdf5_stack_gives_the_same_maps_as_arrays(tmp_path, mode):
     with h5py.File(a) as fa, h5py.File(b) as fb:
         np.testing.assert_array_equal(fa["phase_rad"][:], fb["phase_rad"][:])
         np.testing.assert_array_equal(fa["mask"][:], fb["mask"][:])
+
+
+def test_maps_written_as_raw_chunks_read_back_exactly(tmp_path):
+    from espi3d.phase.stage import _write_maps
+
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((5, 6, 7)).astype(np.float32)
+    a[1, 2, 3] = np.nan
+    m = (rng.random((5, 6, 7)) > 0.5).astype(np.uint8)
+    with h5py.File(tmp_path / "t.h5", "w") as f:
+        d1 = f.create_dataset("direct", (8, 6, 7), np.float32, chunks=(1, 6, 7))
+        d2 = f.create_dataset("packed", (8, 6, 7), np.float32, chunks=(2, 6, 7), compression="gzip")
+        d3 = f.create_dataset("mask", (8, 6, 7), np.uint8, chunks=(1, 6, 7))
+        _write_maps(d1, 2, a)
+        _write_maps(d2, 2, a)
+        _write_maps(d3, 3, m)
+    with h5py.File(tmp_path / "t.h5", "r") as f:
+        for name in ("direct", "packed"):
+            np.testing.assert_array_equal(f[name][2:7], a)
+            assert np.all(f[name][:2] == 0)
+        np.testing.assert_array_equal(f["mask"][3:8], m)
