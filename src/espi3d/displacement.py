@@ -91,7 +91,7 @@ class DisplacementConfig:
     min_redundant: int = 200  # "auto" calibrates a state's noise only with at least this many 4-tuples
     local_noise_cell_mm: float = 2.0  # "auto" also inflates sigma in cells of this size whose 4-tuples disagree more (0: off)
     coherence_cell_mm: float = 2.0  # cell size of the residual coherence test (several noise correlation lengths)
-    coherence_max: float = 0.5  # flag states whose 4-tuple residuals are spatially coherent beyond this (systematic)
+    coherence_max: float = 0.65  # flag states whose 4-tuple residuals are spatially coherent beyond this (systematic); default sclera, 7 px phase window: correct cameras <= 0.52 (the filter's curvature bias differs between the cameras), two cameras swapped 0.87
     residual_ratio_max: float = 3.0  # flag states whose robust RMS normalised 4-tuple residual exceeds this
     expect_inflation: bool = True  # flag a normal displacement that falls as the pressure rises (sign error)
     strict: bool = False  # raise instead of warning when a consistency check fails

@@ -30,8 +30,9 @@ def test_rig_accuracy(rig_run):
 
     exp, path = rig_run
     ev = evaluate(exp, exp.results_dir)
-    # measured 2026-12-13 on the small sclera (seed 0): coverage 84 %, normal 4.3 nm, in-plane 10.1 nm,
-    # 73 % within 1 sigma (95 % within 2); the limits leave room for other seeds
+    # measured 2026-12-14 on the small sclera (seed 0, 7 px window, 82 deg grazing limit): coverage
+    # 96 %, normal 2.9 nm, in-plane 5.6 nm, 64 % within 1 sigma (90 % within 2); the limits leave
+    # room for other seeds
     assert ev["coverage_pct"] > 80
     assert ev["rms_normal_nm"] < 6.0
     assert ev["rms_inplane_nm"] < 15.0
