@@ -248,8 +248,8 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
     within2 = np.abs(err) <= 2 * sgm
     # every figure is a surface integral: vertices weigh by their area, so that a mesh denser in
     # one region (Poisson's octree, a truth mesh sampled finer at the pole) does not tilt the means
-    wv = (np.asarray(areas, np.float64) if areas is not None and np.all(np.isfinite(areas)) and areas.sum() > 0
-          else np.ones(n_p))
+    area_weighted = areas is not None and bool(np.all(np.isfinite(areas))) and areas.sum() > 0
+    wv = np.asarray(areas, np.float64) if area_weighted else np.ones(n_p)
     W = np.broadcast_to(wv[None], ok.shape)
     Wc = np.broadcast_to(wv[None, :, None], err.shape)
 
@@ -294,7 +294,7 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         "beyond_edge_area_pct": (float(100 * areas[beyond].sum() / areas.sum())
                                  if areas is not None and areas.sum() > 0 else None),
         "coverage_weighting": "area",
-        "error_weighting": "area" if areas is not None else "vertex",
+        "error_weighting": "area" if area_weighted else "vertex",
         "coverage_pct": cov["coverage_pct"],
         "coverage_4_pct": cov["coverage_4_pct"],
         "coverage_3_pct": cov["coverage_3_pct"],
