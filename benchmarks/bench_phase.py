@@ -3,8 +3,13 @@
 The benchmark writes its own experiment-format stacks (``espi/<camera>.h5``, dataset ``frames``
 (S, 4, 1024, 1280) uint8, uncompressed) of synthetic speckle frames to a scratch folder (kept
 between runs, ``--tmp``), then times :func:`espi3d.phase.phase_camera` reading them and writing
-``<camera>.h5`` (retrieval, reference differencing, 5x5 filtering, noise estimate, temporal
+``<camera>.h5`` (retrieval, reference differencing, filtering, noise estimate, temporal
 unwrapping, storage of phase + mask), with the cameras shared by ``--workers`` processes.
+The timed configuration is the stage's real-time one, ``PhaseConfig(spin=False,
+window_choice=0)`` (the 7 px box in one fused pass); ``--spin`` times the default, offline one
+(the oriented window along the fringes, several times slower), ``--window-choice 0.5`` the
+fused box with the window choice (whose cost here covers the whole frame: these frames are
+speckle everywhere, where the rig's specimen fills an eighth of it).
 
 Definitions (printed with ``--json``):
 
@@ -111,7 +116,7 @@ def _worker_init():
     # Warm the imports and load the JIT cache (a tiny run of each mode) before the clock starts.
     import tempfile
 
-    from espi3d.phase import PhaseConfig, phase_camera
+    from espi3d.phase import phase_camera
     from espi3d.phase.synthetic import SpeckleSimulator
 
     cv2.setNumThreads(1)
@@ -119,23 +124,34 @@ def _worker_init():
     frames = sim.stack(np.zeros((3, 48, 64), np.float32))
     with tempfile.TemporaryDirectory() as d:
         for mode in ("classic", "sliding"):
-            phase_camera(frames, Path(d) / f"{mode}.h5", PhaseConfig(mode=mode), camera="warm", phase_step_rad=STEP)
+            phase_camera(frames, Path(d) / f"{mode}.h5", _config(mode), camera="warm", phase_step_rad=STEP)
 
 
 def _warm(_):
     return os.getpid()
 
 
+def _config(mode):
+    """The timed configuration: the stage's real-time one, the fused 7 px box alone
+    (``PhaseConfig(spin=False, window_choice=0)``), unless ``--spin`` (the default, offline
+    configuration) or ``--window-choice`` ask for another."""
+    from espi3d.phase import PhaseConfig
+
+    kw = {"mode": mode, "spin": os.environ.get("ESPI3D_BENCH_SPIN") == "1"}
+    kw["window_choice"] = float(os.environ.get("ESPI3D_BENCH_WINDOW_CHOICE", "0"))
+    return PhaseConfig(**kw)
+
+
 def _run_camera(args):
     src, out, mode, states = args
-    from espi3d.phase import PhaseConfig, phase_camera
+    from espi3d.phase import phase_camera
 
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
     c0 = _cpu()
     st = _stack(src, states)
     try:
-        phase_camera(st, out, PhaseConfig(mode=mode), camera=Path(src).stem, phase_step_rad=STEP)
+        phase_camera(st, out, _config(mode), camera=Path(src).stem, phase_step_rad=STEP)
     finally:
         st.close()
     dt = time.perf_counter() - t0
@@ -248,8 +264,16 @@ def main(argv=None) -> int:
     ap.add_argument("--sliding-states", type=int, default=30,
                     help="states of the sliding-mode run (4 maps per state: output is 4x larger)")
     ap.add_argument("--tmp", type=Path, default=Path("/tmp/espi3d_bench_phase"))
+    ap.add_argument("--window-choice", type=float, default=None,
+                    help="PhaseConfig.window_choice of the timed runs (default 0: the real-time configuration)")
+    ap.add_argument("--spin", action="store_true",
+                    help="time the stage's default offline configuration (spin filter) instead of the real-time one")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.spin:
+        os.environ["ESPI3D_BENCH_SPIN"] = "1"
+    if args.window_choice is not None:
+        os.environ["ESPI3D_BENCH_WINDOW_CHOICE"] = str(args.window_choice)  # the spawned workers see it
 
     t = time.perf_counter()
     stacks = make_stacks(args.tmp / "espi", args.cameras, args.states)
@@ -273,6 +297,8 @@ def main(argv=None) -> int:
         "cpus": os.cpu_count(),
         "load_avg_before": os.getloadavg(),
         "generate_s": round(gen_s, 2),
+        "spin": _config("classic").spin,
+        "window_choice": _config("classic").window_choice,
     }
     modes = ("classic", "sliding") if args.mode == "both" else (args.mode,)
     for mode in modes:

@@ -47,8 +47,9 @@ def _scene(h, w, n_steps, dtype=np.uint8, seed=0, n_states=4):
     return stack, w_re, w_im, X, Y, ok, sat, kernels.speckle_signature(stack[0], ok), float(np.median(np.hypot(X, Y)))
 
 
-def _old_chain(frames, wr, wi, X, Y, ok, sat, dark, wpow, sig, win, state, min_amp2, cmin, stride):
-    """The unfused chain of the stage: difference planes, three box filters, unwrap, noise."""
+def _old_chain(frames, wr, wi, X, Y, ok, sat, dark, wpow, sig, win, state, min_amp2, cmin, stride, cosines=(-2, -2)):
+    """The unfused chain of the stage: difference planes, three box filters (and the smaller
+    windows of the window choice), unwrap, noise."""
     alive, prev, accum, op, om = state
     h, w = X.shape
     Cre, Cim, Wt = (np.empty((h, w), np.float32) for _ in range(3))
@@ -56,9 +57,17 @@ def _old_chain(frames, wr, wi, X, Y, ok, sat, dark, wpow, sig, win, state, min_a
     sw, sd, sc, sr = kernels.phasor_difference(frames, wr, wi, X, Y, ok, sat, dark, Cre, Cim, bad, wpow, Wt, sig)
     box = (lambda a: cv2.boxFilter(a, -1, (win, win), normalize=False, borderType=cv2.BORDER_CONSTANT))
     Fre, Fim, Fw = box(Cre), box(Cim), box(Wt)
-    nv = kernels.unwrap_accumulate(Fre, Fim, np.zeros((h, w), np.uint8), alive, prev, accum, op, om, min_amp2, Fw, cmin)
-    s2, n = kernels.noise_samples(Cre, Cim, Fre, Fim, om, win + 2, stride)
-    sig_old = estimate_noise(Cre, Cim, Fre, Fim, om, window=win, method="box", stride=stride) if n else float("nan")
+    corr = vs = None
+    if cosines[0] > -1.5:
+        small = [cv2.boxFilter(a, -1, (win - dw,) * 2, normalize=False, borderType=cv2.BORDER_CONSTANT)
+                 for dw in (2, 4) for a in (Cre, Cim)]
+        vs = np.empty_like(Fre)
+        corr = kernels.select_window(Fre, Fim, *small, *cosines, np.empty_like(Fre), vs, win)
+    nv = kernels.unwrap_accumulate(Fre, Fim, np.zeros((h, w), np.uint8), alive, prev, accum, op, om, min_amp2, Fw, cmin,
+                                   corr)
+    s2, n = kernels.noise_samples(Cre, Cim, Fre, Fim, om, win + 2, stride, vs)
+    sig_old = estimate_noise(Cre, Cim, Fre, Fim, om, window=win, method="box", stride=stride,
+                             var_scale=vs) if n else float("nan")
     return (sw, sd, sc, sr, nv, s2, n), sig_old
 
 
@@ -68,7 +77,7 @@ def _state(ok):
             np.empty((h, w), np.uint8)]
 
 
-def _compare(shape, n_steps, win, wpow, cmin, dtype, amp_frac, stride=4, seed=0):
+def _compare(shape, n_steps, win, wpow, cmin, dtype, amp_frac, stride=4, seed=0, cosines=(-2.0, -2.0)):
     """Run both paths over the loaded states of a scene; return the fraction of mask pixels
     that differ (alive or output mask) over all maps."""
     h, w = shape
@@ -77,16 +86,23 @@ def _compare(shape, n_steps, win, wpow, cmin, dtype, amp_frac, stride=4, seed=0)
     old, new = _state(ok), _state(ok)
     n_diff = 0
     for s in range(1, len(stack)):
-        a, sig_old = _old_chain(stack[s], wr, wi, X, Y, ok, sat, 2.0, wpow, sig, win, old, min_amp2, cmin, stride)
-        b = kernels.fused_box_map(stack[s], wr, wi, X, Y, ok, sat, 2.0, wpow, sig, win, *new, min_amp2, cmin, stride)
+        a, sig_old = _old_chain(stack[s], wr, wi, X, Y, ok, sat, 2.0, wpow, sig, win, old, min_amp2, cmin, stride,
+                                cosines)
+        b = kernels.fused_box_map(stack[s], wr, wi, X, Y, ok, sat, 2.0, wpow, sig, win, *new, min_amp2, cmin, stride,
+                                  cosines)
         both = (old[4] != 0) & (new[4] != 0)
         n_diff += int(np.sum(old[4] != new[4])) + int(np.sum(old[0] != new[0]))
         assert both.sum() > 0.5 * ok.sum()
         # float32 box sums in another order than OpenCV's (double running sums): ~1e-7 rad
-        np.testing.assert_allclose(new[3][both], old[3][both], rtol=0, atol=1e-4)
+        for k in (3, 2, 1):  # phase, accum and prev, rad
+            d = np.abs(new[k][both] - old[k][both])
+            if cosines[0] > -1.5 and k == 3:
+                # a pixel at a tie of a window-choice limit may choose the other window
+                # (float32 sums in another order): rare, and off by a few limits
+                assert np.mean(d > 1e-4) < 2e-3 and d.max() < 0.1, (k, np.mean(d > 1e-4), d.max())
+            else:
+                assert d.max() <= 1e-4, (k, d.max())
         assert np.all(np.isnan(new[3][new[4] == 0]))
-        np.testing.assert_allclose(new[2][both], old[2][both], rtol=0, atol=1e-4)  # accum, rad
-        np.testing.assert_allclose(new[1][both], old[1][both], rtol=0, atol=1e-4)  # prev, rad
         np.testing.assert_allclose(b[0], a[0], rtol=1e-5)  # sum of weights (float32 row sums)
         np.testing.assert_allclose(b[1:4], a[1:4], rtol=1e-6)  # speckle signature sums, same order
         assert abs(b[4] - a[4]) <= 1e-5 * h * w + 2  # n_valid: only threshold ties may differ
@@ -109,6 +125,21 @@ def test_fused_map_matches_the_kernel_chain(n_steps, win, wpow, dtype):
     # odd sizes: the borders (zero padding) are not aligned to anything
     frac = _compare((61, 83), n_steps, win, wpow, cmin=0.5, dtype=dtype, amp_frac=1e-6, seed=n_steps + win)
     assert frac <= 1e-5 * 50  # a handful of pixels at exact coherence/amplitude ties at most
+
+
+@pytest.mark.parametrize("win,cosines", [(7, (0.99999, 0.99995)), (5, (0.99998, -2.0)), (9, (0.999995, 0.99999))])
+def test_fused_window_choice_matches_the_chain(win, cosines):
+    # Limits this tight make many pixels take a smaller window: every branch is exercised.
+    frac = _compare((61, 83), 4, win, 0.25, cmin=0.0, dtype=np.uint8, amp_frac=1e-6, seed=win, cosines=cosines)
+    assert frac == 0
+    stack, wr, wi, X, Y, ok, sat, sig, typ = _scene(61, 83, 4, np.uint8, win)
+    maps = []
+    for cs in (cosines, (-2.0, -2.0)):
+        st = _state(ok)
+        kernels.fused_box_map(stack[2], wr, wi, X, Y, ok, sat, 2.0, 0.25, sig, win, *st, 1e-12, 0.0, 4, cs)
+        maps.append(st[3])
+    both = np.isfinite(maps[0]) & np.isfinite(maps[1])
+    assert np.mean(np.abs(maps[0] - maps[1])[both] > 1e-4) > 0.1  # the choice changed many pixels
 
 
 def test_fused_map_masks_equal_without_threshold_ties():
@@ -146,7 +177,7 @@ def _rig_stack(S=14, shape=(72, 100), seed=11):
 @pytest.mark.parametrize("mode", ["classic", "sliding"])
 def test_phase_camera_fused_gives_the_same_file(tmp_path, mode):
     frames = _rig_stack(S=14 if mode == "classic" else 5)
-    cfg = PhaseConfig(mode=mode, chunk_states=3)
+    cfg = PhaseConfig(mode=mode, chunk_states=3, spin=False)  # the fused path runs without spin
     kw = dict(camera="c", phase_step_rad=STEP, phase_sign=-1, wavelength_nm=532.0)
     pf = phase_camera(frames, tmp_path / "fused" / "c.h5", cfg, **kw)
     po = phase_camera(frames, tmp_path / "old" / "c.h5", cfg, **kw, _fused=False)
@@ -158,8 +189,14 @@ def test_phase_camera_fused_gives_the_same_file(tmp_path, mode):
         ma, mb = a["mask"][:], b["mask"][:]
         assert np.mean(ma != mb) <= 1e-5  # threshold ties only
         both = (ma != 0) & (mb != 0)
-        np.testing.assert_allclose(a["phase_rad"][:][both], b["phase_rad"][:][both], rtol=0, atol=1e-4)  # rad
+        d = np.abs(a["phase_rad"][:][both] - b["phase_rad"][:][both])
+        # window-choice ties (a pixel at its limit; the sums differ in float32 order) only
+        assert np.mean(d > 1e-4) <= 5e-4 and d.max() < 0.5, (np.mean(d > 1e-4), d.max())
         for k in ("modulation", "mean_intensity", "refresh_states", "reference_state", "time_s"):
             np.testing.assert_array_equal(a[k][:], b[k][:], err_msg=k)
-        for k in ("noise_rad", "correlation", "lost_fraction"):
+        for k in ("correlation", "lost_fraction"):
             np.testing.assert_allclose(a[k][:], b[k][:], rtol=1e-4, atol=1e-6, err_msg=k)
+        # a window-choice tie on one of the ~100 noise samples of these small maps moves the
+        # estimate by a few percent (that sample leaves the kept ones and counts (7/5)^2 or
+        # (7/3)^2); the kernel tests above compare the noise sums exactly
+        np.testing.assert_allclose(a["noise_rad"][:], b["noise_rad"][:], rtol=0.1, atol=1e-6)

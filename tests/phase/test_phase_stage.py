@@ -274,10 +274,22 @@ def test_run_phase_skips_finished_cameras_and_cli_runs(tmp_path):
     assert paths["cam2"].exists()
     run_phase(exp, exp.results_dir, PhaseConfig(workers=2, chunk_states=5))  # same results: still skipped
     assert paths["cam3"].stat().st_mtime_ns == mtime["cam3"]
+    # a file written before an option existed (its config lacks the key) is redone, not
+    # taken as made with today's default of that option
+    with h5py.File(paths["cam3"], "r+") as f:
+        cfg = json.loads(f.attrs["config_json"])
+        del cfg["window_choice"]
+        f.attrs["config_json"] = json.dumps(cfg)
+    mtime["cam3"] = paths["cam3"].stat().st_mtime_ns
+    run_phase(exp, exp.results_dir, PhaseConfig(chunk_states=2))
+    assert paths["cam3"].stat().st_mtime_ns != mtime["cam3"]
+    assert paths["cam1"].stat().st_mtime_ns == mtime["cam1"]
     # the CLI, with another configuration, in two processes
-    assert main(["phase", str(root), "--out", str(tmp_path / "r2"), "--window", "3", "--workers", "2"]) == 0
+    assert main(["phase", str(root), "--out", str(tmp_path / "r2"), "--window", "3", "--workers", "2",
+                 "--window-choice", "0", "--no-spin"]) == 0
     with h5py.File(tmp_path / "r2" / "phase" / "cam3.h5") as f:
-        assert json.loads(f.attrs["config_json"])["window"] == 3
+        cfg = json.loads(f.attrs["config_json"])
+        assert cfg["window"] == 3 and cfg["window_choice"] == 0 and cfg["spin"] is False
 
 
 @pytest.mark.parametrize("mode", ["classic", "sliding"])
@@ -313,3 +325,40 @@ def test_maps_written_as_raw_chunks_read_back_exactly(tmp_path):
             np.testing.assert_array_equal(f[name][2:7], a)
             assert np.all(f[name][:2] == 0)
         np.testing.assert_array_equal(f["mask"][3:8], m)
+
+
+def test_window_choice_and_spin_follow_a_sharp_ridge(tmp_path):
+    # A ring ridge 4 px wide (std) on the bump, like the limbal ring of the rig's cornea: the
+    # 7 px box flattens it (bias up to half a radian at the crest); the window choice takes the
+    # smaller boxes there, the spin window (the default) a window along the ring; both leave
+    # the smooth part alone.
+    S = 10
+    yy, xx = np.mgrid[:H, :W].astype(np.float32)
+    d = np.hypot(xx - W / 2, yy - H / 2) - 30.0
+    field = 1.0 * _bump() + 0.4 * np.exp(-((d / (4 * math.sqrt(2))) ** 2))
+    truth = np.stack([s * field for s in range(S)]).astype(np.float32)
+    frames = SpeckleSimulator((H, W), seed=4, noise_grey=2.0).stack(truth)
+    kw = dict(camera="c", phase_step_rad=STEP)
+    configs = {"box": PhaseConfig(spin=False, window_choice=0), "choice": PhaseConfig(spin=False),
+               "spin": PhaseConfig()}
+    ridge = (np.abs(d) < 8)[4:-4, 4:-4]
+    flat = (np.abs(d) > 16)[4:-4, 4:-4]
+    out = {}
+    for name, cfg in configs.items():
+        p = phase_camera(frames, tmp_path / f"{name}.h5", cfg, **kw)
+        with h5py.File(p) as f:
+            ph = f["phase_rad"][-1]
+            noise = f["noise_rad"][-1]
+        e = (ph - truth[-1])[4:-4, 4:-4]
+        ok = np.isfinite(e)
+        assert np.all(np.abs(e[ok]) < np.pi)
+        assert ok[ridge].mean() > 0.7  # most of the ridge is kept (the coherence test drops its steepest flanks)
+        out[name] = dict(ridge=np.sqrt(np.mean(e[ok & ridge] ** 2)), flat=np.sqrt(np.mean(e[ok & flat] ** 2)),
+                         noise=noise)
+    assert out["choice"]["ridge"] < 0.6 * out["box"]["ridge"], out  # measured 0.094 against 0.215 rad (spin 0.092)
+    assert out["spin"]["ridge"] < 0.6 * out["box"]["ridge"], out
+    for name in ("choice", "spin"):
+        assert out[name]["flat"] < 1.15 * out["box"]["flat"], out  # 0.0186 with the box
+        # the recorded noise (here raised by the ridge's dense fringes, with or without the
+        # choice) counts the pixels that took another window with that window's noise
+        assert out[name]["noise"] < 1.3 * out["box"]["noise"], out  # 0.100 box, 0.095 choice, 0.120 spin

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import logging
 from pathlib import Path
@@ -19,7 +20,8 @@ def _run(args) -> int:
     exp = load_experiment(args.experiment)
     changes = {
         k: getattr(args, k)
-        for k in ("filter", "window", "passes", "mode", "unwrap", "workers", "min_modulation", "refresh_correlation")
+        for k in ("filter", "window", "passes", "spin", "window_choice", "mode", "unwrap", "workers", "min_modulation",
+                  "refresh_correlation")
         if getattr(args, k) is not None
     }
     config = dataclasses.replace(PhaseConfig(), **changes)
@@ -53,6 +55,13 @@ def register(subparsers) -> None:
     p.add_argument("--filter", choices=FILTER_METHODS, help=f"filter of the complex phase change (default {d.filter})")
     p.add_argument("--window", type=int, help=f"filter window, px (default {d.window})")
     p.add_argument("--passes", type=int, help=f"filter repetitions (default {d.passes})")
+    p.add_argument("--spin", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"oriented (spin) window along the fringes where they have a direction: most accurate on "
+                        f"sharp features; --no-spin is the real-time configuration (one fused pass) "
+                        f"(default {'--spin' if d.spin else '--no-spin'})")
+    p.add_argument("--window-choice", dest="window_choice", type=float,
+                   help=f"per-pixel choice of a smaller box where the window smooths the fringe itself, "
+                        f"limit in noise standard deviations; 0 = off (default {d.window_choice})")
     p.add_argument("--mode", choices=MODES, help=f"one map per state (classic) or per frame (sliding); default {d.mode}")
     p.add_argument("--unwrap", choices=UNWRAP_METHODS, help=f"unwrapping (default {d.unwrap})")
     p.add_argument("--workers", type=int, help=f"processes, one camera each (default {d.workers})")

@@ -18,6 +18,8 @@ References
    analysis: principles, applications and implementations", Opt. Lasers Eng. 45, 304-317 (2007).
 .. [2] H. A. Aebischer, S. Waldner, "A simple and effective method for filtering speckle-
    interferometric phase fringe patterns", Opt. Commun. 162, 205-210 (1999).
+.. [3] Q. Yu, X. Sun, X. Liu, Z. Qiu, "Spin filtering with curve windows for interferometric
+   fringe patterns", Appl. Opt. 41, 2650-2654 (2002).
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ __all__ = [
     "wff_filter",
     "estimate_noise",
     "noise_from_sums",
+    "window_choice_cosines",
+    "spin_correction",
 ]
 
 FILTER_METHODS = ("none", "box", "gauss", "wff")
@@ -224,6 +228,7 @@ def estimate_noise(
     method: str = "box",
     stride: int = 4,
     big: int | None = None,
+    var_scale: np.ndarray | None = None,
 ) -> float:
     """Residual phase-noise standard deviation of a filtered phase map, rad.
 
@@ -249,6 +254,9 @@ def estimate_noise(
         The stage's filter window, px (1 = unfiltered).
     stride : int
         Evaluate every ``stride``-th row and column (the estimate needs ~1e4 pixels, not 1e6).
+    var_scale : (H, W) float32, optional
+        Per-pixel noise variance over that of the window (pixels that took a smaller box,
+        :func:`espi3d.phase.kernels.select_window`); default 1.
 
     Returns
     -------
@@ -262,6 +270,7 @@ def estimate_noise(
         np.ascontiguousarray(re, np.float32), np.ascontiguousarray(im, np.float32),
         np.ascontiguousarray(filtered_re, np.float32), np.ascontiguousarray(filtered_im, np.float32),
         np.ascontiguousarray(valid, np.uint8), big, int(stride),
+        None if var_scale is None else np.ascontiguousarray(var_scale, np.float32),
     )
     return noise_from_sums(s2, n, window=window, method=method, big=big)
 
@@ -304,3 +313,172 @@ def noise_from_sums(sum_d2: float, n: int, *, window: int, method: str = "box", 
             ratio = w_eff**2 / big**2
         var /= 1.0 - ratio
     return math.sqrt(var)
+
+
+def window_choice_cosines(window: int, sigma_rad: float, limit: float) -> tuple[float, float]:
+    """Limits of the per-pixel window choice (:func:`espi3d.phase.kernels.select_window`).
+
+    A box of side ``w`` averages the fringe as well as the noise: on a phase with curvature
+    ``phi''`` its estimate is biased by about ``phi'' (w^2 - 1) / 24`` per axis, which on the
+    rig's limbal ring (a displacement ridge 0.3 mm wide) reaches 0.2 rad against 0.045 rad of
+    noise. The choice compares nested boxes, ``w`` with ``w - 2`` and ``w - 2`` with
+    ``w - 4``, through the phase of their difference averaged over
+    :data:`~espi3d.phase.kernels.CHOICE_SIDE` px. The first limit is ``limit * sigma_w``;
+    the second is scaled by the ratio of the two differences' noise-only standard deviations,
+    ``sigma_w sqrt((w / (w - 2))^2 - 1)`` and ``sigma_{w-2} sqrt(((w - 2) / (w - 4))^2 - 1)``
+    with ``sigma_{w-2} = sigma_w w / (w - 2)`` (the projection argument of
+    :func:`estimate_noise`; 1.9 for ``w = 7``).
+
+    Measured with the default 7 px box, ``limit = 0.5``, RMS error against the rig's truth
+    phase on valid pixels (``/tmp`` runs of 2026-12-14): default cornea, camera 1, states
+    10/30/50: 0.042/0.069/0.083 rad with the box alone, 0.030/0.052/0.065 with the choice;
+    a noisy synthetic test (``tests/phase``, speckle decorrelating 5 % a state), states 3/6/8:
+    0.0135/0.117/0.160 alone, 0.0128/0.118/0.162 with it. Without the averaging (each pixel's
+    own difference) the noisy test got 30 % worse.
+
+    Parameters
+    ----------
+    window : int
+        The stage's box side ``w``, px (odd).
+    sigma_rad : float
+        Phase noise of the ``w`` map, rad (the stage passes the previous map's estimate).
+    limit : float
+        First limit in units of ``sigma_rad``; <= 0 switches the choice off.
+
+    Returns
+    -------
+    (cos_a, cos_b) : floats
+        Cosines of the two limits; -2 where a level is off (no noise estimate yet,
+        ``limit <= 0``, a box under 3 px, or a limit of pi or more).
+    """
+    w = int(window)
+    off = (-2.0, -2.0)
+    if limit <= 0 or not (sigma_rad > 0) or not math.isfinite(sigma_rad) or w < 5:
+        return off
+    lim_a = limit * sigma_rad
+    if lim_a >= math.pi:
+        return off
+    ca = math.cos(lim_a)
+    cb = -2.0
+    if w >= 7:
+        d_a = math.sqrt((w / (w - 2)) ** 2 - 1.0)
+        d_b = (w / (w - 2)) * math.sqrt(((w - 2) / (w - 4)) ** 2 - 1.0)
+        lim_b = lim_a * d_b / d_a
+        cb = math.cos(lim_b) if lim_b < math.pi else -2.0
+    return (ca, cb)
+
+
+SPIN_LENGTH = 11
+"""Length of the oriented window along the fringe, px (:func:`spin_correction`)."""
+SPIN_WIDTH = 3
+"""Width of the oriented window across the fringe, px."""
+SPIN_ORIENTATIONS = 8
+"""Orientations of the window (22.5 deg apart)."""
+SPIN_MIN_GRADIENT = 0.05
+"""Fringe density (rad/px of the smoothed phase gradient) above which the oriented window is
+used; below it the fringe has no reliable direction and the box is kept."""
+
+
+def _line_window(length: int, width: int, angle: float) -> np.ndarray:
+    """0/1 kernel: the pixels within ``length`` along ``angle`` and ``width`` across, px."""
+    n = length + 2
+    n += 1 - n % 2
+    c = (n - 1) / 2
+    yy, xx = np.mgrid[:n, :n] - c
+    along = xx * math.cos(angle) + yy * math.sin(angle)
+    across = -xx * math.sin(angle) + yy * math.cos(angle)
+    return ((np.abs(along) <= length / 2) & (np.abs(across) <= width / 2)).astype(np.float32)
+
+
+def spin_correction(
+    re: np.ndarray,
+    im: np.ndarray,
+    filtered_re: np.ndarray,
+    filtered_im: np.ndarray,
+    valid: np.ndarray,
+    *,
+    window: int,
+    corr: np.ndarray | None = None,
+    var_scale: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Phase of a window oriented along the local fringe, as a correction to the box's phase.
+
+    Spin filtering (after Yu et al. [3]_): the phase is constant along a fringe, so a window
+    long along the fringe and narrow across it averages as many speckles as the box without
+    averaging across the fringe, where the box's bias on a curved fringe comes from. The local
+    fringe direction is the direction of the box-filtered phase gradient (wrapped central
+    differences, doubled-angle averaged over the box so that opposite gradients agree); the
+    window (:data:`SPIN_LENGTH` x :data:`SPIN_WIDTH` px, :data:`SPIN_ORIENTATIONS`
+    orientations) is used where that gradient exceeds :data:`SPIN_MIN_GRADIENT`. Measured on
+    the default cornea (camera 3, state 45, against the rig's truth phase): RMS 0.086 rad with
+    the 7 px box, 0.065 with the window choice (:func:`espi3d.phase.kernels.select_window`),
+    0.054 with this; on the limbal ring 0.31 -> 0.18 -> 0.12 rad.
+
+    Computed with ``cv2.filter2D`` (one pass per orientation and part) over the box around the
+    ``valid`` pixels, which is why it is an option of the stage and not part of its fused
+    kernel (about 10x the cost of the box over that region).
+
+    Parameters
+    ----------
+    re, im : (H, W) float32
+        Unfiltered complex difference (0 at masked pixels).
+    filtered_re, filtered_im : (H, W) float32
+        The box-filtered field (side ``window``).
+    valid : (H, W) bool or uint8
+        Pixels to correct (others get 0).
+    window : int
+        Side of the box, px.
+    corr, var_scale : (H, W) float32, out, optional
+
+    Returns
+    -------
+    corr : (H, W) float32
+        Phase of the oriented sum minus that of the box, wrapped, rad (0 where not used).
+    var_scale : (H, W) float32
+        Noise variance of the oriented window over the box's (``window^2`` over its pixel
+        count), 1 where not used (:func:`estimate_noise`).
+    """
+    h, w = re.shape
+    corr = np.zeros((h, w), np.float32) if corr is None else corr
+    var_scale = np.ones((h, w), np.float32) if var_scale is None else var_scale
+    corr[...] = 0
+    var_scale[...] = 1
+    v = np.asarray(valid) != 0
+    rows = np.flatnonzero(v.any(axis=1))
+    if rows.size == 0:
+        return corr, var_scale
+    cols = np.flatnonzero(v[rows[0]:rows[-1] + 1].any(axis=0))
+    m = SPIN_LENGTH // 2 + int(window) + 2
+    r0, r1 = max(int(rows[0]) - m, 0), min(int(rows[-1]) + 1 + m, h)
+    c0, c1 = max(int(cols[0]) - m, 0), min(int(cols[-1]) + 1 + m, w)
+    cr = np.ascontiguousarray(re[r0:r1, c0:c1], np.float32)
+    ci = np.ascontiguousarray(im[r0:r1, c0:c1], np.float32)
+    F = filtered_re[r0:r1, c0:c1].astype(np.complex64) + 1j * filtered_im[r0:r1, c0:c1].astype(np.complex64)
+    z = F / np.maximum(np.abs(F), 1e-30)
+    gx = np.zeros(z.shape, np.float32)
+    gy = np.zeros(z.shape, np.float32)
+    gx[:, 1:-1] = np.angle(z[:, 2:] * np.conj(z[:, :-2])) / 2
+    gy[1:-1, :] = np.angle(z[2:, :] * np.conj(z[:-2, :])) / 2
+    g2 = (gx + 1j * gy) ** 2 / np.maximum(np.hypot(gx, gy), 1e-30)  # |g| exp(2i theta)
+    k = (int(window), int(window))
+    dre = cv2.boxFilter(g2.real.astype(np.float32), -1, k, borderType=cv2.BORDER_CONSTANT)
+    dim = cv2.boxFilter(g2.imag.astype(np.float32), -1, k, borderType=cv2.BORDER_CONSTANT)
+    grad = np.hypot(dre, dim)
+    theta = np.arctan2(dim, dre) / 2  # gradient direction, mod pi
+    q = np.round(np.mod(theta, np.pi) / (np.pi / SPIN_ORIENTATIONS)).astype(np.int64) % SPIN_ORIENTATIONS
+    use = (grad > SPIN_MIN_GRADIENT) & v[r0:r1, c0:c1]
+    cc = np.zeros(z.shape, np.float32)
+    vs = np.ones(z.shape, np.float32)
+    for o in range(SPIN_ORIENTATIONS):
+        sel = use & (q == o)
+        if not sel.any():
+            continue
+        kern = _line_window(SPIN_LENGTH, SPIN_WIDTH, o * np.pi / SPIN_ORIENTATIONS + np.pi / 2)
+        sr = cv2.filter2D(cr, -1, kern, borderType=cv2.BORDER_CONSTANT)
+        si = cv2.filter2D(ci, -1, kern, borderType=cv2.BORDER_CONSTANT)
+        d = np.angle((sr + 1j * si) * np.conj(F))
+        cc[sel] = d[sel]
+        vs[sel] = float(window) ** 2 / float(kern.sum())
+    corr[r0:r1, c0:c1] = cc
+    var_scale[r0:r1, c0:c1] = vs
+    return corr, var_scale

@@ -33,6 +33,7 @@ __all__ = [
     "noise_samples",
     "speckle_signature",
     "fused_box_map",
+    "select_window",
 ]
 
 # No 'nnan'/'ninf': NaN is written for invalid pixels and must survive.
@@ -329,8 +330,9 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _unwrap_row(fre, fim, fw, bd, al, pv, ac, op, om, thr, cmin):
-    """One row of :func:`unwrap_accumulate`; returns its valid count.
+def _unwrap_row(fre, fim, fw, cr, bd, al, pv, ac, op, om, thr, cmin):
+    """One row of :func:`unwrap_accumulate`; returns its valid count (``cr``: the row of
+    ``corr``).
 
     A function of its own (not inlined): inside the fused kernel's loop nest LLVM did not
     vectorise this loop (5x slower).
@@ -354,14 +356,14 @@ def _unwrap_row(fre, fim, fw, bd, al, pv, ac, op, om, thr, cmin):
         u = u0 + inc
         ac[j] = u if ok else u0
         pv[j] = d if ok else p
-        op[j] = u if ok else nan
+        op[j] = u + cr[j] if ok else nan
         om[j] = np.uint8(1) if ok else np.uint8(0)
         cnt += np.int32(1) if ok else np.int32(0)
     return cnt
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2, Fw, min_coherence):
+def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2, Fw, min_coherence,
+                      corr=None):
     """Wrapped phase change of a state, temporal unwrapping, mask and NaN fill in one pass.
 
     The wrapped phase change against the current reference is ``atan2(Fim, Fre)`` of the
@@ -393,26 +395,46 @@ def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, mi
     min_coherence : float
         Below it a pixel is dropped for good (``alive = 0``): skipping it and coming back later
         could slip by 2 pi.
+    corr : (H, W) float32, optional
+        Added to ``out_phase`` only, rad (:func:`select_window`,
+        :func:`espi3d.phase.filtering.spin_correction`): the unwrapping follows ``F``; default
+        none.
 
     Returns
     -------
     n_valid : int
     """
+    if corr is None:
+        corr = np.zeros(Fre.shape[1], np.float32)[None, :]  # broadcast row
+        return _unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2, Fw,
+                                  min_coherence, corr, 0)
+    return _unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2, Fw, min_coherence,
+                              corr, 1)
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2, Fw, min_coherence, corr,
+                       per_row):
     h, w = Fre.shape
     thr = np.float32(min_amp2)
     cmin = np.float32(min_coherence)
     n_valid = 0
     for i in range(h):
-        n_valid += _unwrap_row(Fre[i], Fim[i], Fw[i], bad[i], alive[i], prev[i], accum[i], out_phase[i], out_mask[i],
-                               thr, cmin)
+        n_valid += _unwrap_row(Fre[i], Fim[i], Fw[i], corr[i * per_row], bad[i], alive[i], prev[i], accum[i],
+                               out_phase[i], out_mask[i], thr, cmin)
     return n_valid
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def noise_samples(Cre, Cim, Fre, Fim, valid, big, stride):
+def noise_samples(Cre, Cim, Fre, Fim, valid, big, stride, var_scale=None):
     """Squared wrapped difference between the filtered phase and a ``big`` x ``big`` box filter of
     the unfiltered field, on every ``stride``-th row and column (the noise estimate of
     :func:`espi3d.phase.filtering.estimate_noise` without filtering the whole map again).
+
+    Parameters
+    ----------
+    var_scale : (H, W) float32, optional
+        Noise variance of each pixel over that of the window (:func:`select_window`; default
+        1): only pixels at 1 give samples, the others count with their factor.
 
     Returns
     -------
@@ -421,12 +443,22 @@ def noise_samples(Cre, Cim, Fre, Fim, valid, big, stride):
     n : int
         Number of valid samples.
     """
+    if var_scale is None:
+        return _noise_samples(Cre, Cim, Fre, Fim, valid, big, stride, np.ones((1, Cre.shape[1]), np.float32), 0)
+    return _noise_samples(Cre, Cim, Fre, Fim, valid, big, stride, var_scale, 1)
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _noise_samples(Cre, Cim, Fre, Fim, valid, big, stride, var_scale, per_row):
     h, w = Cre.shape
     r = big // 2
     vre = np.empty(w, np.float32)
     vim = np.empty(w, np.float32)
     acc = 0.0
     n = 0
+    n_kept = 0
+    svs = 0.0
+    s_all = 0.0
     for i in range(r, h - r, stride):
         for j in range(w):
             vre[j] = np.float32(0.0)
@@ -448,9 +480,26 @@ def noise_samples(Cre, Cim, Fre, Fim, valid, big, stride):
             fr = Fre[i, j]
             fi = Fim[i, j]
             d = atan2_poly(fi * br - fr * bi, fr * br + fi * bi)
-            acc += d * d
+            v = var_scale[i * per_row, j]
+            if v == np.float32(1.0):
+                acc += d * d
+                n_kept += 1
+            svs += v
+            s_all += d * d * v
             n += 1
-    return acc, n
+    return _scaled_sum(acc, n_kept, svs, s_all, n), n
+
+
+@nb.njit(inline="always")
+def _scaled_sum(s2_kept, n_kept, sum_scale, s2_all, n):
+    """Sum of squared noise samples for the whole map from those of the pixels that kept the
+    window: their mean times the sum of the variance factors of all samples (a pixel that took
+    a smaller box has that box's noise; its own sample would mostly measure the fringe
+    curvature that made it choose). With too few such pixels (under a tenth, or 50), every
+    sample with its factor (``s2_all``)."""
+    if n_kept < 50 or 10 * n_kept < n:
+        return s2_all
+    return s2_kept / n_kept * sum_scale
 
 
 
@@ -473,6 +522,123 @@ def speckle_signature(frames, valid):
     return sig, np.ascontiguousarray((v[:, 1:] & v[:, :-1]).astype(np.uint8))
 
 
+# --------------------------------------------------------------------------- window choice
+
+CHOICE_SIDE = 9
+"""Side of the box over which the window-choice statistic is averaged, px (see
+:func:`select_window`; the fused kernel's running sums are written for 9)."""
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _ratio_row(fre, fim, are, aim, bre, bim, d1r, d1i, d2r, d2i):
+    """Unit phasors of ``F conj(A)`` and ``A conj(B)`` of one row (0 where a sum is 0)."""
+    for j in range(fre.shape[0]):
+        fr = fre[j]
+        fi = fim[j]
+        ar = are[j]
+        ai = aim[j]
+        br = bre[j]
+        bi = bim[j]
+        xr = fr * ar + fi * ai
+        xi = fi * ar - fr * ai
+        yr = ar * br + ai * bi
+        yi = ai * br - ar * bi
+        nx = xr * xr + xi * xi
+        ny = yr * yr + yi * yi
+        sx = np.float32(1.0) / math.sqrt(nx) if nx > np.float32(0.0) else np.float32(0.0)
+        sy = np.float32(1.0) / math.sqrt(ny) if ny > np.float32(0.0) else np.float32(0.0)
+        d1r[j] = xr * sx
+        d1i[j] = xi * sx
+        d2r[j] = yr * sy
+        d2i[j] = yi * sy
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _select_row(fre, fim, are, aim, bre, bim, s1r, s1i, s2r, s2i, ca, cb, fa, fb, corr, vs):
+    """One row of :func:`select_window` (a function of its own so that LLVM vectorises it)."""
+    for j in range(fre.shape[0]):
+        fr = fre[j]
+        fi = fim[j]
+        # |arg S| > limit  <=>  Re S < cos(limit) |S|; for a cosine c >= 0 (limit <= pi/2)
+        # that is Re S < 0 or (Re S)^2 < c^2 |S|^2 (no square root); never true for c <= -1
+        x1 = s1r[j]
+        y1 = s1i[j]
+        x2 = s2r[j]
+        y2 = s2i[j]
+        n1 = x1 * x1 + y1 * y1
+        n2 = x2 * x2 + y2 * y2
+        use_a = (x1 < np.float32(0.0)) | (x1 * x1 < ca * ca * n1) if ca >= np.float32(0.0) else (
+            (x1 < np.float32(0.0)) & (x1 * x1 > ca * ca * n1))
+        use_b = use_a & ((x2 < np.float32(0.0)) | (x2 * x2 < cb * cb * n2) if cb >= np.float32(0.0) else (
+            (x2 < np.float32(0.0)) & (x2 * x2 > cb * cb * n2)))
+        pr = bre[j] if use_b else are[j]
+        pi = bim[j] if use_b else aim[j]
+        c = atan2_poly(fr * pi - fi * pr, fr * pr + fi * pi)
+        corr[j] = c if use_a else np.float32(0.0)
+        vs[j] = fb if use_b else (fa if use_a else np.float32(1.0))
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _ratio_map(Fre, Fim, Are, Aim, Bre, Bim, D1r, D1i, D2r, D2i):
+    for i in range(Fre.shape[0]):
+        _ratio_row(Fre[i], Fim[i], Are[i], Aim[i], Bre[i], Bim[i], D1r[i], D1i[i], D2r[i], D2i[i])
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _select_map(Fre, Fim, Are, Aim, Bre, Bim, S1r, S1i, S2r, S2i, ca, cb, fa, fb, corr, vs):
+    for i in range(Fre.shape[0]):
+        _select_row(Fre[i], Fim[i], Are[i], Aim[i], Bre[i], Bim[i], S1r[i], S1i[i], S2r[i], S2i[i], ca, cb, fa, fb,
+                    corr[i], vs[i])
+
+
+def select_window(Fre, Fim, Are, Aim, Bre, Bim, cos_a, cos_b, corr, var_scale=None, window=None):
+    """Per pixel, the phase of the largest box that agrees with the next smaller one, as a
+    correction to the phase of the stage's box.
+
+    ``F`` is the map filtered with the stage's box ``w``, ``A`` with ``w - 2`` and ``B`` with
+    ``w - 4`` (unnormalised sums: only their directions count). The statistic is the phase of
+    the unit phasor of ``F conj(A)`` averaged over a :data:`CHOICE_SIDE` box
+    (``BORDER_CONSTANT``): the bias of a box on a curved fringe is smooth over the fringe,
+    the noise-only difference of two nested boxes is not, so the average tells them apart
+    where a single pixel's difference cannot (with the pixel's own difference, noisy maps got
+    worse). Where its magnitude exceeds ``arccos(cos_a)`` the box ``w`` smooths the fringe
+    itself and ``A`` is taken; where also the same statistic of ``A conj(B)`` exceeds
+    ``arccos(cos_b)``, ``B`` (limits: :func:`espi3d.phase.filtering.window_choice_cosines`).
+
+    The result is a correction (wrapped, added to the unwrapped phase of ``F`` by
+    :func:`unwrap_accumulate`), not a replacement: the temporal unwrapping follows the phase of
+    ``F``, so a noisy small-box estimate changes its own map only and can never slip the
+    unwrapping of later maps by 2 pi. :func:`fused_box_map` computes the same in its pass.
+
+    Parameters
+    ----------
+    Fre, Fim, Are, Aim, Bre, Bim : (H, W) float32
+    cos_a, cos_b : float
+        Cosines of the limits; -2 switches a level off.
+    corr : (H, W) float32, out
+        Phase of the chosen phasor minus that of ``F``, wrapped, rad; 0 where ``F`` is kept.
+    var_scale : (H, W) float32, out, optional
+        Noise variance of the chosen box over that of ``F``: 1, ``(w / (w - 2))^2`` or
+        ``(w / (w - 4))^2`` (the noise estimate weights its samples by it; needs ``window``).
+    window : int, optional
+        ``w``, px.
+    """
+    import cv2
+
+    w = 1 if window is None else int(window)
+    fa = np.float32((w / (w - 2)) ** 2) if w > 2 else np.float32(1.0)
+    fb = np.float32((w / (w - 4)) ** 2) if w > 4 else np.float32(1.0)
+    if var_scale is None:
+        var_scale = np.empty_like(Fre)
+
+    d = [np.empty_like(Fre) for _ in range(4)]
+    _ratio_map(Fre, Fim, Are, Aim, Bre, Bim, *d)
+    k = (CHOICE_SIDE, CHOICE_SIDE)
+    sm = [cv2.boxFilter(x, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT) for x in d]
+    _select_map(Fre, Fim, Are, Aim, Bre, Bim, *sm, np.float32(cos_a), np.float32(cos_b), fa, fb, corr, var_scale)
+    return corr
+
+
 # --------------------------------------------------------------------------- fused box map
 
 
@@ -483,8 +649,9 @@ def _box_row(ring, t0, win, v, f, o):
     ``v`` (padded width) gets the vertical sum of ring rows ``t0 .. t0 + win - 1`` (row ``t``
     in slot ``t % len(ring)``), ``f`` (image width) its horizontal sums ``v[o + j .. o + j +
     win - 1]``. One plane per call keeps each loop's aliasing checks few enough for LLVM to
-    vectorise them; the default 5 px window sums in one pass per direction (twice as fast as
-    a pass per row).
+    vectorise them. The windows the stage uses by default (7 px, and 5 and 3 px for the window
+    choice) sum in one pass per direction with the taps written out: 0.61 against 1.61 ms per
+    1280x1024 plane at 7 px for a pass per row; other sides take the general loop.
     """
     nring, wp = ring.shape
     w = f.shape[0]
@@ -504,6 +671,38 @@ def _box_row(ring, t0, win, v, f, o):
         for j in range(w):
             f[j] = ((b0[j] + b1[j]) + (b2[j] + b3[j])) + b4[j]
         return
+    if win == 7:
+        a0 = ring[t0 % nring]
+        a1 = ring[(t0 + 1) % nring]
+        a2 = ring[(t0 + 2) % nring]
+        a3 = ring[(t0 + 3) % nring]
+        a4 = ring[(t0 + 4) % nring]
+        a5 = ring[(t0 + 5) % nring]
+        a6 = ring[(t0 + 6) % nring]
+        for j in range(wp):
+            v[j] = (((a0[j] + a1[j]) + (a2[j] + a3[j])) + ((a4[j] + a5[j]) + a6[j]))
+        b0 = v[o:]
+        b1 = v[o + 1:]
+        b2 = v[o + 2:]
+        b3 = v[o + 3:]
+        b4 = v[o + 4:]
+        b5 = v[o + 5:]
+        b6 = v[o + 6:]
+        for j in range(w):
+            f[j] = (((b0[j] + b1[j]) + (b2[j] + b3[j])) + ((b4[j] + b5[j]) + b6[j]))
+        return
+    if win == 3:
+        a0 = ring[t0 % nring]
+        a1 = ring[(t0 + 1) % nring]
+        a2 = ring[(t0 + 2) % nring]
+        for j in range(wp):
+            v[j] = (a0[j] + a1[j]) + a2[j]
+        b0 = v[o:]
+        b1 = v[o + 1:]
+        b2 = v[o + 2:]
+        for j in range(w):
+            f[j] = (b0[j] + b1[j]) + b2[j]
+        return
     a = ring[t0 % nring]
     for j in range(wp):
         v[j] = a[j]
@@ -521,25 +720,99 @@ def _box_row(ring, t0, win, v, f, o):
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _running_add(ring, t_in, t_out, v):
+    """Running vertical sum ``v`` (kept between rows): gains ring row ``t_in``, loses ``t_out``.
+    The rows are unit phasors (|value| <= 1), so the float32 drift over a map is ~1e-5, far
+    under any limit of the window choice."""
+    nring = ring.shape[0]
+    a = ring[t_in % nring]
+    b = ring[t_out % nring]
+    for j in range(v.shape[0]):
+        v[j] += a[j] - b[j]
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _hsum9(v, f):
+    """``f[j]`` = sum of ``v[j .. j + 8]``."""
+    b0 = v[0:]
+    b1 = v[1:]
+    b2 = v[2:]
+    b3 = v[3:]
+    b4 = v[4:]
+    b5 = v[5:]
+    b6 = v[6:]
+    b7 = v[7:]
+    b8 = v[8:]
+    for j in range(f.shape[0]):
+        f[j] = (((b0[j] + b1[j]) + (b2[j] + b3[j])) + ((b4[j] + b5[j]) + (b6[j] + b7[j]))) + b8[j]
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
 def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
-               alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride):
+               alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
+               sr0, sr1, sc0, sc1):
     n, h, w = frames.shape
     r = win // 2
     R = r + 1  # half side of the noise estimate's box (win + 2)
-    nring = 2 * R + 1
+    ca = np.float32(cos_a)
+    cb = np.float32(cos_b)
+    use_a = ca > np.float32(-1.5) and win >= 5
+    use_b = use_a and cb > np.float32(-1.5) and win >= 7
+    if not use_b:
+        cb = np.float32(-2.0)
+    # With the window choice a row is finished CHOICE_SIDE // 2 rows after its box sums (its
+    # statistic averages the rows around it): stage 1 (box sums of row i1 = t - R) runs ahead
+    # of stage 2 (choice, unwrapping, noise samples of row i2 = i1 - hs).
+    hs = CHOICE_SIDE // 2 if use_a else 0
+    # The choice is made in rows sr0 .. sr1 - 1 and columns sc0 .. sc1 - 1 (the box around the
+    # pixels still followed; elsewhere nothing is written), its statistic from hs more on
+    # every side, so that it is the same as over the whole map.
+    qr0 = max(sr0 - hs, 0)
+    qr1 = min(sr1 + hs, h)
+    qc0 = max(sc0 - hs, 0)
+    qc1 = min(sc1 + hs, w)
+    nring = 2 * R + 1 + hs
     pad = R
     wp = w + 2 * pad
-    # Ring of the difference rows t - R .. t + R, zero-padded by R columns on both sides
+    # Ring of the difference rows t - 2R - hs .. t, zero-padded by R columns on both sides
     # (BORDER_CONSTANT: no data outside the image).
     ring_re = np.zeros((nring, wp), np.float32)
     ring_im = np.zeros((nring, wp), np.float32)
     ring_w = np.zeros((nring, wp), np.float32)
-    vre = np.empty(wp, np.float32)
-    vim = np.empty(wp, np.float32)
-    vw = np.empty(wp, np.float32)
-    fre = np.empty(w, np.float32)
-    fim = np.empty(w, np.float32)
-    fw = np.empty(w, np.float32)
+    vsc = np.empty(wp, np.float32)
+    nre = np.empty(wp, np.float32)
+    nim = np.empty(wp, np.float32)
+    # box sums of the rows i2 .. i1 (F: the window; A, B: the two smaller boxes)
+    nd = hs + 1
+    kf_re = np.zeros((nd, w), np.float32)
+    kf_im = np.zeros((nd, w), np.float32)
+    kf_w = np.zeros((nd, w), np.float32)
+    na = nd if use_a else 1
+    ka_re = np.zeros((na, w), np.float32)
+    ka_im = np.zeros((na, w), np.float32)
+    nb_ = nd if use_b else 1
+    kb_re = np.zeros((nb_, w), np.float32)
+    kb_im = np.zeros((nb_, w), np.float32)
+    # ring of the statistic's unit phasors, zero-padded by hs columns (one slot more than the
+    # box: the running vertical sums drop the row that leaves)
+    ns = 2 * hs + 2
+    wq = w + 2 * hs
+    q1r = np.zeros((ns, wq), np.float32)
+    q1i = np.zeros((ns, wq), np.float32)
+    q2r = np.zeros((ns, wq), np.float32)
+    q2i = np.zeros((ns, wq), np.float32)
+    v1r = np.zeros(wq, np.float32)
+    v1i = np.zeros(wq, np.float32)
+    v2r = np.zeros(wq, np.float32)
+    v2i = np.zeros(wq, np.float32)
+    s1r = np.zeros(w, np.float32)
+    s1i = np.zeros(w, np.float32)
+    s2r = np.zeros(w, np.float32)
+    s2i = np.zeros(w, np.float32)
+    corr = np.zeros(w, np.float32)
+    vs = np.ones(w, np.float32)
+    fa = np.float32((win / (win - 2)) ** 2) if win > 2 else np.float32(1.0)
+    fb = np.float32((win / (win - 4)) ** 2) if win > 4 else np.float32(1.0)
     srow = np.empty(w, np.float32)
     xs = np.empty(w, np.float32)
     ys = np.empty(w, np.float32)
@@ -555,11 +828,14 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     n_valid = 0
     s2 = 0.0
     n_noise = 0
-    # Rows -R .. -1 are the zero rows of the ring as allocated; rows 0 .. R - 1 come first.
-    for t in range(0, R + h):
+    n_kept = 0
+    svs = 0.0
+    s_all = 0.0
+    # Rows before the first are the zero rows of the rings as allocated.
+    for t in range(0, R + hs + h):
         # difference row t (zero past the last row) into its ring slot
+        sl = t % nring
         if t < h:
-            sl = t % nring
             # slices, not offsets: a non-negative loop index keeps the loops vectorised
             cr = ring_re[sl, pad:]
             ci = ring_im[sl, pad:]
@@ -574,50 +850,113 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
             if t % 4 == 0:
                 _signature_row(srow, sig_ref[t // 4], sig_mask[t // 4], sig)
         else:
-            sl = t % nring
             for j in range(wp):
                 ring_re[sl, j] = np.float32(0.0)
                 ring_im[sl, j] = np.float32(0.0)
                 ring_w[sl, j] = np.float32(0.0)
-        i = t - R  # the output row: rows i - R .. i + R are in the ring
+        # ---- stage 1: box sums of row i1 (window rows i1 - r .. i1 + r; direct sums, no drift)
+        i1 = t - R
+        if i1 >= 0 and i1 < h:
+            d = i1 % nd
+            _box_row(ring_re, i1 - r, win, vsc, kf_re[d], pad - r)
+            _box_row(ring_im, i1 - r, win, vsc, kf_im[d], pad - r)
+            _box_row(ring_w, i1 - r, win, vsc, kf_w[d], pad - r)
+        if use_a and i1 >= qr0 and i1 < qr1:
+            d = i1 % nd
+            _box_row(ring_re, i1 - r + 1, win - 2, vsc, ka_re[d, qc0:qc1], pad - r + 1 + qc0)
+            _box_row(ring_im, i1 - r + 1, win - 2, vsc, ka_im[d, qc0:qc1], pad - r + 1 + qc0)
+            db = d if use_b else 0
+            if use_b:
+                _box_row(ring_re, i1 - r + 2, win - 4, vsc, kb_re[d, qc0:qc1], pad - r + 2 + qc0)
+                _box_row(ring_im, i1 - r + 2, win - 4, vsc, kb_im[d, qc0:qc1], pad - r + 2 + qc0)
+            qs = i1 % ns
+            _ratio_row(kf_re[d, qc0:qc1], kf_im[d, qc0:qc1], ka_re[d, qc0:qc1], ka_im[d, qc0:qc1],
+                       kb_re[db, qc0:qc1], kb_im[db, qc0:qc1], q1r[qs, hs + qc0:hs + qc1], q1i[qs, hs + qc0:hs + qc1],
+                       q2r[qs, hs + qc0:hs + qc1], q2i[qs, hs + qc0:hs + qc1])
+        elif use_a and i1 >= 0:
+            qs = i1 % ns
+            for j in range(wq):
+                q1r[qs, j] = np.float32(0.0)
+                q1i[qs, j] = np.float32(0.0)
+                q2r[qs, j] = np.float32(0.0)
+                q2i[qs, j] = np.float32(0.0)
+        if use_a and i1 >= 0:
+            # the statistic's vertical sums: rows i1 - 8 .. i1, i.e. i2 - 4 .. i2 + 4
+            _running_add(q1r, i1, i1 - CHOICE_SIDE, v1r)
+            _running_add(q1i, i1, i1 - CHOICE_SIDE, v1i)
+            if use_b:
+                _running_add(q2r, i1, i1 - CHOICE_SIDE, v2r)
+                _running_add(q2i, i1, i1 - CHOICE_SIDE, v2i)
+        # ---- stage 2: row i2 (its statistic's rows i2 - hs .. i2 + hs are in the ring)
+        i = i1 - hs
         if i < 0:
             continue
-        # box sums of the window rows i - r .. i + r (direct sums: no running-sum drift)
-        _box_row(ring_re, i - r, win, vre, fre, pad - r)
-        _box_row(ring_im, i - r, win, vim, fim, pad - r)
-        _box_row(ring_w, i - r, win, vw, fw, pad - r)
+        d = i % nd
+        fre = kf_re[d]
+        fim = kf_im[d]
+        if use_a and i >= sr0 and i < sr1:
+            _hsum9(v1r[sc0:], s1r[sc0:sc1])
+            _hsum9(v1i[sc0:], s1i[sc0:sc1])
+            db = d if use_b else 0
+            if use_b:
+                _hsum9(v2r[sc0:], s2r[sc0:sc1])
+                _hsum9(v2i[sc0:], s2i[sc0:sc1])
+            _select_row(fre[sc0:sc1], fim[sc0:sc1], ka_re[d, sc0:sc1], ka_im[d, sc0:sc1], kb_re[db, sc0:sc1],
+                        kb_im[db, sc0:sc1], s1r[sc0:sc1], s1i[sc0:sc1], s2r[sc0:sc1], s2i[sc0:sc1], ca, cb, fa, fb,
+                        corr[sc0:sc1], vs[sc0:sc1])
+        elif use_a and i == sr1:
+            for j in range(w):
+                corr[j] = np.float32(0.0)
+                vs[j] = np.float32(1.0)
         # unwrap_accumulate with no bad pixels (filtered maps are valid by their window)
         om = out_mask[i]
-        cnt = _unwrap_row(fre, fim, fw, nobad, alive[i], prev[i], accum[i], out_phase[i], om, thr, cmin)
+        cnt = _unwrap_row(fre, fim, kf_w[d], corr, nobad, alive[i], prev[i], accum[i], out_phase[i], om, thr, cmin)
         n_valid += cnt
         # noise_samples: (win + 2)^2 box of the unfiltered field against the filtered phasor
         if i >= R and i < h - R and (i - R) % stride == 0:
-            lo = (i - R) % nring
-            hi = (i + R) % nring
+            # vertical sums of the rows i - R .. i + R (only on the sampled rows)
+            a = ring_re[(i - R) % nring]
+            b = ring_im[(i - R) % nring]
+            for q in range(wp):
+                nre[q] = a[q]
+                nim[q] = b[q]
+            for k in range(i - R + 1, i + R + 1):
+                a = ring_re[k % nring]
+                b = ring_im[k % nring]
+                for q in range(wp):
+                    nre[q] += a[q]
+                    nim[q] += b[q]
             for j in range(R, w - R, stride):
                 if om[j] == 0:
                     continue
                 br = np.float32(0.0)
                 bi = np.float32(0.0)
                 for q in range(pad + j - R, pad + j + R + 1):
-                    br += vre[q] + ring_re[lo, q] + ring_re[hi, q]
-                    bi += vim[q] + ring_im[lo, q] + ring_im[hi, q]
+                    br += nre[q]
+                    bi += nim[q]
                 fr = fre[j]
                 fi = fim[j]
                 dn = atan2_poly(fi * br - fr * bi, fr * br + fi * bi)
-                s2 += dn * dn
+                v = vs[j]
+                if v == np.float32(1.0):
+                    s2 += dn * dn
+                    n_kept += 1
+                svs += v
+                s_all += dn * dn * v
                 n_noise += 1
-    return acc, sig[0], sig[1], sig[2], n_valid, s2, n_noise
+    return acc, sig[0], sig[1], sig[2], n_valid, _scaled_sum(s2, n_kept, svs, s_all, n_noise), n_noise
 
 
 def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, weight_power, signature, window,
-                  alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, noise_stride):
-    """One classic box-filtered map in one pass: difference, box filter, temporal unwrapping,
-    speckle correlation and noise sums.
+                  alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, noise_stride,
+                  window_cosines=(-2.0, -2.0)):
+    """One classic box-filtered map in one pass: difference, box filter, window choice, temporal
+    unwrapping, speckle correlation and noise sums.
 
     The same result as :func:`phasor_difference`, three unnormalised ``window`` x ``window``
-    ``cv2.boxFilter`` calls (``BORDER_CONSTANT``) of ``Cre``, ``Cim`` and the weights,
-    :func:`unwrap_accumulate` without bad pixels (filtered maps are valid by their window) and
+    ``cv2.boxFilter`` calls (``BORDER_CONSTANT``) of ``Cre``, ``Cim`` and the weights (and,
+    with ``window_cosines``, two more of ``Cre``, ``Cim`` per smaller window and
+    :func:`select_window`), :func:`unwrap_accumulate` without bad pixels (filtered maps are valid by their window) and
     :func:`noise_samples` with the ``window + 2`` box, to float32 rounding of the sums.
 
     Why fused: the chain is memory-bound. At 1280x1024 it moves about 120 MB of (H, W) planes
@@ -658,6 +997,12 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
         Local fringe coherence below which a pixel is dropped for good (0 = no test).
     noise_stride : int
         Row/column stride of the noise samples, px.
+    window_cosines : (float, float)
+        ``cos_a, cos_b`` of :func:`select_window` for the windows ``window - 2`` and
+        ``window - 4`` (their box sums come from the same ring of rows); -2 = no choice. The
+        amplitude and coherence tests and the noise samples stay those of ``window``. The
+        choice is made over the bounding box of the ``alive`` pixels only (the rig's
+        specimen covers an eighth of the frame), with the same result as over the whole map.
 
     Returns
     -------
@@ -685,5 +1030,13 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
     h, w = Xr.shape
     if frames.shape[1:] != (h, w):
         raise ValueError(f"frames {frames.shape} do not match the reference's shape {(h, w)}")
+    ca, cb = (float(c) for c in window_cosines)
+    sr0 = sr1 = sc0 = sc1 = 0
+    if ca > -1.5:
+        rows = np.flatnonzero(alive.any(axis=1))
+        if rows.size:
+            cols = np.flatnonzero(alive[rows[0]:rows[-1] + 1].any(axis=0))
+            sr0, sr1, sc0, sc1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
     return _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, modes[wp], signature[0],
-                      signature[1], window, alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride)
+                      signature[1], window, alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride,
+                      ca, cb, sr0, sr1, sc0, sc1)

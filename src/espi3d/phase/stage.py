@@ -9,6 +9,21 @@ temporal unwrapping all of it is one pass over the rows
 (:func:`~espi3d.phase.kernels.fused_box_map`, no full-size intermediate maps). Memory holds
 one chunk of frames and a few (H, W) maps, whatever the number of states.
 
+Where the box smooths the fringe itself (a displacement feature narrower than a few windows,
+e.g. the limbal ring of a cornea), the phase of a pixel is taken from another window, as a
+correction to the box's phase: the unwrapping still follows the box, so the correction can
+never slip a later map by 2 pi. Two ways, measured on the default cornea (camera 1, RMS phase
+error against the rig's truth at state 30; worst state's |u| error over its limit, chain with
+the reconstructed shape; all on the 2-core machine):
+
+- the box alone: 0.069 rad (0.19 rad where the fringes are steep), worst state 1.19 (fails);
+- ``window_choice`` (:func:`~espi3d.phase.kernels.select_window`, in the fused kernel):
+  0.049 rad (0.12), worst state 1.09; 2.2 ms more per 1280x1024 map over the specimen's box
+  (6.3 -> 8.5 ms), 6 ms over a full frame. The real-time configuration (``spin=False``);
+- ``spin`` (the default; :func:`~espi3d.phase.filtering.spin_correction`, an 11 x 3 px window
+  along the fringe): 0.043 rad (0.083), worst state 0.985 (every state passes); the stage
+  takes 30 s instead of 8 s for the four cameras of that test (not fused).
+
 When the speckle correlation with the reference (``correlation``, below) drops under
 ``PhaseConfig.refresh_correlation`` times its value for the first state after the reference, the reference is refreshed: the previous state becomes
 the new reference and the increments are chained from it (the unwrapped phase continues; the
@@ -67,7 +82,8 @@ import numpy as np
 
 from ..errors import StageError
 from . import kernels
-from .filtering import FILTER_METHODS, estimate_noise, filter_phasor, noise_from_sums
+from .filtering import (FILTER_METHODS, estimate_noise, filter_phasor, noise_from_sums, spin_correction,
+                        window_choice_cosines)
 from .retrieval import saturation_level, step_weights
 from .unwrap import SPATIAL_METHODS, unwrap_spatial
 
@@ -97,6 +113,23 @@ class PhaseConfig:
     are dropped by the coherence test, not wrapped (``tests/phase``); use 5 for them."""
     passes: int = 1
     """Repetitions of the box/gauss filter (2 = triangle window, 3 ~ Gaussian)."""
+    spin: bool = True
+    """Single box filter: where the fringes have a direction (smoothed phase gradient above
+    0.05 rad/px), take the phase of an 11 x 3 px window oriented along them instead
+    (:func:`~espi3d.phase.filtering.spin_correction`, spin filtering): most accurate on
+    sharp features (default cornea, camera 1, state 30: 0.043 rad RMS against 0.049 with the
+    window choice and 0.069 with the box alone), at about 4x the stage's time (not fused).
+    Replaces the window choice; ignored for the other filters. False = the real-time
+    configuration."""
+    window_choice: float = 0.5
+    """Single box filter: where the phase of the ``window`` box and of the ``window - 2`` box,
+    their difference averaged over 9 px, differ by more than this many noise standard
+    deviations of the map, the window smooths the fringe itself (a sharp displacement
+    feature) and the smaller box is used, and so on down to ``window - 4``
+    (:func:`~espi3d.phase.kernels.select_window`,
+    :func:`~espi3d.phase.filtering.window_choice_cosines`; the noise is the previous map's
+    estimate). Default cornea, 7 px box, camera 1, state 30: RMS phase error 0.069 -> 0.049
+    rad. 0 = always ``window``."""
     wff_threshold: float = 3.0
     """WFF coefficient threshold, in units of the block's noise level."""
     weight_power: float = 0.25
@@ -139,6 +172,8 @@ class PhaseConfig:
         ):
             if value not in allowed:
                 raise ValueError(f"PhaseConfig.{name}={value!r} is not one of {allowed}")
+        if not (self.window_choice >= 0):
+            raise ValueError(f"PhaseConfig.window_choice must be >= 0, got {self.window_choice}")
         if self.window < 1 or self.passes < 1 or self.chunk_states < 1 or self.workers < 1:
             raise ValueError("PhaseConfig.window, passes, chunk_states and workers must be >= 1")
         if self.weight_power not in (0.0, 0.25, 0.5, 1.0):
@@ -461,7 +496,8 @@ def phase_camera(
     use_coh = config.filter in ("box", "gauss") and config.min_coherence > 0 and config.window > 1
     fast_box = config.filter == "box" and config.passes == 1 and config.window > 1
     # One pass per map, no full-size intermediate planes (kernels.fused_box_map).
-    fused = _fused and fast_box and config.unwrap == "temporal"
+    spin = config.spin and fast_box
+    fused = _fused and fast_box and config.unwrap == "temporal" and not spin
     kbox = (int(config.window),) * 2
     Fre_buf = np.empty((H, W), np.float32)
     Fim_buf = np.empty((H, W), np.float32)
@@ -484,19 +520,24 @@ def phase_camera(
     if resume is not None and start > 0 and not sliding:
         prev_frames = read_states(start - 1, start)[0]
     spatial_prev = None
+    # noise of the last map (its own, not chained): the window choice of the next map
+    last_sig = float("nan") if resume is None else float(resume.get("last_sig", float("nan")))
     last_ckpt = start
 
     def one_map(m, frames, k):
         """Difference, filter, unwrap map m into out_phase[k], out_mask[k]; returns (corr, noise, n_valid)."""
-        nonlocal spatial_prev
+        nonlocal spatial_prev, last_sig
         wr, wi = _weights_for(m if sliding else 0, N, w_re, w_im)
+        cosines = window_choice_cosines(config.window, last_sig, config.window_choice if fast_box else 0.0)
         if fused:
             _, sdot, scc, srr, n_valid, s2, n_noise = kernels.fused_box_map(
                 frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, config.weight_power,
                 (ref.sig, ref.sig_mask), config.window, alive, prev, accum, out_phase[k], out_mask[k], min_amp2,
-                config.min_coherence if use_coh else 0.0, config.noise_stride)
+                config.min_coherence if use_coh else 0.0, config.noise_stride, cosines)
             g = sdot / math.sqrt(scc * srr) if scc * srr > 0 else 0.0
             sig = noise_from_sums(s2, n_noise, window=config.window, method=config.filter) if n_valid else float("nan")
+            if math.isfinite(sig) and sig > 0:
+                last_sig = sig
             return float(g), sig, n_valid
         _, sdot, scc, srr = kernels.phasor_difference(
             frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad, config.weight_power, Wt,
@@ -509,15 +550,32 @@ def phase_camera(
             if use_coh:
                 cv2.boxFilter(Wt, -1, kbox, dst=Fw_buf, normalize=False, borderType=cv2.BORDER_CONSTANT)
             Fw = Fw_buf if use_coh else Wt
+            if spin:
+                vscale = np.empty_like(Fre)
+                corr, _ = spin_correction(Cre, Cim, Fre, Fim, alive, window=config.window, corr=np.empty_like(Fre),
+                                          var_scale=vscale)
+            elif cosines[0] > -1.5:
+                small = []
+                for dw in (2, 4):
+                    kb = (int(config.window) - dw,) * 2
+                    small += [cv2.boxFilter(Cre, -1, kb, normalize=False, borderType=cv2.BORDER_CONSTANT),
+                              cv2.boxFilter(Cim, -1, kb, normalize=False, borderType=cv2.BORDER_CONSTANT)]
+                vscale = np.empty_like(Fre)
+                corr = kernels.select_window(Fre, Fim, *small, *cosines, np.empty_like(Fre), vscale, config.window)
+            else:
+                corr = vscale = None
         else:
             Fre, Fim = _filter(Cre, Cim, config)
             Fw = _filter_weights(Wt, config) if use_coh else Wt
+            corr = vscale = None
         if config.unwrap == "temporal":
             n_valid = kernels.unwrap_accumulate(
                 Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k],
-                min_amp2, Fw, config.min_coherence if use_coh else 0.0)
+                min_amp2, Fw, config.min_coherence if use_coh else 0.0, corr)
         else:
             wrapped = kernels.atan2_map(Fim, Fre, np.empty((H, W), np.float32))
+            if corr is not None:
+                wrapped = np.angle(np.exp(1j * (wrapped + corr))).astype(np.float32)
             ok = (alive != 0) & ((bad == 0) | (config.filter != "none")) & (Fre * Fre + Fim * Fim > min_amp2)
             u = unwrap_spatial(np.where(ok, wrapped, np.nan), weights=ref.modulation, mask=ok, method=config.unwrap)
             ok &= np.isfinite(u)
@@ -531,7 +589,9 @@ def phase_camera(
             n_valid = int(ok.sum())
         g = sdot / math.sqrt(scc * srr) if scc * srr > 0 else 0.0
         sig = estimate_noise(Cre, Cim, Fre, Fim, out_mask[k], window=config.window, method=config.filter,
-                             stride=config.noise_stride) if n_valid else float("nan")
+                             stride=config.noise_stride, var_scale=vscale) if n_valid else float("nan")
+        if math.isfinite(sig) and sig > 0:
+            last_sig = sig
         return float(g), sig, n_valid
 
     def checkpoint(maps_done):
@@ -539,7 +599,8 @@ def phase_camera(
         tmp = resume_file.with_name(resume_file.name + ".tmp.npz")
         np.savez(tmp, config_json=np.array(config.result_json()), shape=np.array((S, N, H, W)), maps_done=maps_done,
                  prev=prev, accum=accum, alive=alive, ref_index=ref_index, refresh=np.array(refresh, np.int32),
-                 warnings=np.array(warnings, dtype=str), g_first=g_first, chain_var=chain_var)
+                 warnings=np.array(warnings, dtype=str), g_first=g_first, chain_var=chain_var,
+                 last_sig=last_sig)
         os.replace(tmp, resume_file)
 
     try:
@@ -688,10 +749,16 @@ def _is_complete(path: Path, config: PhaseConfig) -> bool:
         with h5py.File(path, "r") as f:
             if int(f.attrs.get("complete", 0)) != 1:
                 return False
-            done = PhaseConfig(**json.loads(f.attrs.get("config_json", "{}")))
+            done = json.loads(f.attrs.get("config_json", "{}"))
     except (OSError, TypeError, ValueError):
         return False
-    return done.result_json() == config.result_json()
+    if not isinstance(done, dict):
+        return False
+    # The options as written, not filled in with today's defaults: a file made before an
+    # option existed was made without it, and is redone.
+    for k in ("workers", "chunk_states", "checkpoint_states"):
+        done.pop(k, None)
+    return json.dumps(done, sort_keys=True) == config.result_json()
 
 
 def _camera_job(args):
