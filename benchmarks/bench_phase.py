@@ -24,11 +24,14 @@ Definitions (printed with ``--json``):
 - ``cpu_s``, ``cpu_share``, ``maps_per_cpu_s``, ``realtime_factor_idle_estimate``: the CPU time
   the workers got (on a machine shared with other users the wall clock also counts their
   processes); maps per CPU-second times the workers estimates the idle-machine rate.
+- ``memory_write``: write speed of fresh and of touched memory on this machine
+  (:func:`memory_probe`), to read the figures above against.
 - ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy
   implementation of the same steps (NumPy arithmetic, ``np.arctan2``, ``cv2.boxFilter`` for the
   window sums, ``h5py`` I/O), measured on the same camera in the same run.
 
-Run: ``python benchmarks/bench_phase.py --json`` (add ``--states 200`` for longer runs).
+Run: ``python benchmarks/bench_phase.py --json`` (add ``--states 200`` for longer runs;
+``--touch-memory-gb 10`` on a VM whose fresh memory is slow to first touch, ``memory_write``).
 """
 
 from __future__ import annotations
@@ -161,6 +164,23 @@ def _run_camera(args):
     return maps, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, cpu
 
 
+def memory_probe(mb: int = 256) -> dict:
+    """Write speed of fresh and of already-touched memory, GB/s (a figure of the machine, not
+    of the stage). On a virtual machine whose host reclaims the guest's free memory, the first
+    write to each page costs far more than later ones (0.33 against 9.5 GB/s measured on the
+    development VM): every new page-cache page of an output file pays it, so the timed runs'
+    writes run at the first figure there."""
+    a = np.empty(mb << 20, np.uint8)
+    t = time.perf_counter()
+    a[:] = 1
+    t1 = time.perf_counter() - t
+    t = time.perf_counter()
+    a[:] = 2
+    t2 = time.perf_counter() - t
+    gb = mb / 1024
+    return {"first_touch_gb_per_s": round(gb / t1, 2), "touched_gb_per_s": round(gb / t2, 2)}
+
+
 def _cpu():
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -266,6 +286,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tmp", type=Path, default=Path("/tmp/espi3d_bench_phase"))
     ap.add_argument("--window-choice", type=float, default=None,
                     help="PhaseConfig.window_choice of the timed runs (default 0: the real-time configuration)")
+    ap.add_argument("--touch-memory-gb", type=float, default=0.0,
+                    help="write this many GB of fresh memory (then free it) before the timed runs, so that a VM's "
+                         "host backs the pages the outputs' page cache will take (see memory_probe); default 0")
     ap.add_argument("--spin", action="store_true",
                     help="time the stage's default offline configuration (spin filter) instead of the real-time one")
     ap.add_argument("--json", action="store_true")
@@ -275,6 +298,13 @@ def main(argv=None) -> int:
     if args.window_choice is not None:
         os.environ["ESPI3D_BENCH_WINDOW_CHOICE"] = str(args.window_choice)  # the spawned workers see it
 
+    if args.touch_memory_gb > 0:
+        # in a process of its own: the peak RSS a worker reports starts from its parent's
+        import subprocess
+
+        code = ("import numpy as np\nb = []\nfor _ in range(%d):\n    a = np.empty(1 << 30, np.uint8)\n"
+                "    a[::4096] = 1\n    b.append(a)\n" % int(math.ceil(args.touch_memory_gb)))
+        subprocess.run([sys.executable, "-c", code], check=True)
     t = time.perf_counter()
     stacks = make_stacks(args.tmp / "espi", args.cameras, args.states)
     gen_s = time.perf_counter() - t
@@ -296,6 +326,8 @@ def main(argv=None) -> int:
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
         "load_avg_before": os.getloadavg(),
+        "memory_write": memory_probe(),
+        "touched_memory_gb": args.touch_memory_gb,
         "generate_s": round(gen_s, 2),
         "spin": _config("classic").spin,
         "window_choice": _config("classic").window_choice,
