@@ -88,3 +88,33 @@ def test_unknown_filter_is_a_clear_error():
     z = np.zeros((8, 8), np.float32)
     with pytest.raises(ValueError, match="not one of"):
         filter_phasor(z, z, method="median")
+
+
+@pytest.mark.parametrize("angle_deg", [0, 30, 60, 90, 112.5, 150])
+def test_spin_window_follows_fringes_of_any_direction(angle_deg):
+    from espi3d.phase.filtering import spin_correction
+
+    # Steep fringes along a direction (0.2-0.8 rad/px, curving slowly): across them the 7 px
+    # box averages speckles of phases up to 4 rad apart; the window along the fringe does not.
+    h, w = 160, 176
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    a = math.radians(angle_deg)
+    across = (xx - w / 2) * math.cos(a) + (yy - h / 2) * math.sin(a)
+    truth = (0.5 * across + 0.0015 * across**2).astype(np.float32)  # 0.2-0.8 rad/px
+    sim = SpeckleSimulator((h, w), seed=int(angle_deg), noise_grey=2.0)
+    ref = retrieve(sim.frames(np.zeros((h, w))), STEP)
+    re, im, _ = complex_difference(sim.frames(truth), ref, STEP)
+    fr, fi = filter_phasor(re, im, method="box", window=7)
+    valid = np.zeros((h, w), bool)
+    valid[16:-16, 16:-16] = True
+    corr, vs = spin_correction(re, im, fr, fi, valid, window=7)
+    e_box = wrap(np.arctan2(fi, fr) - truth)[valid]
+    e_spin = wrap(np.arctan2(fi, fr) + corr - truth)[valid]
+    used = vs[valid] != 1
+    assert used.mean() > 0.95  # the fringes have a direction everywhere (> 0.05 rad/px)
+    assert np.all(corr[~valid] == 0) and np.all(vs[~valid] == 1)
+    # every used pixel counts the window's noise: 7^2 over its 33 or 37 pixels
+    assert np.all((vs[valid][used] > 49 / 38) & (vs[valid][used] < 49 / 32))
+    rms_box, rms_spin = np.sqrt(np.mean(e_box**2)), np.sqrt(np.mean(e_spin**2))
+    assert rms_spin < 0.5 * rms_box, (rms_box, rms_spin)  # measured 0.10 against 0.32-0.36 rad
+    assert abs(np.mean(e_spin)) < 0.03, np.mean(e_spin)  # no bias left (measured < 0.002)
