@@ -443,14 +443,15 @@ def spin_correction(
     var_scale = np.ones((h, w), np.float32) if var_scale is None else var_scale
     corr[...] = 0
     var_scale[...] = 1
+    from .kernels import mask_bounds
+
     v = np.asarray(valid) != 0
-    rows = np.flatnonzero(v.any(axis=1))
-    if rows.size == 0:
+    r0, r1, c0, c1 = mask_bounds(v)
+    if r1 == 0:
         return corr, var_scale
-    cols = np.flatnonzero(v[rows[0]:rows[-1] + 1].any(axis=0))
     m = SPIN_LENGTH // 2 + int(window) + 2
-    r0, r1 = max(int(rows[0]) - m, 0), min(int(rows[-1]) + 1 + m, h)
-    c0, c1 = max(int(cols[0]) - m, 0), min(int(cols[-1]) + 1 + m, w)
+    r0, r1 = max(r0 - m, 0), min(r1 + m, h)
+    c0, c1 = max(c0 - m, 0), min(c1 + m, w)
     cr = np.ascontiguousarray(re[r0:r1, c0:c1], np.float32)
     ci = np.ascontiguousarray(im[r0:r1, c0:c1], np.float32)
     F = filtered_re[r0:r1, c0:c1].astype(np.complex64) + 1j * filtered_im[r0:r1, c0:c1].astype(np.complex64)

@@ -529,6 +529,27 @@ CHOICE_SIDE = 9
 :func:`select_window`; the fused kernel's running sums are written for 9)."""
 
 
+@nb.njit(cache=True)
+def choice_variance_factors(window):
+    """Noise variance of the ``window - 2`` and ``window - 4`` boxes over that of ``window``
+    (box noise variance goes as one over the area; 1 for a box that does not exist)."""
+    w = float(window)
+    fa = np.float32((w / (w - 2.0)) ** 2) if window > 2 else np.float32(1.0)
+    fb = np.float32((w / (w - 4.0)) ** 2) if window > 4 else np.float32(1.0)
+    return fa, fb
+
+
+def mask_bounds(mask):
+    """Bounding box ``(r0, r1, c0, c1)`` (ends exclusive) of the nonzero pixels of ``mask``;
+    ``(0, 0, 0, 0)`` when there are none."""
+    m = np.asarray(mask) != 0
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
+        return 0, 0, 0, 0
+    cols = np.flatnonzero(m[rows[0]:rows[-1] + 1].any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
 def _ratio_row(fre, fim, are, aim, bre, bim, d1r, d1i, d2r, d2i):
     """Unit phasors of ``F conj(A)`` and ``A conj(B)`` of one row (0 where a sum is 0)."""
@@ -625,9 +646,7 @@ def select_window(Fre, Fim, Are, Aim, Bre, Bim, cos_a, cos_b, corr, var_scale=No
     """
     import cv2
 
-    w = 1 if window is None else int(window)
-    fa = np.float32((w / (w - 2)) ** 2) if w > 2 else np.float32(1.0)
-    fb = np.float32((w / (w - 4)) ** 2) if w > 4 else np.float32(1.0)
+    fa, fb = choice_variance_factors(1 if window is None else int(window))
     if var_scale is None:
         var_scale = np.empty_like(Fre)
 
@@ -811,8 +830,7 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     s2i = np.zeros(w, np.float32)
     corr = np.zeros(w, np.float32)
     vs = np.ones(w, np.float32)
-    fa = np.float32((win / (win - 2)) ** 2) if win > 2 else np.float32(1.0)
-    fb = np.float32((win / (win - 4)) ** 2) if win > 4 else np.float32(1.0)
+    fa, fb = choice_variance_factors(win)
     srow = np.empty(w, np.float32)
     xs = np.empty(w, np.float32)
     ys = np.empty(w, np.float32)
@@ -1031,12 +1049,7 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
     if frames.shape[1:] != (h, w):
         raise ValueError(f"frames {frames.shape} do not match the reference's shape {(h, w)}")
     ca, cb = (float(c) for c in window_cosines)
-    sr0 = sr1 = sc0 = sc1 = 0
-    if ca > -1.5:
-        rows = np.flatnonzero(alive.any(axis=1))
-        if rows.size:
-            cols = np.flatnonzero(alive[rows[0]:rows[-1] + 1].any(axis=0))
-            sr0, sr1, sc0, sc1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    sr0, sr1, sc0, sc1 = mask_bounds(alive) if ca > -1.5 else (0, 0, 0, 0)
     return _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, modes[wp], signature[0],
                       signature[1], window, alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride,
                       ca, cb, sr0, sr1, sc0, sc1)
