@@ -147,9 +147,17 @@ def _config(mode):
 
 def _run_camera(args):
     src, out, mode, states = args
-    from espi3d.phase import phase_camera
+    from espi3d.phase import mapstore, phase_camera
 
     cv2.setNumThreads(1)
+    writers = []
+    init = mapstore.MapWriter.__init__
+
+    def watched_init(self, *a, **k):  # the stage's writer, to read its wait_s and direct afterwards
+        init(self, *a, **k)
+        writers.append(self)
+
+    mapstore.MapWriter.__init__ = watched_init
     t0 = time.perf_counter()
     c0 = _cpu()
     st = _stack(src, states)
@@ -157,11 +165,13 @@ def _run_camera(args):
         phase_camera(st, out, _config(mode), camera=Path(src).stem, phase_step_rad=STEP)
     finally:
         st.close()
+        mapstore.MapWriter.__init__ = init
     dt = time.perf_counter() - t0
     cpu = _cpu() - c0
     with h5py.File(out, "r") as f:
         maps = f["phase_rad"].shape[0]
-    return maps, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, cpu
+    io = {"write_wait_s": sum(w.wait_s for w in writers), "direct_io": all(w.direct for w in writers)}
+    return maps, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, cpu, io
 
 
 def memory_probe(mb: int = 256) -> dict:
@@ -201,7 +211,9 @@ def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
         wall = time.perf_counter() - t0
     maps = sum(r[0] for r in res)
     return {"maps": maps, "wall_s": wall, "startup_s": startup, "peak_rss_mb": max(r[2] for r in res),
-            "per_camera_s": [round(r[1], 3) for r in res], "cpu_s": sum(r[3] for r in res)}
+            "per_camera_s": [round(r[1], 3) for r in res], "cpu_s": sum(r[3] for r in res),
+            "write_wait_s": [round(r[4]["write_wait_s"], 3) for r in res],
+            "direct_io": all(r[4]["direct_io"] for r in res)}
 
 
 # --------------------------------------------------------------------------- NumPy baseline
@@ -262,7 +274,7 @@ def numpy_baseline(src: Path, out: Path, states: int, window: int | None = None)
 def _single(args):
     src, out, states = args
     cv2.setNumThreads(1)
-    maps, dt, rss, cpu = _run_camera((src, out, "classic", states))
+    maps, dt, rss, cpu, _ = _run_camera((src, out, "classic", states))
     return maps / dt, rss, maps / cpu
 
 
@@ -357,6 +369,10 @@ def main(argv=None) -> int:
             "realtime_factor_idle_estimate": round(r["maps"] / r["cpu_s"] * args.workers / rig_rate, 3),
             "peak_rss_mb": round(r["peak_rss_mb"], 1),
             "per_camera_s": r["per_camera_s"],
+            # time each camera's computation waited for its maps to be written (the storage's
+            # share of the wall clock), and whether they went by direct I/O (espi3d.phase.mapstore)
+            "write_wait_s": r["write_wait_s"],
+            "direct_io": r["direct_io"],
         }
         shutil.rmtree(args.tmp / f"out_{mode}", ignore_errors=True)
 

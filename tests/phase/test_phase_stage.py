@@ -110,21 +110,28 @@ def test_reference_refresh_on_decorrelation_keeps_unwrapping(tmp_path):
     assert 0.67 < noise[-1] / rms_ref[-1] < 1.5
 
 
-def test_interrupted_run_resumes_to_the_same_result(tmp_path):
-    truth, frames = _stack(S=14, seed=3)
+def _interrupted(tmp_path, S, seed, after):
+    """A whole run of camera ``c`` and one stopped once ``after`` of it was done: (frames,
+    config, the whole run's file, the stopped run's output path)."""
+    truth, frames = _stack(S=S, seed=seed)
     cfg = PhaseConfig(chunk_states=2, checkpoint_states=4)
     full = phase_camera(frames, tmp_path / "full" / "c.h5", cfg, camera="c", phase_step_rad=STEP)
+    out = tmp_path / "res" / "c.h5"
 
     class Stop(Exception):
         pass
 
     def stop_after(frac, msg):
-        if frac > 0.6:
+        if frac > after:
             raise Stop
 
-    out = tmp_path / "res" / "c.h5"
     with pytest.raises(Stop):
         phase_camera(frames, out, cfg, camera="c", phase_step_rad=STEP, progress=stop_after)
+    return frames, cfg, full, out
+
+
+def test_interrupted_run_resumes_to_the_same_result(tmp_path):
+    frames, cfg, full, out = _interrupted(tmp_path, 14, 3, 0.6)
     assert not out.exists()  # never a half file under the final name
     assert (out.parent / ".c.h5.part").exists() and (out.parent / ".c.resume.npz").exists()
     seen = []
@@ -306,25 +313,23 @@ def test_mapped_hdf5_stack_gives_the_same_maps_as_arrays(tmp_path, mode):
         np.testing.assert_array_equal(fa["mask"][:], fb["mask"][:])
 
 
-def test_maps_written_as_raw_chunks_read_back_exactly(tmp_path):
-    from espi3d.phase.stage import _write_maps
-
-    rng = np.random.default_rng(3)
-    a = rng.standard_normal((5, 6, 7)).astype(np.float32)
-    a[1, 2, 3] = np.nan
-    m = (rng.random((5, 6, 7)) > 0.5).astype(np.uint8)
-    with h5py.File(tmp_path / "t.h5", "w") as f:
-        d1 = f.create_dataset("direct", (8, 6, 7), np.float32, chunks=(1, 6, 7))
-        d2 = f.create_dataset("packed", (8, 6, 7), np.float32, chunks=(2, 6, 7), compression="gzip")
-        d3 = f.create_dataset("mask", (8, 6, 7), np.uint8, chunks=(1, 6, 7))
-        _write_maps(d1, 2, a)
-        _write_maps(d2, 2, a)
-        _write_maps(d3, 3, m)
-    with h5py.File(tmp_path / "t.h5", "r") as f:
-        for name in ("direct", "packed"):
-            np.testing.assert_array_equal(f[name][2:7], a)
-            assert np.all(f[name][:2] == 0)
-        np.testing.assert_array_equal(f["mask"][3:8], m)
+def test_partial_file_with_chunked_maps_is_begun_again(tmp_path):
+    # A partial file from a version that chunked the maps cannot take the direct writer: the
+    # run starts over (and gives the same result as a fresh one) instead of resuming into it.
+    frames, cfg, full, out = _interrupted(tmp_path, 10, 4, 0.5)
+    part = out.parent / ".c.h5.part"
+    with h5py.File(part, "r+") as f:  # what the older version left: chunked map datasets
+        for name in ("phase_rad", "mask"):
+            data = f[name][:]
+            del f[name]
+            f.create_dataset(name, data=data, chunks=(1,) + data.shape[1:])
+    seen = []
+    phase_camera(frames, out, cfg, camera="c", phase_step_rad=STEP, progress=lambda f, m: seen.append(f))
+    assert seen[0] < 0.5  # begun again
+    with h5py.File(full) as a, h5py.File(out) as b:
+        assert b["phase_rad"].chunks is None
+        for k in ("phase_rad", "mask", "noise_rad"):
+            np.testing.assert_array_equal(a[k][:], b[k][:], err_msg=k)
 
 
 def test_window_choice_and_spin_follow_a_sharp_ridge(tmp_path):

@@ -6,8 +6,10 @@ frame) one fused pass forms the complex phase change against the reference
 one more pass takes its argument, unwraps it in time and writes the mask
 (:func:`~espi3d.phase.kernels.unwrap_accumulate`). With the default single box filter and
 temporal unwrapping all of it is one pass over the rows
-(:func:`~espi3d.phase.kernels.fused_box_map`, no full-size intermediate maps). Memory holds
-one chunk of frames and a few (H, W) maps, whatever the number of states.
+(:func:`~espi3d.phase.kernels.fused_box_map`, no full-size intermediate maps). The maps go
+to the file in blocks of four from a writer thread, by direct I/O where the file system
+allows it (:mod:`~espi3d.phase.mapstore`), while the next maps are computed. Memory holds one
+chunk of frames, three blocks of maps and a few (H, W) maps, whatever the number of states.
 
 Where the box smooths the fringe itself (a displacement feature narrower than a few windows,
 e.g. the limbal ring of a cornea), the phase of a pixel is taken from another window, as a
@@ -81,7 +83,7 @@ import cv2
 import numpy as np
 
 from ..errors import StageError
-from . import kernels
+from . import kernels, mapstore
 from .filtering import (FILTER_METHODS, estimate_noise, filter_phasor, noise_from_sums, spin_correction,
                         window_choice_cosines)
 from .retrieval import saturation_level, step_weights
@@ -419,6 +421,8 @@ def phase_camera(
                     resume = {k: z[k] for k in z.files}
         except Exception:  # a torn checkpoint: start again
             resume = None
+    if resume is not None and not _maps_contiguous(part):
+        resume = None  # begun by a version that chunked the maps: begin again
     if resume is None:
         for p in (part, resume_file):
             p.unlink(missing_ok=True)
@@ -466,10 +470,9 @@ def phase_camera(
         ref_index = 0
         ref = ref0
         refresh = []
-        f = h5py.File(part, "w")
-        chunks = (1, H, W)
-        f.create_dataset("phase_rad", (n_maps, H, W), np.float32, chunks=chunks)
-        f.create_dataset("mask", (n_maps, H, W), np.uint8, chunks=chunks)
+        f = h5py.File(part, "w", **mapstore.file_access_kwargs())
+        mapstore.create_map_dataset(f, "phase_rad", (n_maps, H, W), np.float32)
+        mapstore.create_map_dataset(f, "mask", (n_maps, H, W), np.uint8)
         f["modulation"] = ref0.modulation
         f["mean_intensity"] = ref0.A
         for name, dt in (("noise_rad", np.float32), ("correlation", np.float32), ("lost_fraction", np.float32),
@@ -503,8 +506,17 @@ def phase_camera(
     Fim_buf = np.empty((H, W), np.float32)
     Fw_buf = np.empty((H, W), np.float32)
     bad = np.empty((H, W), np.uint8)
-    out_phase = np.empty((config.chunk_states, H, W), np.float32)
-    out_mask = np.empty((config.chunk_states, H, W), np.uint8)
+    # The maps are written behind the computation, by direct I/O where the file system allows
+    # (mapstore.MapWriter): blocks of 4 maps, three of them (one filled, two in flight).
+    writer = mapstore.MapWriter(part, [f["phase_rad"], f["mask"]], block=min(config.chunk_states, 4), buffers=3)
+    out_phase, out_mask = writer.acquire()
+
+    def write_block(m0, k):
+        """Maps m0 .. m0 + k - 1 from the first k of out_phase, out_mask; fresh buffers after."""
+        nonlocal out_phase, out_mask
+        writer.submit((out_phase, out_mask), m0, k)
+        out_phase, out_mask = writer.acquire()
+
     noise = np.zeros(n_maps, np.float32)
     corr = np.zeros(n_maps, np.float32)
     lost = np.zeros(n_maps, np.float32)
@@ -594,7 +606,18 @@ def phase_camera(
             last_sig = sig
         return float(g), sig, n_valid
 
+    def write_series(maps_done):
+        """The per-map series of maps 0 .. maps_done - 1 into the file. Only at checkpoints and at
+        the end: a write through h5py waits for the file's lock while the writer thread's
+        direct I/O holds it, and h5py holds the GIL meanwhile (8.5-11.5 against 13.4-14 ms per
+        map measured, single process, when it ran after every chunk)."""
+        for name, arr in (("noise_rad", noise), ("correlation", corr), ("lost_fraction", lost),
+                          ("reference_state", refstate)):
+            f[name][:maps_done] = arr[:maps_done]
+
     def checkpoint(maps_done):
+        writer.wait()
+        write_series(maps_done)
         f.flush()
         tmp = resume_file.with_name(resume_file.name + ".tmp.npz")
         np.savez(tmp, config_json=np.array(config.result_json()), shape=np.array((S, N, H, W)), maps_done=maps_done,
@@ -636,8 +659,7 @@ def phase_camera(
                 k = mm - k0
                 if k >= out_phase.shape[0]:
                     # sliding chunks hold up to chunk_states * N maps: flush as we go
-                    _write_maps(f["phase_rad"], k0, out_phase[:k])
-                    _write_maps(f["mask"], k0, out_mask[:k])
+                    write_block(k0, k)
                     k0 = mm
                     k = 0
                 frames = frames_of_map(mm, timeline, t0)
@@ -659,6 +681,7 @@ def phase_camera(
                         if k > 0:
                             last_phase, last_mask = out_phase[k - 1], out_mask[k - 1]
                         else:
+                            writer.wait()
                             last_phase, last_mask = f["phase_rad"][mm - 1], f["mask"][mm - 1]
                         new_index = mm - 1
                         np.copyto(alive, alive_before)  # undo the drops made against the old reference
@@ -682,16 +705,15 @@ def phase_camera(
                 prev_frames = frames  # a view: the block it belongs to stays alive
             n_done = maps.stop - k0
             if n_done > 0:
-                _write_maps(f["phase_rad"], k0, out_phase[:n_done])
-                _write_maps(f["mask"], k0, out_mask[:n_done])
+                write_block(k0, n_done)
             m = maps.stop
-            for name, arr in (("noise_rad", noise), ("correlation", corr), ("lost_fraction", lost), ("reference_state", refstate)):
-                f[name][:m] = arr[:m]
             if progress is not None:
                 progress(m / n_maps, f"{camera}: map {m}/{n_maps}")
             if m - last_ckpt >= config.checkpoint_states and m < n_maps and not sliding:
                 checkpoint(m)
                 last_ckpt = m
+        writer.wait()
+        write_series(n_maps)
         bad_states = np.flatnonzero(lost > 0.5)
         if bad_states.size:
             warnings.append(
@@ -704,8 +726,15 @@ def phase_camera(
         f["refresh_states"] = np.array(refresh, np.int32)
         f.attrs["warnings"] = json.dumps(warnings)
         f.attrs["complete"] = 1
+        writer.close()
+        log.info("camera %s: maps written by %s I/O, %.2f s spent waiting for the writer", camera,
+                 "direct" if writer.direct else "buffered", writer.wait_s)
         f.close()
     except BaseException:
+        try:
+            writer.close()
+        except OSError:
+            pass  # the first error is the one to report
         f.close()
         raise
     os.replace(part, out_path)
@@ -713,20 +742,16 @@ def phase_camera(
     return out_path
 
 
-def _write_maps(ds, m0: int, maps: np.ndarray) -> None:
-    """Write ``maps`` (K, H, W) into ``ds[m0:m0 + K]``.
+def _maps_contiguous(path: Path) -> bool:
+    """Whether the partial file's map datasets are contiguous and allocated (what
+    :class:`~espi3d.phase.mapstore.MapWriter` writes into)."""
+    import h5py
 
-    With one uncompressed (1, H, W) chunk per map and a matching dtype, each map goes to the
-    file as its chunk's raw bytes (``write_direct_chunk``): no selection or conversion pass,
-    1.3 against 2.3 ms per 5 MB map measured here. Other layouts take h5py's normal path.
-    """
-    if (ds.chunks == (1,) + maps.shape[1:] and ds.compression is None and not ds.shuffle
-            and ds.dtype == maps.dtype and maps.flags.c_contiguous):
-        tail = (0,) * (maps.ndim - 1)
-        for k in range(len(maps)):
-            ds.id.write_direct_chunk((m0 + k,) + tail, maps[k])
-    else:
-        ds[m0:m0 + len(maps)] = maps
+    try:
+        with h5py.File(path, "r") as f:
+            return all(f[n].id.get_offset() is not None for n in ("phase_rad", "mask"))
+    except (OSError, KeyError):
+        return False
 
 
 def _map_frames(read_states, index, N, sliding):

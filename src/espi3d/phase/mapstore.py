@@ -1,0 +1,238 @@
+"""Streaming storage of phase maps: blocks of maps written behind the computation, by direct I/O.
+
+The phase stage makes 6.5 MB of results per 1280x1024 map (float32 phase and uint8 mask), 1.2
+GB/s at twice the paper's rig rate. Written through the page cache (h5py, or any buffered
+``write``) every byte is copied by the CPU into a page-cache page, and each new page is a fresh
+page of memory. On the development VM a fresh page is slow to first touch (0.33 GB/s, against
+9 GB/s for memory already touched), so the copy cost 2-8 ms per map, as much as the phase
+kernel itself, and it ran on the same two cores. Here the maps go from a small pool of reused,
+page-aligned buffers straight to the file with ``O_DIRECT`` (no page cache, no CPU copy: 1.5
+GB/s for 0.02 CPU-seconds per 630 MB, against 0.31 GB/s and 2 CPU-seconds buffered, measured on
+that VM), from a background thread, so that the next maps are computed while a block is written.
+
+HDF5 has no direct-I/O driver in the PyPI wheels, so the file stays an ordinary HDF5 file made by
+h5py: the map datasets are contiguous and allocated when created (:func:`create_map_dataset`),
+and the writer puts the raw bytes of each block at the dataset's own offset. HDF5 never touches
+a contiguous dataset's data after that, so h5py keeps the file open for everything else.
+
+Where direct I/O is not possible (no ``O_DIRECT`` on the platform, a file system without it such
+as tmpfs, a map size that is not a multiple of 4096 bytes) the same thread writes with plain
+``pwrite``: still behind the computation, through the page cache.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import queue
+import threading
+import time
+
+import numpy as np
+
+__all__ = ["ALIGN", "create_map_dataset", "MapWriter", "file_access_kwargs"]
+
+ALIGN = 4096
+"""Byte alignment of direct I/O: offsets, lengths and buffer addresses (the page size, a
+multiple of every common device's logical block)."""
+
+
+def file_access_kwargs() -> dict:
+    """``h5py.File`` keywords that put every object of 64 KiB or more at a 4096-byte offset,
+    so that the map datasets can be written by direct I/O."""
+    return {"alignment_threshold": 65536, "alignment_interval": ALIGN}
+
+
+def create_map_dataset(f, name: str, shape: tuple, dtype):
+    """A contiguous dataset, its file space allocated now and never filled by HDF5.
+
+    Parameters
+    ----------
+    f : h5py.File
+        Open for writing (made with :func:`file_access_kwargs` for aligned offsets).
+    name : str
+    shape : tuple of int
+        ``(n_maps, H, W)``.
+    dtype : numpy dtype
+
+    Returns
+    -------
+    h5py.Dataset
+        Maps not yet written read as zeros (unwritten file space).
+    """
+    import h5py
+
+    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    dcpl.set_layout(h5py.h5d.CONTIGUOUS)
+    dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+    dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
+    space = h5py.h5s.create_simple(tuple(int(x) for x in shape))
+    tid = h5py.h5t.py_create(np.dtype(dtype), logical=True)
+    dsid = h5py.h5d.create(f.id, name.encode(), tid, space, dcpl=dcpl)
+    return h5py.Dataset(dsid)
+
+
+def _aligned_empty(shape, dtype) -> np.ndarray:
+    """An array on fresh page-aligned memory (an anonymous mapping)."""
+    n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    buf = mmap.mmap(-1, max(n, 1))
+    return np.frombuffer(buf, dtype, count=int(np.prod(shape))).reshape(shape)
+
+
+class MapWriter:
+    """Writes blocks of maps into contiguous datasets of a file, behind the computation.
+
+    Use: ``bufs = w.acquire()`` gives one ``(block, H, W)`` array per dataset to fill;
+    ``w.submit(bufs, m0, k)`` queues maps ``m0 .. m0 + k - 1`` (the first ``k`` of each array)
+    and hands the arrays to the writer thread, which returns them to the pool when written;
+    ``w.wait()`` returns when everything queued is in the file; ``w.close()`` waits and stops
+    the thread. An error of the writer (a full disk, say) is raised by the next call.
+
+    Parameters
+    ----------
+    path : str or Path
+        The HDF5 file (open in h5py too, for the rest of its content).
+    datasets : sequence of h5py.Dataset
+        Contiguous datasets of shape ``(n_maps, H, W)``, all with the same ``n_maps, H, W``.
+    block : int
+        Maps per buffer.
+    buffers : int
+        Buffer sets in the pool (2: one filled while the other is written).
+    direct : bool
+        Try ``O_DIRECT`` (False: plain ``pwrite`` always).
+
+    Attributes
+    ----------
+    wait_s : float
+        Seconds the caller has spent waiting for the writer (no free buffer, :meth:`wait`):
+        above zero, the storage is what limits the rate.
+    direct : bool
+        Whether blocks go by direct I/O (those of datasets whose map size is a multiple of
+        :data:`ALIGN`; False after a fallback).
+    """
+
+    def __init__(self, path, datasets, block: int, buffers: int = 2, direct: bool = True):
+        self.path = os.fspath(path)
+        self.block = int(block)
+        self._offsets = []
+        self._map_bytes = []
+        self._shapes = []
+        self._dtypes = []
+        for ds in datasets:
+            off = ds.id.get_offset()
+            if off is None:
+                raise ValueError(f"{self.path}: dataset {ds.name} is not contiguous and allocated")
+            self._offsets.append(int(off))
+            self._map_bytes.append(int(np.prod(ds.shape[1:])) * ds.dtype.itemsize)
+            self._shapes.append(tuple(ds.shape[1:]))
+            self._dtypes.append(ds.dtype)
+        self._fd = os.open(self.path, os.O_WRONLY)
+        self._dfd = None
+        o_direct = getattr(os, "O_DIRECT", 0)
+        # per dataset: direct only where every block's offset and length are aligned
+        self._aligned = [o % ALIGN == 0 and b % ALIGN == 0 for o, b in zip(self._offsets, self._map_bytes)]
+        if direct and o_direct and any(self._aligned):
+            try:
+                self._dfd = os.open(self.path, os.O_WRONLY | o_direct)
+            except OSError:
+                self._dfd = None
+        self.direct = self._dfd is not None
+        self._free: queue.Queue = queue.Queue()
+        for _ in range(max(int(buffers), 1)):
+            self._free.put(tuple(_aligned_empty((self.block,) + s, d) for s, d in zip(self._shapes, self._dtypes)))
+        self._jobs: queue.Queue = queue.Queue()
+        self._error: BaseException | None = None
+        self.wait_s = 0.0
+        self._thread = threading.Thread(target=self._run, name="espi3d-map-writer", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ writer thread
+
+    def _write(self, fd, data, offset):
+        view = memoryview(data).cast("B")
+        done = 0
+        while done < len(view):
+            done += os.pwrite(fd, view[done:], offset + done)
+
+    def _run(self):
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                self._jobs.task_done()
+                return
+            bufs, m0, k = job
+            try:
+                if self._error is None:
+                    for arr, off, nb, al in zip(bufs, self._offsets, self._map_bytes, self._aligned):
+                        data = arr[:k]
+                        where = off + m0 * nb
+                        if self._dfd is not None and al:
+                            try:
+                                self._write(self._dfd, data, where)
+                                continue
+                            except OSError as e:
+                                import errno
+
+                                if e.errno != errno.EINVAL:
+                                    raise
+                                # the file system refuses direct I/O: page cache from here on
+                                os.close(self._dfd)
+                                self._dfd = None
+                                self.direct = False
+                        self._write(self._fd, data, where)
+            except BaseException as e:  # raised in the caller's thread by the next call
+                self._error = e
+            finally:
+                self._free.put(bufs)
+                self._jobs.task_done()
+
+    # ------------------------------------------------------------------ caller's side
+
+    def _check(self):
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise OSError(f"{self.path}: writing the maps failed: {e}") from e
+
+    def acquire(self):
+        """A set of free buffers, one ``(block, H, W)`` array per dataset (waits for one)."""
+        try:
+            bufs = self._free.get_nowait()
+        except queue.Empty:
+            t = time.perf_counter()
+            bufs = self._free.get()
+            self.wait_s += time.perf_counter() - t
+        self._check()
+        return bufs
+
+    def submit(self, bufs, m0: int, k: int) -> None:
+        """Queue the first ``k`` maps of ``bufs`` as maps ``m0 .. m0 + k - 1``; ``bufs`` go back
+        to the pool once written (do not touch them after this call)."""
+        self._check()
+        if k <= 0:
+            self._free.put(bufs)
+            return
+        self._jobs.put((bufs, int(m0), int(k)))
+
+    def wait(self) -> None:
+        """Return once every queued block is in the file."""
+        t = time.perf_counter()
+        self._jobs.join()
+        self.wait_s += time.perf_counter() - t
+        self._check()
+
+    def close(self) -> None:
+        """Write what is queued, stop the thread, close the descriptors."""
+        if self._thread.is_alive():
+            self._jobs.put(None)
+            self._thread.join()
+        for fd in (self._fd, self._dfd):
+            if fd is not None:
+                os.close(fd)
+        self._fd = self._dfd = None
+        self._check()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
