@@ -24,6 +24,10 @@ Definitions (printed with ``--json``):
 - ``cpu_s``, ``cpu_share``, ``maps_per_cpu_s``, ``realtime_factor_idle_estimate``: the CPU time
   the workers got (on a machine shared with other users the wall clock also counts their
   processes); maps per CPU-second times the workers estimates the idle-machine rate.
+- ``write_wait_s`` (per camera), ``direct_io``: how long the computation waited for its maps to
+  be written, and whether they went by direct I/O (:mod:`espi3d.phase.mapstore`; the file
+  system of ``--tmp`` decides). With ``--no-storage`` the maps are dropped instead: the rate
+  of the computation alone, against which the storage's cost reads.
 - ``memory_write``: write speed of fresh and of touched memory on this machine
   (:func:`memory_probe`), to read the figures above against.
 - ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy
@@ -31,7 +35,8 @@ Definitions (printed with ``--json``):
   window sums, ``h5py`` I/O), measured on the same camera in the same run.
 
 Run: ``python benchmarks/bench_phase.py --json`` (add ``--states 200`` for longer runs;
-``--touch-memory-gb 10`` on a VM whose fresh memory is slow to first touch, ``memory_write``).
+``--touch-memory-gb 10`` on a VM whose fresh memory is slow to first touch, ``memory_write``;
+``--no-storage`` drops the maps instead of writing them, for the computation's own rate).
 """
 
 from __future__ import annotations
@@ -146,7 +151,7 @@ def _config(mode):
 
 
 def _run_camera(args):
-    src, out, mode, states = args
+    src, out, mode, states, store = args
     from espi3d.phase import mapstore, phase_camera
 
     cv2.setNumThreads(1)
@@ -158,6 +163,9 @@ def _run_camera(args):
         writers.append(self)
 
     mapstore.MapWriter.__init__ = watched_init
+    write = mapstore.MapWriter._write
+    if not store:
+        mapstore.MapWriter._write = lambda self, fd, data, offset: None  # the maps are dropped
     t0 = time.perf_counter()
     c0 = _cpu()
     st = _stack(src, states)
@@ -166,6 +174,7 @@ def _run_camera(args):
     finally:
         st.close()
         mapstore.MapWriter.__init__ = init
+        mapstore.MapWriter._write = write
     dt = time.perf_counter() - t0
     cpu = _cpu() - c0
     with h5py.File(out, "r") as f:
@@ -207,7 +216,8 @@ def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
         list(pool.map(_warm, range(workers)))
         startup = time.perf_counter() - t_start
         t0 = time.perf_counter()
-        res = list(pool.map(_run_camera, [(str(s), str(out_dir / s.name), mode, states) for s in stacks]))
+        store = os.environ.get("ESPI3D_BENCH_NO_STORAGE") != "1"
+        res = list(pool.map(_run_camera, [(str(s), str(out_dir / s.name), mode, states, store) for s in stacks]))
         wall = time.perf_counter() - t0
     maps = sum(r[0] for r in res)
     return {"maps": maps, "wall_s": wall, "startup_s": startup, "peak_rss_mb": max(r[2] for r in res),
@@ -274,7 +284,7 @@ def numpy_baseline(src: Path, out: Path, states: int, window: int | None = None)
 def _single(args):
     src, out, states = args
     cv2.setNumThreads(1)
-    maps, dt, rss, cpu, _ = _run_camera((src, out, "classic", states))
+    maps, dt, rss, cpu, _ = _run_camera((src, out, "classic", states, True))  # stores, as the baseline does
     return maps / dt, rss, maps / cpu
 
 
@@ -303,10 +313,14 @@ def main(argv=None) -> int:
                          "host backs the pages the outputs' page cache will take (see memory_probe); default 0")
     ap.add_argument("--spin", action="store_true",
                     help="time the stage's default offline configuration (spin filter) instead of the real-time one")
+    ap.add_argument("--no-storage", action="store_true",
+                    help="drop the maps instead of writing them (the computation's own rate: what storage costs)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.spin:
         os.environ["ESPI3D_BENCH_SPIN"] = "1"
+    if args.no_storage:
+        os.environ["ESPI3D_BENCH_NO_STORAGE"] = "1"
     if args.window_choice is not None:
         os.environ["ESPI3D_BENCH_WINDOW_CHOICE"] = str(args.window_choice)  # the spawned workers see it
 
@@ -343,6 +357,7 @@ def main(argv=None) -> int:
         "generate_s": round(gen_s, 2),
         "spin": _config("classic").spin,
         "window_choice": _config("classic").window_choice,
+        "storage": not args.no_storage,
     }
     modes = ("classic", "sliding") if args.mode == "both" else (args.mode,)
     for mode in modes:

@@ -7,9 +7,9 @@ one more pass takes its argument, unwraps it in time and writes the mask
 (:func:`~espi3d.phase.kernels.unwrap_accumulate`). With the default single box filter and
 temporal unwrapping all of it is one pass over the rows
 (:func:`~espi3d.phase.kernels.fused_box_map`, no full-size intermediate maps). The maps go
-to the file in blocks of four from a writer thread, by direct I/O where the file system
-allows it (:mod:`~espi3d.phase.mapstore`), while the next maps are computed. Memory holds one
-chunk of frames, three blocks of maps and a few (H, W) maps, whatever the number of states.
+to the file from a writer thread, by direct I/O where the file system allows it
+(:mod:`~espi3d.phase.mapstore`), while the next maps are computed. Memory holds one chunk of
+frames, four maps in the writer's buffers and a few (H, W) maps, whatever the number of states.
 
 Where the box smooths the fringe itself (a displacement feature narrower than a few windows,
 e.g. the limbal ring of a cornea), the phase of a pixel is taken from another window, as a
@@ -507,8 +507,9 @@ def phase_camera(
     Fw_buf = np.empty((H, W), np.float32)
     bad = np.empty((H, W), np.uint8)
     # The maps are written behind the computation, by direct I/O where the file system allows
-    # (mapstore.MapWriter): blocks of 4 maps, three of them (one filled, two in flight).
-    writer = mapstore.MapWriter(part, [f["phase_rad"], f["mask"]], block=min(config.chunk_states, 4), buffers=3)
+    # (mapstore.MapWriter): one map per block, four buffers (one filled, three in flight; 26 MB
+    # at 1280x1024). Direct writes of one map run as fast as of several here (1.3 GB/s).
+    writer = mapstore.MapWriter(part, [f["phase_rad"], f["mask"]], block=1, buffers=4)
     out_phase, out_mask = writer.acquire()
 
     def write_block(m0, k):
