@@ -28,6 +28,8 @@ Definitions (printed with ``--json``):
   be written, and whether they went by direct I/O (:mod:`espi3d.phase.mapstore`; the file
   system of ``--tmp`` decides). With ``--no-storage`` the maps are dropped instead: the rate
   of the computation alone, against which the storage's cost reads.
+- ``classic_buffered``, ``direct_vs_buffered``: the classic run again with the maps written
+  through the page cache (plain ``pwrite``), and the classic rate over it.
 - ``memory_write``: write speed of fresh and of touched memory on this machine
   (:func:`memory_probe`), to read the figures above against.
 - ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy
@@ -151,7 +153,7 @@ def _config(mode):
 
 
 def _run_camera(args):
-    src, out, mode, states, store = args
+    src, out, mode, states, io = args
     from espi3d.phase import mapstore, phase_camera
 
     cv2.setNumThreads(1)
@@ -159,12 +161,14 @@ def _run_camera(args):
     init = mapstore.MapWriter.__init__
 
     def watched_init(self, *a, **k):  # the stage's writer, to read its wait_s and direct afterwards
+        if io == "buffered":
+            k["direct"] = False
         init(self, *a, **k)
         writers.append(self)
 
     mapstore.MapWriter.__init__ = watched_init
     write = mapstore.MapWriter._write
-    if not store:
+    if io == "none":
         mapstore.MapWriter._write = lambda self, fd, data, offset: None  # the maps are dropped
     t0 = time.perf_counter()
     c0 = _cpu()
@@ -205,7 +209,7 @@ def _cpu():
     return r.ru_utime + r.ru_stime
 
 
-def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
+def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None, io="direct"):
     import multiprocessing as mp
 
     shutil.rmtree(out_dir, ignore_errors=True)
@@ -216,8 +220,7 @@ def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None):
         list(pool.map(_warm, range(workers)))
         startup = time.perf_counter() - t_start
         t0 = time.perf_counter()
-        store = os.environ.get("ESPI3D_BENCH_NO_STORAGE") != "1"
-        res = list(pool.map(_run_camera, [(str(s), str(out_dir / s.name), mode, states, store) for s in stacks]))
+        res = list(pool.map(_run_camera, [(str(s), str(out_dir / s.name), mode, states, io) for s in stacks]))
         wall = time.perf_counter() - t0
     maps = sum(r[0] for r in res)
     return {"maps": maps, "wall_s": wall, "startup_s": startup, "peak_rss_mb": max(r[2] for r in res),
@@ -284,7 +287,7 @@ def numpy_baseline(src: Path, out: Path, states: int, window: int | None = None)
 def _single(args):
     src, out, states = args
     cv2.setNumThreads(1)
-    maps, dt, rss, cpu, _ = _run_camera((src, out, "classic", states, True))  # stores, as the baseline does
+    maps, dt, rss, cpu, _ = _run_camera((src, out, "classic", states, "direct"))  # stores, as the baseline does
     return maps / dt, rss, maps / cpu
 
 
@@ -319,8 +322,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.spin:
         os.environ["ESPI3D_BENCH_SPIN"] = "1"
-    if args.no_storage:
-        os.environ["ESPI3D_BENCH_NO_STORAGE"] = "1"
     if args.window_choice is not None:
         os.environ["ESPI3D_BENCH_WINDOW_CHOICE"] = str(args.window_choice)  # the spawned workers see it
 
@@ -360,13 +361,18 @@ def main(argv=None) -> int:
         "storage": not args.no_storage,
     }
     modes = ("classic", "sliding") if args.mode == "both" else (args.mode,)
-    for mode in modes:
+    io = "none" if args.no_storage else "direct"
+    runs = [(m, m, io) for m in modes]
+    if not args.no_storage and "classic" in modes:
+        # the same run through the page cache (plain writes), for the direct I/O's ratio
+        runs.append(("classic_buffered", "classic", "buffered"))
+    for key, mode, run_io in runs:
         n_states = args.states if mode == "classic" else min(args.sliding_states, args.states)
-        r = run_stage(stacks, args.tmp / f"out_{mode}", mode, args.workers, states=n_states)
+        r = run_stage(stacks, args.tmp / f"out_{key}", mode, args.workers, states=n_states, io=run_io)
         maps_per_s = r["maps"] / r["wall_s"]
         rig_rate = RIG_CAMERAS * RIG_FRAME_RATE / (N if mode == "classic" else 1)
         frames = args.cameras * n_states * N
-        result[mode] = {
+        result[key] = {
             "states": n_states,
             "maps": r["maps"],
             "wall_s": round(r["wall_s"], 3),
@@ -389,7 +395,9 @@ def main(argv=None) -> int:
             "write_wait_s": r["write_wait_s"],
             "direct_io": r["direct_io"],
         }
-        shutil.rmtree(args.tmp / f"out_{mode}", ignore_errors=True)
+        shutil.rmtree(args.tmp / f"out_{key}", ignore_errors=True)
+    if "classic_buffered" in result:
+        result["direct_vs_buffered"] = round(result["classic"]["maps_per_s"] / result["classic_buffered"]["maps_per_s"], 2)
 
     # Single-process comparison with NumPy on camera 1, and memory at a quarter of the states.
     ctx = mp.get_context("spawn")
