@@ -140,3 +140,24 @@ def test_stage_files_are_the_same_by_direct_and_plain_writes(tmp_path, monkeypat
         for k in ("phase_rad", "mask", "noise_rad", "correlation"):
             np.testing.assert_array_equal(fa[k][:], fb[k][:], err_msg=k)
         assert np.isfinite(fa["phase_rad"][10]).mean() > 0.5
+
+
+def test_without_pwrite_the_blocks_are_written_by_seek_and_write(tmp_path, monkeypatch):
+    # Windows has no os.pwrite (nor O_DIRECT): the writer thread seeks and writes
+    import os
+
+    monkeypatch.delattr(os, "pwrite")
+    a, m = _maps(5, (24, 35), seed=2)
+    path = tmp_path / "m.h5"
+    f, ph, mk = _file(path, 5, (24, 35))
+    w = mapstore.MapWriter(path, [ph, mk], block=2, direct=False)
+    for m0 in (4, 0, 2):
+        k = min(2, 5 - m0)
+        bp, bm = w.acquire()
+        bp[:k], bm[:k] = a[m0:m0 + k], m[m0:m0 + k]
+        w.submit((bp, bm), m0, k)
+    w.close()
+    f.close()
+    with h5py.File(path, "r") as g:
+        np.testing.assert_array_equal(g["phase_rad"][:], a)
+        np.testing.assert_array_equal(g["mask"][:], m)

@@ -22,7 +22,6 @@ as tmpfs, a map size that is not a multiple of 4096 bytes) the same thread write
 
 from __future__ import annotations
 
-import mmap
 import os
 import queue
 import threading
@@ -73,10 +72,11 @@ def create_map_dataset(f, name: str, shape: tuple, dtype):
 
 
 def _aligned_empty(shape, dtype) -> np.ndarray:
-    """An array on fresh page-aligned memory (an anonymous mapping)."""
+    """An uninitialised array whose data starts on an :data:`ALIGN`-byte boundary."""
     n = int(np.prod(shape)) * np.dtype(dtype).itemsize
-    buf = mmap.mmap(-1, max(n, 1))
-    return np.frombuffer(buf, dtype, count=int(np.prod(shape))).reshape(shape)
+    raw = np.empty(n + ALIGN, np.uint8)
+    off = (-raw.ctypes.data) % ALIGN
+    return raw[off:off + n].view(dtype).reshape(shape)
 
 
 class MapWriter:
@@ -126,7 +126,7 @@ class MapWriter:
             self._map_bytes.append(int(np.prod(ds.shape[1:])) * ds.dtype.itemsize)
             self._shapes.append(tuple(ds.shape[1:]))
             self._dtypes.append(ds.dtype)
-        self._fd = os.open(self.path, os.O_WRONLY)
+        self._fd = os.open(self.path, os.O_WRONLY | getattr(os, "O_BINARY", 0))
         self._dfd = None
         o_direct = getattr(os, "O_DIRECT", 0)
         # per dataset: direct only where every block's offset and length are aligned
@@ -150,6 +150,12 @@ class MapWriter:
 
     def _write(self, fd, data, offset):
         view = memoryview(data).cast("B")
+        if not hasattr(os, "pwrite"):  # Windows: only this thread writes, so seek + write is safe
+            os.lseek(fd, offset, os.SEEK_SET)
+            done = 0
+            while done < len(view):
+                done += os.write(fd, view[done:])
+            return
         done = 0
         while done < len(view):
             done += os.pwrite(fd, view[done:], offset + done)
