@@ -6,9 +6,13 @@ GB/s at twice the paper's rig rate. Written through the page cache (h5py, or any
 page of memory. On the development VM a fresh page is slow to first touch (0.33 GB/s, against
 9 GB/s for memory already touched), so the copy cost 2-8 ms per map, as much as the phase
 kernel itself, and it ran on the same two cores. Here the maps go from a small pool of reused,
-page-aligned buffers straight to the file with ``O_DIRECT`` (no page cache, no CPU copy: 1.5
-GB/s for 0.02 CPU-seconds per 630 MB, against 0.31 GB/s and 2 CPU-seconds buffered, measured on
-that VM), from a background thread, so that the next maps are computed while a block is written.
+4096-byte aligned buffers straight to the file with ``O_DIRECT`` (no page cache, no CPU copy:
+1.5 GB/s for 0.02 CPU-seconds per 630 MB, against 0.31 GB/s and 2 CPU-seconds buffered, measured
+on that VM), from a background thread, so that the next maps are computed while one is written.
+The buffers come from the heap, which the process reuses: a fresh anonymous mapping per camera
+was itself fresh memory (1.6-1.7 against 2.2-2.6 x real time, four cameras on two processes).
+In ``benchmarks/bench_phase.py`` the stage runs 2.6-3.1 x faster this way than through the page
+cache, in the same runs.
 
 HDF5 has no direct-I/O driver in the PyPI wheels, so the file stays an ordinary HDF5 file made by
 h5py: the map datasets are contiguous and allocated when created (:func:`create_map_dataset`),

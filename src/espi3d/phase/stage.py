@@ -506,11 +506,6 @@ def phase_camera(
     Fim_buf = np.empty((H, W), np.float32)
     Fw_buf = np.empty((H, W), np.float32)
     bad = np.empty((H, W), np.uint8)
-    # The maps are written behind the computation, by direct I/O where the file system allows
-    # (mapstore.MapWriter): one map per block, four buffers (one filled, three in flight; 26 MB
-    # at 1280x1024). Direct writes of one map run as fast as of several here (1.3 GB/s).
-    writer = mapstore.MapWriter(part, [f["phase_rad"], f["mask"]], block=1, buffers=4)
-    out_phase, out_mask = writer.acquire()
 
     def write_block(m0, k):
         """Maps m0 .. m0 + k - 1 from the first k of out_phase, out_mask; fresh buffers after."""
@@ -626,6 +621,12 @@ def phase_camera(
                  warnings=np.array(warnings, dtype=str), g_first=g_first, chain_var=chain_var,
                  last_sig=last_sig)
         os.replace(tmp, resume_file)
+
+    # The maps are written behind the computation, by direct I/O where the file system allows
+    # (mapstore.MapWriter): one map per block, four buffers (one filled, three in flight; 26 MB
+    # at 1280x1024). Direct writes of one map run as fast as of several here (1.3 GB/s).
+    writer = mapstore.MapWriter(part, [f["phase_rad"], f["mask"]], block=1, buffers=4)
+    out_phase, out_mask = writer.acquire()
 
     try:
         m = start
