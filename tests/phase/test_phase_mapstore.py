@@ -161,3 +161,21 @@ def test_without_pwrite_the_blocks_are_written_by_seek_and_write(tmp_path, monke
     with h5py.File(path, "r") as g:
         np.testing.assert_array_equal(g["phase_rad"][:], a)
         np.testing.assert_array_equal(g["mask"][:], m)
+
+
+def test_full_disk_is_one_stage_error_naming_the_file(tmp_path, monkeypatch):
+    import math
+
+    from espi3d.errors import StageError
+    from espi3d.phase import PhaseConfig, phase_camera
+    from espi3d.phase.synthetic import SpeckleSimulator
+
+    def disk_full(self, fd, data, offset):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(mapstore.MapWriter, "_write", disk_full)
+    frames = SpeckleSimulator((32, 48), seed=1).stack(np.zeros((6, 32, 48), np.float32))
+    out = tmp_path / "c.h5"
+    with pytest.raises(StageError, match=r"\.c\.h5\.part: camera c: writing the maps failed: .*No space left"):
+        phase_camera(frames, out, PhaseConfig(chunk_states=2), camera="c", phase_step_rad=-math.pi / 2)
+    assert not out.exists()

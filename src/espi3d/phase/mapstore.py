@@ -33,11 +33,19 @@ import time
 
 import numpy as np
 
-__all__ = ["ALIGN", "create_map_dataset", "MapWriter", "file_access_kwargs"]
+__all__ = ["ALIGN", "create_map_dataset", "MapWriter", "MapWriteError", "file_access_kwargs"]
 
 ALIGN = 4096
 """Byte alignment of direct I/O: offsets, lengths and buffer addresses (the page size, a
 multiple of every common device's logical block)."""
+
+
+class MapWriteError(OSError):
+    """The writer thread could not write a block (a full disk, say); ``reason`` says why."""
+
+    def __init__(self, path, reason):
+        super().__init__(f"{path}: writing the maps failed: {reason}")
+        self.reason = f"writing the maps failed: {reason}"
 
 
 def file_access_kwargs() -> dict:
@@ -90,7 +98,8 @@ class MapWriter:
     ``w.submit(bufs, m0, k)`` queues maps ``m0 .. m0 + k - 1`` (the first ``k`` of each array)
     and hands the arrays to the writer thread, which returns them to the pool when written;
     ``w.wait()`` returns when everything queued is in the file; ``w.close()`` waits and stops
-    the thread. An error of the writer (a full disk, say) is raised by the next call.
+    the thread. An error of the writer (a full disk, say) is raised by the next call, as a
+    :class:`MapWriteError`.
 
     Parameters
     ----------
@@ -201,7 +210,7 @@ class MapWriter:
     def _check(self):
         if self._error is not None:
             e, self._error = self._error, None
-            raise OSError(f"{self.path}: writing the maps failed: {e}") from e
+            raise MapWriteError(self.path, e) from e
 
     def acquire(self):
         """A set of free buffers, one ``(block, H, W)`` array per dataset (waits for one)."""

@@ -732,12 +732,14 @@ def phase_camera(
         log.info("camera %s: maps written by %s I/O, %.2f s spent waiting for the writer", camera,
                  "direct" if writer.direct else "buffered", writer.wait_s)
         f.close()
-    except BaseException:
+    except BaseException as exc:
         try:
             writer.close()
         except OSError:
             pass  # the first error is the one to report
         f.close()
+        if isinstance(exc, mapstore.MapWriteError):  # e.g. a full disk: an expected fault
+            raise StageError(f"camera {camera}: {exc.reason}", part) from exc
         raise
     os.replace(part, out_path)
     resume_file.unlink(missing_ok=True)
