@@ -30,6 +30,10 @@ Definitions (printed with ``--json``):
   of the computation alone, against which the storage's cost reads.
 - ``classic_buffered``, ``direct_vs_buffered``: the classic run again with the maps written
   through the page cache (plain ``pwrite``), and the classic rate over it.
+- ``disk_direct_write_gb_per_s``, ``storage_cap_realtime_factor``: the direct-I/O write speed
+  of ``--tmp``'s file system, and the real-time factors it alone allows at 6.5 MB per map
+  (on the development VM 1.3-2.3 GB/s from run to run: 2.2-4.0 classic, 0.55-0.99 one map per
+  frame).
 - ``memory_write``: write speed of fresh and of touched memory on this machine
   (:func:`memory_probe`), to read the figures above against.
 - ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy
@@ -191,8 +195,8 @@ def memory_probe(mb: int = 256) -> dict:
     """Write speed of fresh and of already-touched memory, GB/s (a figure of the machine, not
     of the stage). On a virtual machine whose host reclaims the guest's free memory, the first
     write to each page costs far more than later ones (0.33 against 9.5 GB/s measured on the
-    development VM): every new page-cache page of an output file pays it, so the timed runs'
-    writes run at the first figure there."""
+    development VM): every new page-cache page of an output file pays it, which is why the stage
+    writes its maps by direct I/O (``classic_buffered`` times the page-cache way)."""
     a = np.empty(mb << 20, np.uint8)
     t = time.perf_counter()
     a[:] = 1
@@ -202,6 +206,35 @@ def memory_probe(mb: int = 256) -> dict:
     t2 = time.perf_counter() - t
     gb = mb / 1024
     return {"first_touch_gb_per_s": round(gb / t1, 2), "touched_gb_per_s": round(gb / t2, 2)}
+
+
+def disk_probe(folder: Path, mb: int = 512) -> float | None:
+    """Direct-I/O write speed of the file system of ``folder``, GB/s (None where there is no
+    ``O_DIRECT``): the ceiling of the stage's storage of maps there."""
+    import mmap
+
+    if not hasattr(os, "O_DIRECT"):
+        return None
+    block = 5 << 20
+    buf = mmap.mmap(-1, block)
+    buf.write(b"\x01" * block)
+    path = folder / "disk_probe.bin"
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_DIRECT)
+    except OSError:
+        return None
+    try:
+        t = time.perf_counter()
+        n = max(mb // 5, 1)
+        for k in range(n):
+            os.pwrite(fd, buf, k * block)
+        dt = time.perf_counter() - t
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+        path.unlink(missing_ok=True)
+    return round(n * block / dt / 1e9, 2)
 
 
 def _cpu():
@@ -354,6 +387,7 @@ def main(argv=None) -> int:
         "cpus": os.cpu_count(),
         "load_avg_before": os.getloadavg(),
         "memory_write": memory_probe(),
+        "disk_direct_write_gb_per_s": disk_probe(args.tmp),
         "touched_memory_gb": args.touch_memory_gb,
         "generate_s": round(gen_s, 2),
         "spin": _config("classic").spin,
@@ -396,6 +430,12 @@ def main(argv=None) -> int:
             "direct_io": r["direct_io"],
         }
         shutil.rmtree(args.tmp / f"out_{key}", ignore_errors=True)
+    disk = result["disk_direct_write_gb_per_s"]
+    if disk:
+        # what the disk alone allows, at 6.5 MB of phase + mask per map (4 + 1 bytes per pixel)
+        cap = disk * 1e9 / (H * W * 5)
+        result["storage_cap_realtime_factor"] = {"classic": round(cap / (RIG_CAMERAS * RIG_FRAME_RATE / N), 2),
+                                                 "sliding": round(cap / (RIG_CAMERAS * RIG_FRAME_RATE), 2)}
     if "classic_buffered" in result:
         result["direct_vs_buffered"] = round(result["classic"]["maps_per_s"] / result["classic_buffered"]["maps_per_s"], 2)
 
