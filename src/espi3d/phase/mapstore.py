@@ -20,8 +20,8 @@ and the writer puts the raw bytes of each block at the dataset's own offset. HDF
 a contiguous dataset's data after that, so h5py keeps the file open for everything else.
 
 Where direct I/O is not possible (no ``O_DIRECT`` on the platform, a file system without it such
-as tmpfs, a map size that is not a multiple of 4096 bytes) the same thread writes with plain
-``pwrite``: still behind the computation, through the page cache.
+as tmpfs before Linux 6.6, a map size that is not a multiple of 4096 bytes) the same thread
+writes with plain ``pwrite``: still behind the computation, through the page cache.
 """
 
 from __future__ import annotations
