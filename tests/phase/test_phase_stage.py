@@ -110,10 +110,10 @@ def test_reference_refresh_on_decorrelation_keeps_unwrapping(tmp_path):
     assert 0.67 < noise[-1] / rms_ref[-1] < 1.5
 
 
-def _interrupted(tmp_path, S, seed, after):
+def _interrupted(tmp_path, S, seed, after, shape=(H, W)):
     """A whole run of camera ``c`` and one stopped once ``after`` of it was done: (frames,
     config, the whole run's file, the stopped run's output path)."""
-    truth, frames = _stack(S=S, seed=seed)
+    truth, frames = _stack(S=S, seed=seed, shape=shape)
     cfg = PhaseConfig(chunk_states=2, checkpoint_states=4)
     full = phase_camera(frames, tmp_path / "full" / "c.h5", cfg, camera="c", phase_step_rad=STEP)
     out = tmp_path / "res" / "c.h5"
@@ -130,8 +130,10 @@ def _interrupted(tmp_path, S, seed, after):
     return frames, cfg, full, out
 
 
-def test_interrupted_run_resumes_to_the_same_result(tmp_path):
-    frames, cfg, full, out = _interrupted(tmp_path, 14, 3, 0.6)
+# 96 x 120 maps are written by plain pwrite, 64 x 128 ones (32 KiB) by direct I/O (mapstore)
+@pytest.mark.parametrize("shape", [(H, W), (64, 128)])
+def test_interrupted_run_resumes_to_the_same_result(tmp_path, shape):
+    frames, cfg, full, out = _interrupted(tmp_path, 14, 3, 0.6, shape)
     assert not out.exists()  # never a half file under the final name
     assert (out.parent / ".c.h5.part").exists() and (out.parent / ".c.resume.npz").exists()
     seen = []
