@@ -42,7 +42,9 @@ Definitions (printed with ``--json``):
 
 Run: ``python benchmarks/bench_phase.py --json`` (add ``--states 200`` for longer runs;
 ``--touch-memory-gb 10`` on a VM whose fresh memory is slow to first touch, ``memory_write``;
-``--no-storage`` drops the maps instead of writing them, for the computation's own rate).
+``--no-storage`` drops the maps instead of writing them, for the computation's own rate;
+``--cold`` drops the frame stacks from the page cache first, so that the frames come from the
+disk, ``cold_frames``).
 """
 
 from __future__ import annotations
@@ -242,7 +244,21 @@ def _cpu():
     return r.ru_utime + r.ru_stime
 
 
-def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None, io="direct"):
+def _evict(paths) -> bool:
+    """Drop the files' pages from the page cache (their next read comes from the disk)."""
+    if not hasattr(os, "posix_fadvise"):
+        return False
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+    return True
+
+
+def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None, io="direct", cold=False):
     import multiprocessing as mp
 
     shutil.rmtree(out_dir, ignore_errors=True)
@@ -252,6 +268,8 @@ def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None, io="d
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
         list(pool.map(_warm, range(workers)))
         startup = time.perf_counter() - t_start
+        if cold:
+            _evict(stacks)
         t0 = time.perf_counter()
         res = list(pool.map(_run_camera, [(str(s), str(out_dir / s.name), mode, states, io) for s in stacks]))
         wall = time.perf_counter() - t0
@@ -351,6 +369,8 @@ def main(argv=None) -> int:
                     help="time the stage's default offline configuration (spin filter) instead of the real-time one")
     ap.add_argument("--no-storage", action="store_true",
                     help="drop the maps instead of writing them (the computation's own rate: what storage costs)")
+    ap.add_argument("--cold", action="store_true",
+                    help="drop the frame stacks from the page cache before each timed run: the frames come from the disk")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.spin:
@@ -393,6 +413,7 @@ def main(argv=None) -> int:
         "spin": _config("classic").spin,
         "window_choice": _config("classic").window_choice,
         "storage": not args.no_storage,
+        "cold_frames": bool(args.cold and hasattr(os, "posix_fadvise")),
     }
     modes = ("classic", "sliding") if args.mode == "both" else (args.mode,)
     io = "none" if args.no_storage else "direct"
@@ -402,7 +423,8 @@ def main(argv=None) -> int:
         runs.append(("classic_buffered", "classic", "buffered"))
     for key, mode, run_io in runs:
         n_states = args.states if mode == "classic" else min(args.sliding_states, args.states)
-        r = run_stage(stacks, args.tmp / f"out_{key}", mode, args.workers, states=n_states, io=run_io)
+        r = run_stage(stacks, args.tmp / f"out_{key}", mode, args.workers, states=n_states, io=run_io,
+                      cold=args.cold)
         maps_per_s = r["maps"] / r["wall_s"]
         rig_rate = RIG_CAMERAS * RIG_FRAME_RATE / (N if mode == "classic" else 1)
         frames = args.cameras * n_states * N

@@ -265,6 +265,20 @@ class _MappedStack:
         n = self.shape[1]
         return self.frames(s0 * n, s1 * n).reshape((s1 - s0,) + self.shape[1:])
 
+    def prefetch(self, s0, s1):
+        """Have the kernel read states ``s0 .. s1 - 1`` ahead, in the background (a hint:
+        nothing where ``posix_fadvise`` is missing). Frames not in the page cache then come
+        from the disk while the current chunk is computed, not when it is mapped."""
+        s1 = min(s1, self.shape[0])
+        if s1 <= s0 or not hasattr(os, "posix_fadvise"):
+            return
+        state_bytes = self.shape[1] * self.frame_bytes
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, self.offset + s0 * state_bytes, (s1 - s0) * state_bytes, os.POSIX_FADV_WILLNEED)
+        finally:
+            os.close(fd)
+
 
 def _filter_weights(a, config: PhaseConfig):
     """The stage's box/gauss filter applied to one real map (the weights)."""
@@ -637,6 +651,8 @@ def phase_camera(
             s0 = s_next
             s1 = min(S, s0 + cs)
             block = None if (sliding and mm_frames is not None) else read_states(s0, s1)
+            if mm_frames is not None:
+                mm_frames.prefetch(s1, s1 + cs)  # the next chunk, read while this one is computed
             s_next = s1
             if sliding and mm_frames is not None:
                 # zero-copy: the windows of this chunk's maps straight from the mapped stack
