@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-__all__ = ["ALIGN", "create_map_dataset", "MapWriter", "MapWriteError", "file_access_kwargs"]
+__all__ = ["ALIGN", "create_map_dataset", "is_map_dataset", "MapWriter", "MapWriteError", "file_access_kwargs"]
 
 ALIGN = 4096
 """Byte alignment of direct I/O: offsets, lengths and buffer addresses (the page size, a
@@ -81,6 +81,12 @@ def create_map_dataset(f, name: str, shape: tuple, dtype):
     tid = h5py.h5t.py_create(np.dtype(dtype), logical=True)
     dsid = h5py.h5d.create(f.id, name.encode(), tid, space, dcpl=dcpl)
     return h5py.Dataset(dsid)
+
+
+def is_map_dataset(ds) -> bool:
+    """Whether :class:`MapWriter` can write into ``ds``: contiguous, its file space allocated
+    (:func:`create_map_dataset`)."""
+    return ds.id.get_offset() is not None
 
 
 def _aligned_empty(shape, dtype) -> np.ndarray:
@@ -132,10 +138,9 @@ class MapWriter:
         self._shapes = []
         self._dtypes = []
         for ds in datasets:
-            off = ds.id.get_offset()
-            if off is None:
+            if not is_map_dataset(ds):
                 raise ValueError(f"{self.path}: dataset {ds.name} is not contiguous and allocated")
-            self._offsets.append(int(off))
+            self._offsets.append(int(ds.id.get_offset()))
             self._map_bytes.append(int(np.prod(ds.shape[1:])) * ds.dtype.itemsize)
             self._shapes.append(tuple(ds.shape[1:]))
             self._dtypes.append(ds.dtype)

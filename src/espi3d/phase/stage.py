@@ -763,13 +763,13 @@ def phase_camera(
 
 
 def _maps_contiguous(path: Path) -> bool:
-    """Whether the partial file's map datasets are contiguous and allocated (what
-    :class:`~espi3d.phase.mapstore.MapWriter` writes into)."""
+    """Whether the partial file's map datasets are what
+    :class:`~espi3d.phase.mapstore.MapWriter` writes into."""
     import h5py
 
     try:
         with h5py.File(path, "r") as f:
-            return all(f[n].id.get_offset() is not None for n in ("phase_rad", "mask"))
+            return all(mapstore.is_map_dataset(f[n]) for n in ("phase_rad", "mask"))
     except (OSError, KeyError):
         return False
 
