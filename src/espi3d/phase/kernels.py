@@ -197,10 +197,11 @@ def _diff_pixel(x, y, sm, mx, xr, yr, okr, sat, dark, wmode):
 
 
 @nb.njit(inline="always", fastmath=_FM)
-def _diff_row4(f0, f1, f2, f3, c, s, xr_, yr_, ok_, sat, dark, wmode, cr, ci, bd, wr, srow):
+def _diff_row4(f0, f1, f2, f3, c, s, xr_, yr_, ok_, sat, dark, wmode, cr, ci, bd, wr, srow, keep_bad=True):
     """One row of the four-step difference (steps unrolled) into the rows ``cr, ci, bd, wr``
     of ``Cre, Cim, bad, Wt`` (:func:`phasor_difference`) and ``srow`` (the frame sum); returns
-    the row's sum of weights (float32)."""
+    the row's sum of weights (float32). ``keep_bad=False`` (a constant at the call) leaves
+    ``bd`` unwritten: packing the flags to bytes costs the fused kernel 2-3 %."""
     w = xr_.shape[0]
     c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
     s0, s1, s2, s3 = s[0], s[1], s[2], s[3]
@@ -215,7 +216,9 @@ def _diff_row4(f0, f1, f2, f3, c, s, xr_, yr_, ok_, sat, dark, wmode, cr, ci, bd
         sm = v0 + v1 + v2 + v3
         srow[j] = sm
         mx = max(max(v0, v1), max(v2, v3))
-        cr[j], ci[j], bd[j], wt = _diff_pixel(x, y, sm, mx, xr_[j], yr_[j], ok_[j], sat, dark, wmode)
+        cr[j], ci[j], b, wt = _diff_pixel(x, y, sm, mx, xr_[j], yr_[j], ok_[j], sat, dark, wmode)
+        if keep_bad:
+            bd[j] = b
         wr[j] = wt
         row += wt
     return row
@@ -799,8 +802,17 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     ring_im = np.zeros((nring, wp), np.float32)
     ring_w = np.zeros((nring, wp), np.float32)
     vsc = np.empty(wp, np.float32)
+    # the window's vertical sums of the real and imaginary rows, kept for the noise samples
+    vf_re = np.empty(wp, np.float32)
+    vf_im = np.empty(wp, np.float32)
     nre = np.empty(wp, np.float32)
     nim = np.empty(wp, np.float32)
+    # the noise samples of one row, gathered so that their arctangents vectorise
+    n_cols = max((w - 2 * R + stride - 1) // stride, 1)
+    g_y = np.empty(n_cols, np.float32)
+    g_x = np.empty(n_cols, np.float32)
+    g_m = np.empty(n_cols, np.float32)
+    g_v = np.empty(n_cols, np.float32)
     # box sums of the rows i2 .. i1 (F: the window; A, B: the two smaller boxes)
     nd = hs + 1
     kf_re = np.zeros((nd, w), np.float32)
@@ -860,7 +872,7 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
             wr = ring_w[sl, pad:]
             if n == 4:
                 row = _diff_row4(frames[0, t], frames[1, t], frames[2, t], frames[3, t], cos_d, msin_d, Xr[t], Yr[t],
-                                 ref_ok[t], sat, dark, wmode, cr, ci, bdrow, wr, srow)
+                                 ref_ok[t], sat, dark, wmode, cr, ci, bdrow, wr, srow, False)
             else:
                 row = _diff_row_n(frames, t, cos_d, msin_d, Xr[t], Yr[t], ref_ok[t], sat, dark, wmode, cr, ci,
                                   bdrow, wr, xs, ys, srow, mxs)
@@ -876,8 +888,8 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
         i1 = t - R
         if i1 >= 0 and i1 < h:
             d = i1 % nd
-            _box_row(ring_re, i1 - r, win, vsc, kf_re[d], pad - r)
-            _box_row(ring_im, i1 - r, win, vsc, kf_im[d], pad - r)
+            _box_row(ring_re, i1 - r, win, vf_re, kf_re[d], pad - r)
+            _box_row(ring_im, i1 - r, win, vf_im, kf_im[d], pad - r)
             _box_row(ring_w, i1 - r, win, vsc, kf_w[d], pad - r)
         if use_a and i1 >= qr0 and i1 < qr1:
             d = i1 % nd
@@ -933,20 +945,30 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
         # noise_samples: (win + 2)^2 box of the unfiltered field against the filtered phasor
         if i >= R and i < h - R and (i - R) % stride == 0:
             # vertical sums of the rows i - R .. i + R (only on the sampled rows)
-            a = ring_re[(i - R) % nring]
-            b = ring_im[(i - R) % nring]
-            for q in range(wp):
-                nre[q] = a[q]
-                nim[q] = b[q]
-            for k in range(i - R + 1, i + R + 1):
-                a = ring_re[k % nring]
-                b = ring_im[k % nring]
+            if hs == 0:
+                # row i's window sums (rows i - r .. i + r) are still in vf_*: add the two outer rows
+                a = ring_re[(i - R) % nring]
+                a2 = ring_re[(i + R) % nring]
+                b = ring_im[(i - R) % nring]
+                b2 = ring_im[(i + R) % nring]
                 for q in range(wp):
-                    nre[q] += a[q]
-                    nim[q] += b[q]
+                    nre[q] = vf_re[q] + (a[q] + a2[q])
+                    nim[q] = vf_im[q] + (b[q] + b2[q])
+            else:
+                a = ring_re[(i - R) % nring]
+                b = ring_im[(i - R) % nring]
+                for q in range(wp):
+                    nre[q] = a[q]
+                    nim[q] = b[q]
+                for k in range(i - R + 1, i + R + 1):
+                    a = ring_re[k % nring]
+                    b = ring_im[k % nring]
+                    for q in range(wp):
+                        nre[q] += a[q]
+                        nim[q] += b[q]
+            # gather the samples' phasor products, then their arctangents in one vectorised loop
+            g = 0
             for j in range(R, w - R, stride):
-                if om[j] == 0:
-                    continue
                 br = np.float32(0.0)
                 bi = np.float32(0.0)
                 for q in range(pad + j - R, pad + j + R + 1):
@@ -954,14 +976,32 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
                     bi += nim[q]
                 fr = fre[j]
                 fi = fim[j]
-                dn = atan2_poly(fi * br - fr * bi, fr * br + fi * bi)
-                v = vs[j]
-                if v == np.float32(1.0):
-                    s2 += dn * dn
-                    n_kept += 1
-                svs += v
-                s_all += dn * dn * v
-                n_noise += 1
+                g_y[g] = fi * br - fr * bi
+                g_x[g] = fr * br + fi * bi
+                g_m[g] = np.float32(1.0) if om[j] != 0 else np.float32(0.0)
+                g_v[g] = vs[j]
+                g += 1
+            r_s2 = np.float32(0.0)
+            r_kept = np.float32(0.0)
+            r_svs = np.float32(0.0)
+            r_all = np.float32(0.0)
+            r_n = np.float32(0.0)
+            for k in range(g):
+                dn = atan2_poly(g_y[k], g_x[k])
+                m = g_m[k]
+                v = g_v[k]
+                e = dn * dn * m
+                one = m if v == np.float32(1.0) else np.float32(0.0)
+                r_s2 += e * one
+                r_kept += one
+                r_svs += v * m
+                r_all += e * v
+                r_n += m
+            s2 += r_s2
+            n_kept += int(r_kept)
+            svs += r_svs
+            s_all += r_all
+            n_noise += int(r_n)
     return acc, sig[0], sig[1], sig[2], n_valid, _scaled_sum(s2, n_kept, svs, s_all, n_noise), n_noise
 
 
