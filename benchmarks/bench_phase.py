@@ -30,8 +30,9 @@ Definitions (printed with ``--json``):
   of the computation alone, against which the storage's cost reads.
 - ``classic_buffered``, ``direct_vs_buffered``: the classic run again with the maps written
   through the page cache (plain ``pwrite``), and the classic rate over it.
-- ``disk_direct_write_gb_per_s``, ``storage_cap_realtime_factor``: the direct-I/O write speed
-  of ``--tmp``'s file system, and the real-time factors it alone allows at 6.5 MB per map
+- ``disk_direct_write_gb_per_s``, ``storage_cap_realtime_factor``: the sustained direct-I/O write
+  speed of ``--tmp``'s file system (4 GB written), and the real-time factors it alone allows at
+  6.5 MB per map (phase and mask), and at 5.2 MB (``*_phase_only``: the float32 phase alone)
   (on the development VM 1.3-2.3 GB/s from run to run: 2.2-4.0 classic, 0.55-0.99 one map per
   frame).
 - ``memory_write``: write speed of fresh and of touched memory on this machine
@@ -210,14 +211,18 @@ def memory_probe(mb: int = 256) -> dict:
     return {"first_touch_gb_per_s": round(gb / t1, 2), "touched_gb_per_s": round(gb / t2, 2)}
 
 
-def disk_probe(folder: Path, mb: int = 512) -> float | None:
-    """Direct-I/O write speed of the file system of ``folder``, GB/s (None where there is no
-    ``O_DIRECT``): the ceiling of the stage's storage of maps there."""
+def disk_probe(folder: Path, mb: int = 4096, block_mb: int = 5) -> float | None:
+    """Sustained direct-I/O write speed of the file system of ``folder``, GB/s (None where there
+    is no ``O_DIRECT``): the ceiling of the stage's storage of maps there.
+
+    ``mb`` is large on purpose: on the development VM the first 0.5 GB went at 2.1 GB/s and
+    4 GB at 1.74-1.9 GB/s (a write cache in front of the disk), and a test writes far more.
+    """
     import mmap
 
     if not hasattr(os, "O_DIRECT"):
         return None
-    block = 5 << 20
+    block = block_mb << 20
     buf = mmap.mmap(-1, block)
     buf.write(b"\x01" * block)
     path = folder / "disk_probe.bin"
@@ -227,7 +232,7 @@ def disk_probe(folder: Path, mb: int = 512) -> float | None:
         return None
     try:
         t = time.perf_counter()
-        n = max(mb // 5, 1)
+        n = max(mb // block_mb, 1)
         for k in range(n):
             os.pwrite(fd, buf, k * block)
         dt = time.perf_counter() - t
@@ -357,8 +362,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="processes (default 2, one per core)")
     ap.add_argument("--mode", choices=("classic", "sliding", "both"), default="both")
     ap.add_argument("--baseline-states", type=int, default=24, help="states of the NumPy baseline run")
-    ap.add_argument("--sliding-states", type=int, default=30,
-                    help="states of the sliding-mode run (4 maps per state: output is 4x larger)")
+    ap.add_argument("--sliding-states", type=int, default=60,
+                    help="states of the sliding-mode run (default 60: 4 maps per state, 6.2 GB of maps at "
+                         "full size; shorter runs are dominated by each camera's set-up)")
     ap.add_argument("--tmp", type=Path, default=Path("/tmp/espi3d_bench_phase"))
     ap.add_argument("--window-choice", type=float, default=None,
                     help="PhaseConfig.window_choice of the timed runs (default 0: the real-time configuration)")
@@ -407,7 +413,6 @@ def main(argv=None) -> int:
         "cpus": os.cpu_count(),
         "load_avg_before": os.getloadavg(),
         "memory_write": memory_probe(),
-        "disk_direct_write_gb_per_s": disk_probe(args.tmp),
         "touched_memory_gb": args.touch_memory_gb,
         "generate_s": round(gen_s, 2),
         "spin": _config("classic").spin,
@@ -452,12 +457,18 @@ def main(argv=None) -> int:
             "direct_io": r["direct_io"],
         }
         shutil.rmtree(args.tmp / f"out_{key}", ignore_errors=True)
-    disk = result["disk_direct_write_gb_per_s"]
+    # after the timed runs: writing 4 GB leaves a VM's host flushing for a while (a classic run
+    # right after it once ran at a quarter of its speed)
+    disk = result["disk_direct_write_gb_per_s"] = disk_probe(args.tmp)
     if disk:
-        # what the disk alone allows, at 6.5 MB of phase + mask per map (4 + 1 bytes per pixel)
-        cap = disk * 1e9 / (H * W * 5)
-        result["storage_cap_realtime_factor"] = {"classic": round(cap / (RIG_CAMERAS * RIG_FRAME_RATE / N), 2),
-                                                 "sliding": round(cap / (RIG_CAMERAS * RIG_FRAME_RATE), 2)}
+        # what the disk alone allows, at 6.5 MB of phase + mask per map (4 + 1 bytes per pixel),
+        # and with the float32 phase alone (4 bytes per pixel: no mask, nothing else written)
+        caps = {}
+        for key, per_px in (("", 5), ("_phase_only", 4)):
+            cap = disk * 1e9 / (H * W * per_px)
+            caps["classic" + key] = round(cap / (RIG_CAMERAS * RIG_FRAME_RATE / N), 2)
+            caps["sliding" + key] = round(cap / (RIG_CAMERAS * RIG_FRAME_RATE), 2)
+        result["storage_cap_realtime_factor"] = caps
     if "classic_buffered" in result:
         result["direct_vs_buffered"] = round(result["classic"]["maps_per_s"] / result["classic_buffered"]["maps_per_s"], 2)
 
