@@ -155,6 +155,13 @@ def test_fused_map_on_a_full_size_row_has_few_tie_pixels():
     assert frac <= 1e-5
 
 
+def test_fused_map_over_a_full_height_strip_does_not_drift():
+    # 1024 rows as on the rig, the real-time 7 px window: the running vertical sums (restarted
+    # every kernels.RUNNING_RESTART rows) stay at the chain's rounding to the last row.
+    frac = _compare((1024, 40), 4, 7, 0.25, cmin=0.5, dtype=np.uint8, amp_frac=1e-6, stride=8, seed=5)
+    assert frac <= 1e-5
+
+
 def test_fused_map_rejects_bad_arguments():
     stack, wr, wi, X, Y, ok, sat, sig, _ = _scene(20, 24, 4)
     st = _state(ok)

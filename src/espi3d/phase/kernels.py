@@ -664,45 +664,13 @@ def select_window(Fre, Fim, Are, Aim, Bre, Bim, cos_a, cos_b, corr, var_scale=No
 # --------------------------------------------------------------------------- fused box map
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _box_row(ring, t0, win, v, f, o):
-    """Unnormalised ``win`` x ``win`` box sum of one row from a ring of zero-padded rows.
-
-    ``v`` (padded width) gets the vertical sum of ring rows ``t0 .. t0 + win - 1`` (row ``t``
-    in slot ``t % len(ring)``), ``f`` (image width) its horizontal sums ``v[o + j .. o + j +
-    win - 1]``. One plane per call keeps each loop's aliasing checks few enough for LLVM to
-    vectorise them. The windows the stage uses by default (7 px, and 5 and 3 px for the window
-    choice) sum in one pass per direction with the taps written out: 0.61 against 1.61 ms per
-    1280x1024 plane at 7 px for a pass per row; other sides take the general loop.
-    """
-    nring, wp = ring.shape
+@nb.njit(inline="always", fastmath=_FM)
+def _hsum_row(v, f, o, win):
+    """``f[j]`` = sum of ``v[o + j .. o + j + win - 1]`` (the horizontal pass of a box sum); the
+    windows the stage uses (7, 5 and 3 px) with their taps written out: 0.61 against 1.61 ms
+    per 1280x1024 plane at 7 px for the whole box, with a general loop for other sides."""
     w = f.shape[0]
-    if win == 5:
-        a0 = ring[t0 % nring]
-        a1 = ring[(t0 + 1) % nring]
-        a2 = ring[(t0 + 2) % nring]
-        a3 = ring[(t0 + 3) % nring]
-        a4 = ring[(t0 + 4) % nring]
-        for j in range(wp):
-            v[j] = ((a0[j] + a1[j]) + (a2[j] + a3[j])) + a4[j]
-        b0 = v[o:]
-        b1 = v[o + 1:]
-        b2 = v[o + 2:]
-        b3 = v[o + 3:]
-        b4 = v[o + 4:]
-        for j in range(w):
-            f[j] = ((b0[j] + b1[j]) + (b2[j] + b3[j])) + b4[j]
-        return
     if win == 7:
-        a0 = ring[t0 % nring]
-        a1 = ring[(t0 + 1) % nring]
-        a2 = ring[(t0 + 2) % nring]
-        a3 = ring[(t0 + 3) % nring]
-        a4 = ring[(t0 + 4) % nring]
-        a5 = ring[(t0 + 5) % nring]
-        a6 = ring[(t0 + 6) % nring]
-        for j in range(wp):
-            v[j] = (((a0[j] + a1[j]) + (a2[j] + a3[j])) + ((a4[j] + a5[j]) + a6[j]))
         b0 = v[o:]
         b1 = v[o + 1:]
         b2 = v[o + 2:]
@@ -713,25 +681,22 @@ def _box_row(ring, t0, win, v, f, o):
         for j in range(w):
             f[j] = (((b0[j] + b1[j]) + (b2[j] + b3[j])) + ((b4[j] + b5[j]) + b6[j]))
         return
+    if win == 5:
+        b0 = v[o:]
+        b1 = v[o + 1:]
+        b2 = v[o + 2:]
+        b3 = v[o + 3:]
+        b4 = v[o + 4:]
+        for j in range(w):
+            f[j] = ((b0[j] + b1[j]) + (b2[j] + b3[j])) + b4[j]
+        return
     if win == 3:
-        a0 = ring[t0 % nring]
-        a1 = ring[(t0 + 1) % nring]
-        a2 = ring[(t0 + 2) % nring]
-        for j in range(wp):
-            v[j] = (a0[j] + a1[j]) + a2[j]
         b0 = v[o:]
         b1 = v[o + 1:]
         b2 = v[o + 2:]
         for j in range(w):
             f[j] = (b0[j] + b1[j]) + b2[j]
         return
-    a = ring[t0 % nring]
-    for j in range(wp):
-        v[j] = a[j]
-    for q in range(1, win):
-        a = ring[(t0 + q) % nring]
-        for j in range(wp):
-            v[j] += a[j]
     a = v[o:]
     for j in range(w):
         f[j] = a[j]
@@ -739,6 +704,73 @@ def _box_row(ring, t0, win, v, f, o):
         a = v[o + q:]
         for j in range(w):
             f[j] += a[j]
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _box_row(ring, t0, win, v, f, o):
+    """Unnormalised ``win`` x ``win`` box sum of one row from a ring of zero-padded rows.
+
+    ``v`` (padded width) gets the vertical sum of ring rows ``t0 .. t0 + win - 1`` (row ``t``
+    in slot ``t % len(ring)``), ``f`` (image width) its horizontal sums ``v[o + j .. o + j +
+    win - 1]``. One plane per call keeps each loop's aliasing checks few enough for LLVM to
+    vectorise them; the vertical sums of 7, 5 and 3 rows have their taps written out.
+    """
+    nring, wp = ring.shape
+    if win == 7:
+        a0 = ring[t0 % nring]
+        a1 = ring[(t0 + 1) % nring]
+        a2 = ring[(t0 + 2) % nring]
+        a3 = ring[(t0 + 3) % nring]
+        a4 = ring[(t0 + 4) % nring]
+        a5 = ring[(t0 + 5) % nring]
+        a6 = ring[(t0 + 6) % nring]
+        for j in range(wp):
+            v[j] = (((a0[j] + a1[j]) + (a2[j] + a3[j])) + ((a4[j] + a5[j]) + a6[j]))
+    elif win == 5:
+        a0 = ring[t0 % nring]
+        a1 = ring[(t0 + 1) % nring]
+        a2 = ring[(t0 + 2) % nring]
+        a3 = ring[(t0 + 3) % nring]
+        a4 = ring[(t0 + 4) % nring]
+        for j in range(wp):
+            v[j] = ((a0[j] + a1[j]) + (a2[j] + a3[j])) + a4[j]
+    elif win == 3:
+        a0 = ring[t0 % nring]
+        a1 = ring[(t0 + 1) % nring]
+        a2 = ring[(t0 + 2) % nring]
+        for j in range(wp):
+            v[j] = (a0[j] + a1[j]) + a2[j]
+    else:
+        a = ring[t0 % nring]
+        for j in range(wp):
+            v[j] = a[j]
+        for q in range(1, win):
+            a = ring[(t0 + q) % nring]
+            for j in range(wp):
+                v[j] += a[j]
+    _hsum_row(v, f, o, win)
+
+
+# Rows between restarts of the running vertical sums of the window (:func:`_box_row_running`).
+RUNNING_RESTART = 16
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _box_row_running(ring, t0, win, v, f, o, restart):
+    """:func:`_box_row` for consecutive rows with ``v`` kept between calls: the vertical sum
+    gains row ``t0 + win - 1`` and loses row ``t0 - 1`` (2 operations per pixel instead of
+    ``win``), and is summed afresh when ``restart`` is true, every :data:`RUNNING_RESTART` rows,
+    so that its float32 rounding stays that of a few additions (1-2e-7 of the sum). 0.27
+    against 0.36 ns/px per plane at 7 px."""
+    if restart:
+        _box_row(ring, t0, win, v, f, o)
+        return
+    nring = ring.shape[0]
+    a = ring[(t0 + win - 1) % nring]
+    b = ring[(t0 - 1) % nring]
+    for j in range(v.shape[0]):
+        v[j] += a[j] - b[j]
+    _hsum_row(v, f, o, win)
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
@@ -802,9 +834,11 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     ring_im = np.zeros((nring, wp), np.float32)
     ring_w = np.zeros((nring, wp), np.float32)
     vsc = np.empty(wp, np.float32)
-    # the window's vertical sums of the real and imaginary rows, kept for the noise samples
+    # the window's vertical sums (kept from row to row; those of the real and imaginary rows
+    # also serve the noise samples)
     vf_re = np.empty(wp, np.float32)
     vf_im = np.empty(wp, np.float32)
+    vf_w = np.empty(wp, np.float32)
     nre = np.empty(wp, np.float32)
     nim = np.empty(wp, np.float32)
     # the noise samples of one row, gathered so that their arctangents vectorise
@@ -888,9 +922,11 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
         i1 = t - R
         if i1 >= 0 and i1 < h:
             d = i1 % nd
-            _box_row(ring_re, i1 - r, win, vf_re, kf_re[d], pad - r)
-            _box_row(ring_im, i1 - r, win, vf_im, kf_im[d], pad - r)
-            _box_row(ring_w, i1 - r, win, vsc, kf_w[d], pad - r)
+            # the window's vertical sums run from row to row (restarted every RUNNING_RESTART rows)
+            rs = i1 % RUNNING_RESTART == 0
+            _box_row_running(ring_re, i1 - r, win, vf_re, kf_re[d], pad - r, rs)
+            _box_row_running(ring_im, i1 - r, win, vf_im, kf_im[d], pad - r, rs)
+            _box_row_running(ring_w, i1 - r, win, vf_w, kf_w[d], pad - r, rs)
         if use_a and i1 >= qr0 and i1 < qr1:
             d = i1 % nd
             _box_row(ring_re, i1 - r + 1, win - 2, vsc, ka_re[d, qc0:qc1], pad - r + 1 + qc0)
