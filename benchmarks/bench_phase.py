@@ -33,8 +33,8 @@ Definitions (printed with ``--json``):
 - ``disk_direct_write_gb_per_s``, ``storage_cap_realtime_factor``: the sustained direct-I/O write
   speed of ``--tmp``'s file system (4 GB written), and the real-time factors it alone allows at
   6.5 MB per map (phase and mask), and at 5.2 MB (``*_phase_only``: the float32 phase alone)
-  (on the development VM 1.3-2.3 GB/s from run to run: 2.2-4.0 classic, 0.55-0.99 one map per
-  frame).
+  (on the development VM 1.34-1.79 GB/s from run to run: 2.3-3.0 classic, 0.57-0.76 one map per
+  frame, 0.71-0.95 with the phase alone).
 - ``memory_write``: write speed of fresh and of touched memory on this machine
   (:func:`memory_probe`), to read the figures above against.
 - ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy

@@ -1,8 +1,9 @@
 """Numba kernels of the phase stage: one pass over the frames of a state per kernel.
 
-The stage is memory-bound (a 1280x1024 four-step state is 5 MB of 8-bit frames), so each
-kernel reads its inputs once and does everything that can be done per pixel while the data
-is in registers. ``math.atan2`` does not vectorise in Numba (12-20 ms per 1280x1024 map); the
+Each kernel reads its inputs once (a 1280x1024 four-step state is 5 MB of 8-bit frames) and
+does everything that can be done per pixel while the data is in registers. Fused so, the map
+is bound by its arithmetic, not by memory: it takes the same time per pixel on 16 rows held
+in cache as on the whole frame streamed from memory. ``math.atan2`` does not vectorise in Numba (12-20 ms per 1280x1024 map); the
 polynomial :func:`atan2_poly` does (about 1 ms, error <= 3e-7 rad, see ``tests/phase``).
 
 Conventions (docs/experiment-format.md): frame ``h`` of a state is
@@ -1059,9 +1060,15 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
     about 47 MB are essential (the 5 MB of 8-bit frames, the reference phasor and validity,
     alive/prev/accum read and written, the phase and mask written). Here the complex
     difference and the weights live only in a ring of ``window + 2`` rows and their vertical
-    sums (about 0.1 MB at 1280 px, in L2 cache); the box sums are direct (not running) sums,
-    so they do not drift. Measured at 1280x1024 on the two-core development machine: about
-    6 ms per map against about 8-9 ms for the chain.
+    sums (about 0.1 MB at 1280 px, in L2 cache). The window's vertical sums run from row to
+    row and are summed afresh every :data:`RUNNING_RESTART` rows (so their rounding does not
+    grow down the map); the smaller boxes of the window choice are direct sums. The noise
+    samples reuse the window's vertical sums and take their arctangents in one vectorised loop
+    per sampled row. Measured at 1280x1024 on the two-core development machine: 5.3-5.4 ms per
+    map (4.1 ns/px) against about 8-9 ms for the chain. The time is spent in the difference
+    (about 0.86 ns/px, its three square roots and one division included), the three box sums
+    (0.27 ns/px each), the unwrapping (1.45 ns/px, half of it the arctangent) and the noise
+    samples (0.2 ns/px).
 
     Parameters
     ----------
