@@ -752,6 +752,18 @@ def _box_row(ring, t0, win, v, f, o):
     _hsum_row(v, f, o, win)
 
 
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _running_add(ring, t_in, t_out, v):
+    """Running vertical sum ``v`` (kept between rows): gains ring row ``t_in``, loses ``t_out``.
+    For the window choice's unit phasors (|value| <= 1) the float32 drift over a map is ~1e-5,
+    far under any of its limits; the window's own sums restart (:func:`_box_row_running`)."""
+    nring = ring.shape[0]
+    a = ring[t_in % nring]
+    b = ring[t_out % nring]
+    for j in range(v.shape[0]):
+        v[j] += a[j] - b[j]
+
+
 # Rows between restarts of the running vertical sums of the window (:func:`_box_row_running`).
 RUNNING_RESTART = 16
 
@@ -766,24 +778,8 @@ def _box_row_running(ring, t0, win, v, f, o, restart):
     if restart:
         _box_row(ring, t0, win, v, f, o)
         return
-    nring = ring.shape[0]
-    a = ring[(t0 + win - 1) % nring]
-    b = ring[(t0 - 1) % nring]
-    for j in range(v.shape[0]):
-        v[j] += a[j] - b[j]
+    _running_add(ring, t0 + win - 1, t0 - 1, v)
     _hsum_row(v, f, o, win)
-
-
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _running_add(ring, t_in, t_out, v):
-    """Running vertical sum ``v`` (kept between rows): gains ring row ``t_in``, loses ``t_out``.
-    The rows are unit phasors (|value| <= 1), so the float32 drift over a map is ~1e-5, far
-    under any limit of the window choice."""
-    nring = ring.shape[0]
-    a = ring[t_in % nring]
-    b = ring[t_out % nring]
-    for j in range(v.shape[0]):
-        v[j] += a[j] - b[j]
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
@@ -919,7 +915,7 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
                 ring_re[sl, j] = np.float32(0.0)
                 ring_im[sl, j] = np.float32(0.0)
                 ring_w[sl, j] = np.float32(0.0)
-        # ---- stage 1: box sums of row i1 (window rows i1 - r .. i1 + r; direct sums, no drift)
+        # ---- stage 1: box sums of row i1 (window rows i1 - r .. i1 + r)
         i1 = t - R
         if i1 >= 0 and i1 < h:
             d = i1 % nd
