@@ -94,6 +94,9 @@ log = logging.getLogger(__name__)
 __all__ = ["PhaseConfig", "run_phase", "phase_camera", "MODES", "UNWRAP_METHODS"]
 
 MODES = ("classic", "sliding")
+_RUN_ONLY_OPTIONS = ("workers", "chunk_states", "checkpoint_states")
+"""PhaseConfig fields that change how a run goes, not its results (left out of
+:meth:`PhaseConfig.result_json`)."""
 UNWRAP_METHODS = ("temporal",) + SPATIAL_METHODS
 _CORR_WINDOW = 5
 
@@ -190,7 +193,7 @@ class PhaseConfig:
         """The options that change the results (not workers, chunking, checkpoints): a finished
         file made with the same ones is reused."""
         d = dataclasses.asdict(self)
-        for k in ("workers", "chunk_states", "checkpoint_states"):
+        for k in _RUN_ONLY_OPTIONS:
             d.pop(k)
         return json.dumps(d, sort_keys=True)
 
@@ -801,7 +804,7 @@ def _is_complete(path: Path, config: PhaseConfig) -> bool:
         return False
     # The options as written, not filled in with today's defaults: a file made before an
     # option existed was made without it, and is redone.
-    for k in ("workers", "chunk_states", "checkpoint_states"):
+    for k in _RUN_ONLY_OPTIONS:
         done.pop(k, None)
     return json.dumps(done, sort_keys=True) == config.result_json()
 
