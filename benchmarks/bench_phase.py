@@ -76,6 +76,11 @@ RIG_FRAME_RATE = 90.0
 RIG_CAMERAS = 4
 
 
+def rig_maps_per_s(mode: str) -> float:
+    """Maps per second the paper's rig makes: 90 classic (a map per 4 frames), 360 sliding."""
+    return RIG_CAMERAS * RIG_FRAME_RATE / (N if mode == "classic" else 1)
+
+
 def _generate(path: Path, states: int, seed: int) -> None:
     """Speckle frames of a growing bump (about 2 fringes per 10 states) with camera noise."""
     from espi3d.phase.synthetic import speckle_field
@@ -431,7 +436,7 @@ def main(argv=None) -> int:
         r = run_stage(stacks, args.tmp / f"out_{key}", mode, args.workers, states=n_states, io=run_io,
                       cold=args.cold)
         maps_per_s = r["maps"] / r["wall_s"]
-        rig_rate = RIG_CAMERAS * RIG_FRAME_RATE / (N if mode == "classic" else 1)
+        rig_rate = rig_maps_per_s(mode)
         frames = args.cameras * n_states * N
         result[key] = {
             "states": n_states,
@@ -466,8 +471,8 @@ def main(argv=None) -> int:
         caps = {}
         for key, per_px in (("", 5), ("_phase_only", 4)):
             cap = disk * 1e9 / (H * W * per_px)
-            caps["classic" + key] = round(cap / (RIG_CAMERAS * RIG_FRAME_RATE / N), 2)
-            caps["sliding" + key] = round(cap / (RIG_CAMERAS * RIG_FRAME_RATE), 2)
+            for mode in ("classic", "sliding"):
+                caps[mode + key] = round(cap / rig_maps_per_s(mode), 2)
         result["storage_cap_realtime_factor"] = caps
     if "classic_buffered" in result:
         result["direct_vs_buffered"] = round(result["classic"]["maps_per_s"] / result["classic_buffered"]["maps_per_s"], 2)

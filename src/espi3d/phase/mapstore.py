@@ -11,8 +11,8 @@ kernel itself, and it ran on the same two cores. Here the maps go from a small p
 on that VM), from a background thread, so that the next maps are computed while one is written.
 The buffers come from the heap, which the process reuses: a fresh anonymous mapping per camera
 was itself fresh memory (1.6-1.7 against 2.2-2.6 x real time, four cameras on two processes).
-In ``benchmarks/bench_phase.py`` the stage runs 2.45-3.15 x faster this way than through the page
-cache, in the same runs.
+In ``benchmarks/bench_phase.py`` the stage runs 2.05-3.15 x faster this way than through the page
+cache, in the same runs (every run of two sessions but one, which followed a 4 GB disk probe).
 
 HDF5 has no direct-I/O driver in the PyPI wheels, so the file stays an ordinary HDF5 file made by
 h5py: the map datasets are contiguous and allocated when created (:func:`create_map_dataset`),
