@@ -433,6 +433,34 @@ class Results:
             return None
         return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in self._strain.attrs.items()}
 
+    def source(self, name: str) -> tuple[Path, str, tuple[int, ...], np.dtype]:
+        """Where a dataset lives, for writers that reference the files rather than copy them (XDMF).
+
+        Parameters
+        ----------
+        name : str
+            A dataset of ``displacement.h5`` or ``strain.h5``.
+
+        Returns
+        -------
+        path : Path
+            The HDF5 file.
+        h5path : str
+            The dataset's path inside it (``/u_nm``).
+        shape : tuple of int
+        dtype : numpy.dtype
+
+        Raises
+        ------
+        KeyError
+            Neither file has the dataset.
+        """
+        for key, f in (("displacement", self._disp), ("strain", self._strain)):
+            if f is not None and name in f:
+                ds = f[name]
+                return self.paths[key], ds.name, tuple(ds.shape), np.dtype(ds.dtype)
+        raise KeyError(f"no dataset '{name}' in {sorted(self.paths)}")
+
     # --- per-state reads ------------------------------------------------------------------
     def _state_index(self, i) -> int:
         s = self.n_states

@@ -1,0 +1,226 @@
+"""Export stage: writes the results into ``results/exports/`` for ParaView, MATLAB, spreadsheets, FE and mesh viewers.
+
+``run_export`` reads the results through :func:`espi3d.results.load_results` (one state at a time)
+and writes, for each format asked for (default all):
+
+========== ==================================================================================
+paraview   ``paraview/results.xdmf`` (+ ``derived.h5``): time series over the HDF5 files
+matlab     ``matlab/<experiment>.mat``: every array in MATLAB's order, with a ``README`` variable
+csv        ``csv/means.csv`` (per-state means, Fig. 9) and ``csv/state_NNN.csv`` per exported state
+fe         ``fe/shell.inp`` (Abaqus), ``fe/shell.msh`` (Gmsh), nodal tables and ``*BOUNDARY`` includes
+ply        ``ply/state_NNN.ply``: the mesh with the scalars of one state
+========== ==================================================================================
+
+Each file is written atomically; ``exports/manifest.json`` lists them (relative paths), with the
+configuration and the sources. docs/exports.md says how to open each one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from .. import __version__
+from ..errors import Espi3dError
+from ..io import atomic_write_text
+from ..results import load_results
+
+__all__ = ["ExportConfig", "run_export", "FORMATS", "parse_states", "read_manifest"]
+
+log = logging.getLogger(__name__)
+
+#: Export formats, in the order they are written.
+FORMATS = ("paraview", "csv", "ply", "fe", "matlab")
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Options of the export stage."""
+
+    formats: tuple[str, ...] = FORMATS
+    """Formats to write (a subset of ``paraview``, ``csv``, ``ply``, ``fe``, ``matlab``)."""
+    states: str = "last"
+    """States of the per-state CSV tables and FE nodal tables: ``last``, ``all`` or a list ``0,5,11``."""
+    ply_state: int = -1
+    """State whose scalars the PLY carries (negative counts from the end; -1 = the last state)."""
+    csv_chunk_rows: int = 200_000
+    """Rows of a point table written at a time (bounds the memory of a full-size state)."""
+    fe_min_tuple: int = 3
+    """A vertex belongs to the FE mesh's measured region when its tuple has at least this many cameras."""
+
+    def __post_init__(self):
+        bad = [f for f in self.formats if f not in FORMATS]
+        if bad or not self.formats:
+            raise ValueError(f"unknown export format(s) {bad or list(self.formats)}; allowed: {', '.join(FORMATS)}")
+        if self.csv_chunk_rows < 1:
+            raise ValueError(f"csv_chunk_rows must be >= 1, got {self.csv_chunk_rows}")
+
+
+def parse_states(spec: str, n_states: int) -> list[int]:
+    """The state indices of a ``states`` option (``last``, ``all``, ``0,5,-1``), checked against S.
+
+    Raises
+    ------
+    ValueError
+        A state that is not an integer or is out of range (the message names the range).
+    """
+    spec = str(spec).strip().lower()
+    if spec == "last":
+        return [n_states - 1]
+    if spec == "all":
+        return list(range(n_states))
+    out = []
+    for tok in spec.split(","):
+        try:
+            i = int(tok)
+        except ValueError:
+            raise ValueError(f"states must be 'last', 'all' or integers separated by commas, got {spec!r}") from None
+        if not -n_states <= i < n_states:
+            raise ValueError(f"state {i} out of range: the experiment has {n_states} states (0..{n_states - 1})")
+        out.append(i % n_states)
+    return sorted(set(out))
+
+
+def read_manifest(exports_dir: str | Path) -> dict:
+    """The ``manifest.json`` of an exports folder, with paths made absolute.
+
+    ``files`` maps each format to its files; ``main`` has ``paraview`` (the XDMF file to open) and
+    ``means_csv`` where those were written.
+    """
+    exports_dir = Path(exports_dir)
+    path = exports_dir / "manifest.json"
+    try:
+        m = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise Espi3dError("no export manifest (run espi3d export first)", path) from None
+    except json.JSONDecodeError as exc:
+        raise Espi3dError(f"not a valid manifest: {exc}", path) from None
+    m["files"] = {k: [exports_dir / p for p in v] for k, v in m.get("files", {}).items()}
+    m["main"] = {k: exports_dir / p for k, p in m.get("main", {}).items()}
+    return m
+
+
+def _sources_stamp(paths: dict[str, Path]) -> dict[str, list]:
+    return {k: [str(p), p.stat().st_mtime_ns, p.stat().st_size] for k, p in sorted(paths.items())}
+
+
+def run_export(
+    experiment=None,
+    results_dir: str | Path | None = None,
+    config: ExportConfig = ExportConfig(),
+    *,
+    overwrite: bool = False,
+    progress: Callable[[float, str], None] | None = None,
+) -> Path:
+    """Write the exports of an experiment into ``results/exports/``.
+
+    Parameters
+    ----------
+    experiment : Experiment, str or Path, optional
+        The experiment (:func:`espi3d.experiment.load_experiment`) or its folder; used for its
+        results folder and name. May be None when ``results_dir`` is given.
+    results_dir : str or Path, optional
+        The results folder (default the experiment's).
+    config : ExportConfig
+    overwrite : bool
+        Write again even when the manifest says the same exports of the same results exist.
+    progress : callable(fraction, message), optional
+
+    Returns
+    -------
+    Path
+        The exports folder; ``manifest.json`` in it lists what was written.
+
+    Raises
+    ------
+    Espi3dError
+        Missing or unreadable results (one line naming the file), a state out of range.
+    """
+    name = None
+    if experiment is not None and not isinstance(experiment, (str, Path)):
+        name = Path(experiment.root).name
+        results_dir = results_dir if results_dir is not None else experiment.results_dir
+    elif experiment is not None:
+        results_dir = results_dir if results_dir is not None else experiment
+    if results_dir is None:
+        raise ValueError("run_export needs an experiment or a results folder")
+    t0 = time.perf_counter()
+    with load_results(results_dir) as r:
+        results_dir = r.results_dir
+        if name is None:
+            name = results_dir.resolve().parent.name if results_dir.name == "results" else results_dir.resolve().name
+        out = results_dir / "exports"
+        manifest_path = out / "manifest.json"
+        try:
+            states = parse_states(config.states, r.n_states)
+            ply_state = r.state(config.ply_state).index if "ply" in config.formats else None
+        except (ValueError, IndexError) as exc:
+            raise Espi3dError(str(exc), r.paths["displacement"]) from None
+        sources = _sources_stamp(r.paths)
+        cfg = dataclasses.asdict(config)
+        cfg["formats"] = list(config.formats)
+        if manifest_path.exists() and not overwrite:
+            try:
+                old = json.loads(manifest_path.read_text())
+            except json.JSONDecodeError:
+                old = {}
+            files_ok = all((out / p).exists() for v in old.get("files", {}).values() for p in v)
+            if old.get("config") == cfg and old.get("sources") == sources and files_ok:
+                log.info("exports of %s are up to date (%s), skipped", results_dir, manifest_path)
+                return out
+        files: dict[str, list[Path]] = {}
+        main: dict[str, Path] = {}
+        n_steps = len(config.formats)
+
+        def sub(k):
+            if progress is None:
+                return None
+            return lambda frac, msg: progress((k + frac) / n_steps, msg)
+
+        for k, fmt in enumerate(config.formats):
+            if progress is not None:
+                progress(k / n_steps, f"writing {fmt}")
+            if fmt == "paraview":
+                from .paraview import write_paraview
+
+                files[fmt] = write_paraview(r, out / "paraview", progress=sub(k))
+                main["paraview"] = files[fmt][0]
+            elif fmt == "csv":
+                from .tables import write_means_csv, write_state_csv
+
+                means = write_means_csv(r, out / "csv" / "means.csv")
+                files[fmt] = [means] + [
+                    write_state_csv(r, i, out / "csv" / f"state_{i:03d}.csv", chunk_rows=config.csv_chunk_rows) for i in states
+                ]
+                main["means_csv"] = means
+            elif fmt == "ply":
+                from .mesh import write_ply_state
+
+                files[fmt] = [write_ply_state(r, ply_state, out / "ply" / f"state_{ply_state:03d}.ply")]
+            elif fmt == "fe":
+                from .mesh import write_fe
+
+                files[fmt] = write_fe(r, out / "fe", states, min_tuple=config.fe_min_tuple)
+            elif fmt == "matlab":
+                from .tables import write_matlab
+
+                files[fmt] = [write_matlab(r, out / "matlab" / f"{name}.mat")]
+        manifest = {
+            "version": __version__,
+            "results_dir": str(results_dir),
+            "config": cfg,
+            "sources": sources,
+            "states": states,
+            "files": {k: [str(p.relative_to(out)) for p in v] for k, v in files.items()},
+            "main": {k: str(p.relative_to(out)) for k, p in main.items()},
+            "seconds": round(time.perf_counter() - t0, 3),
+        }
+        atomic_write_text(manifest_path, json.dumps(manifest, indent=2))
+    if progress is not None:
+        progress(1.0, "exports written")
+    return out

@@ -1,0 +1,183 @@
+"""CSV and MATLAB exports: per-state point tables, the per-state means (Fig. 9) and a ``.mat`` file.
+
+The point table of a state has one row per *covered* vertex (finite displacement in that state);
+the ``vertex`` column is its index in ``displacement.h5``, so tables of different states can be
+joined. At full size a state is ~1 M rows (~150 MB), so tables are written in blocks of rows and
+only for the states asked for (``ExportConfig.states``, default the last state).
+
+The MATLAB file (v5, :func:`scipy.io.savemat`) holds the arrays in MATLAB's order: one row per
+vertex and the state last (``u_nm`` is N x 3 x S, so ``u_nm(:, :, k)`` is state k-1), triangles
+1-based (``trisurf(faces, points_mm(:,1), points_mm(:,2), points_mm(:,3), abs_nm(:, end))``), and a
+``README`` character variable listing every variable with its unit. v5 holds up to 2 GB per
+variable, which the full-size rig (1.2 M vertices, 60 states: 0.86 GB for ``u_nm``) fits.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import Espi3dError
+from ..io import atomic_path
+
+__all__ = ["state_columns", "write_state_csv", "write_means_csv", "write_matlab", "MAT_V5_LIMIT_BYTES"]
+
+#: scipy.io.savemat (MAT v5) stores a variable's size in 32 bits.
+MAT_V5_LIMIT_BYTES = 2**31 - 1
+
+
+def state_columns(results, state) -> dict[str, tuple[np.ndarray, str]]:
+    """The columns of a state's point table, covered vertices only (pure: arrays in, arrays out).
+
+    Parameters
+    ----------
+    results : espi3d.results.Results
+        For the per-vertex arrays (points, tuple size, condition).
+    state : espi3d.results.StateResult
+
+    Returns
+    -------
+    dict of str -> ((R,) ndarray, printf format)
+        ``vertex``, ``x_mm``, ``y_mm``, ``z_mm``, ``u_nm``, ``v_nm``, ``w_nm``, ``abs_nm``,
+        ``normal_nm``, ``inplane_nm``, ``sigma_u_nm``, ``sigma_v_nm``, ``sigma_w_nm``,
+        ``tuple_size``, ``condition`` and, with strain, ``E_max``, ``E_min``, ``E_max_sigma``,
+        ``E_min_sigma`` (dimensionless Green-Lagrange principal strains).
+    """
+    ok = np.flatnonzero(state.covered)
+    p = results.points_mm[ok]
+    u = state.u_nm[ok]
+    sig = state.sigma_nm[ok]
+    cols = {"vertex": (ok, "%d")}
+    for k, name in enumerate("xyz"):
+        cols[f"{name}_mm"] = (p[:, k], "%.5f")
+    for k, name in enumerate("uvw"):
+        cols[f"{name}_nm"] = (u[:, k], "%.3f")
+    cols["abs_nm"] = (state.abs_nm[ok], "%.3f")
+    cols["normal_nm"] = (state.normal_nm[ok], "%.3f")
+    cols["inplane_nm"] = (state.inplane_nm[ok], "%.3f")
+    for k, name in enumerate("uvw"):
+        cols[f"sigma_{name}_nm"] = (sig[:, k], "%.3f")
+    cols["tuple_size"] = (results.tuple_size[ok], "%d")
+    cols["condition"] = (results.condition[ok], "%.4g")
+    if state.strain is not None:
+        for k, name in enumerate(("max", "min")):
+            cols[f"E_{name}"] = (state.strain["principal"][ok, k], "%.6e")
+        for k, name in enumerate(("max", "min")):
+            cols[f"E_{name}_sigma"] = (state.strain["principal_sigma"][ok, k], "%.6e")
+    return cols
+
+
+def _write_table(path: Path, cols: dict[str, tuple[np.ndarray, str]], chunk_rows: int, header_lines=()) -> Path:
+    names = list(cols)
+    fmt = ",".join(f for _, f in cols.values())
+    n = len(next(iter(cols.values()))[0]) if cols else 0
+    with atomic_path(path, suffix=".csv") as tmp:
+        with open(tmp, "w", newline="") as fh:
+            for line in header_lines:
+                fh.write(f"# {line}\n")
+            fh.write(",".join(names) + "\n")
+            for start in range(0, n, chunk_rows):
+                block = np.column_stack([np.asarray(a[start : start + chunk_rows], dtype=np.float64) for a, _ in cols.values()])
+                np.savetxt(fh, block, fmt=fmt, delimiter=",")
+    return path
+
+
+def write_state_csv(results, state_index: int, path: Path, *, chunk_rows: int = 200_000) -> Path:
+    """Write the point table of one state (covered vertices) to ``path``, in blocks of rows.
+
+    Lines starting with ``#`` give the state, time and pressure; then one header line.
+    """
+    st = results.state(state_index)
+    header = [f"espi3d state {st.index}: time_s={st.time_s:.6g}, iop_mmhg={st.iop_mmhg:.6g}; rows = covered vertices"]
+    return _write_table(Path(path), state_columns(results, st), chunk_rows, header)
+
+
+def write_means_csv(results, path: Path, *, mask=None) -> Path:
+    """Write the per-state area-weighted means (the paper's Fig. 9) to ``path``.
+
+    Columns: ``state``, ``time_s``, ``iop_mmhg``, ``loading`` (1 while the pressure rises),
+    ``mean_abs_nm``, ``std_abs_nm``, ``mean_normal_nm``, ``std_normal_nm``, ``mean_inplane_nm``,
+    ``mean_sigma_nm``, ``covered_area_mm2`` (:meth:`espi3d.results.Results.mean_curve`).
+    """
+    m = results.mean_curve(mask)
+    cols = {"state": (np.arange(results.n_states), "%d"), "time_s": (m["time_s"], "%.6g"), "iop_mmhg": (m["iop_mmhg"], "%.6g"),
+            "loading": (m["loading"].astype(int), "%d")}
+    for key in ("mean_abs_nm", "std_abs_nm", "mean_normal_nm", "std_normal_nm", "mean_inplane_nm", "mean_sigma_nm"):
+        cols[key] = (m[key], "%.4f")
+    cols["covered_area_mm2"] = (m["covered_area_mm2"], "%.5g")
+    return _write_table(Path(path), cols, chunk_rows=max(1, results.n_states), header_lines=["espi3d per-state means, area-weighted over covered vertices"])
+
+
+def mat_variables(results) -> tuple[dict[str, np.ndarray], str]:
+    """The MATLAB variables of an experiment and the README text (reads one state at a time).
+
+    Returns
+    -------
+    variables : dict of str -> ndarray
+        In MATLAB's order (vertex rows, state last, 1-based triangles).
+    readme : str
+    """
+    n_states = results.n_states
+    v = {
+        "points_mm": results.points_mm,
+        "faces": results.faces.astype(np.float64) + 1.0,
+        "normals": results.normals,
+        "vertex_area_mm2": results.vertex_area_mm2[:, None],
+        "tuple_size": results.tuple_size.astype(np.float64)[:, None],
+        "condition": results.condition[:, None],
+        "time_s": results.time_s[:, None],
+        "iop_mmhg": results.iop_mmhg[:, None],
+    }
+    need = {"u_nm": 3, "sigma_nm": 3, "abs_nm": 1, "normal_nm": 1, "inplane_nm": 1}
+    if results.has_strain:
+        need.update(E=3, E_sigma=3, principal=2, principal_sigma=2, direction_max=3, direction_min=3, area_change=1, equivalent=1, max_shear=1)
+    n = results.n_vertices
+    for name, c in need.items():
+        nbytes = n * c * n_states * 4
+        if nbytes > MAT_V5_LIMIT_BYTES:
+            raise Espi3dError(
+                f"variable {name} needs {nbytes / 1e9:.2f} GB, over MAT v5's 2 GB per variable; "
+                "export fewer vertices or use the ParaView/HDF5 files from MATLAB (h5read)",
+                results.paths["displacement"],
+            )
+    # Filled one state at a time: the file is never read whole, but the .mat is built in memory
+    # (scipy.io.savemat takes whole arrays), Fortran-ordered so that savemat writes it as it is.
+    for name, c in need.items():
+        v[name] = np.empty((n, n_states) if c == 1 else (n, c, n_states), np.float32, order="F")
+    for i in range(n_states):
+        st = results.state(i)
+        for name in need:
+            v[name][..., i] = getattr(st, name) if hasattr(st, name) else st.strain[name]
+    v["camera_names"] = np.array(results.camera_names, dtype=object)
+    readme = "\n".join(
+        [
+            "espi3d results (MATLAB order: one row per vertex, state last; faces 1-based).",
+            f"N = {n} vertices, M = {len(results.faces)} triangles, S = {n_states} states (state 1 is the reference).",
+            "points_mm N x 3 (mm, world frame); faces M x 3; normals N x 3 (unit, outward); vertex_area_mm2 N x 1 (mm^2);",
+            "tuple_size N x 1 (cameras); condition N x 1; time_s S x 1 (s); iop_mmhg S x 1 (mmHg);",
+            "u_nm, sigma_nm N x 3 x S (nm; u, v, w in the world frame; NaN where no tuple);",
+            "abs_nm, normal_nm, inplane_nm N x S (nm; |u|, u . n, |u - (u . n) n|).",
+        ]
+        + (
+            [
+                "Strain (Green-Lagrange, dimensionless): E, E_sigma N x 3 x S (E11, E22, E12 in the tangent basis e1, e2);",
+                "principal, principal_sigma N x 2 x S (max, min); direction_max, direction_min N x 3 x S (unit, world frame);",
+                "area_change (J - 1), equivalent (von Mises), max_shear N x S.",
+            ]
+            if results.has_strain
+            else ["No strain (no strain.h5 when exported)."]
+        )
+    )
+    return v, readme
+
+
+def write_matlab(results, path: Path) -> Path:
+    """Write the experiment to a MATLAB v5 ``.mat`` file with a ``README`` variable, atomically."""
+    from scipy.io import savemat
+
+    variables, readme = mat_variables(results)
+    variables["README"] = readme
+    with atomic_path(path, suffix=".mat") as tmp:
+        savemat(tmp, variables, format="5", do_compression=False, oned_as="column")
+    return Path(path)

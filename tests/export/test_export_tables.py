@@ -1,0 +1,63 @@
+"""CSV and MATLAB exports read back with NumPy/SciPy: shapes, axis order and values."""
+
+import h5py
+import numpy as np
+import scipy.io
+
+from espi3d.results import load_results
+
+
+def read_csv(path):
+    with open(path) as fh:
+        lines = [ln for ln in fh if not ln.startswith("#")]
+    names = lines[0].strip().split(",")
+    data = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
+    return {n: data[:, k] for k, n in enumerate(names)}
+
+
+def test_state_csv_rows_are_covered_vertices(exported):
+    results, out = exported
+    assert sorted(p.name for p in (out / "csv").iterdir()) == ["means.csv", "state_001.csv", "state_003.csv"]
+    with h5py.File(results / "displacement.h5") as f:
+        u = f["u_nm"][3]
+        t = read_csv(out / "csv" / "state_003.csv")
+        covered = np.flatnonzero(np.isfinite(u).all(axis=1))
+        # Written in blocks of 7 rows (the fixture's csv_chunk_rows): all rows, in vertex order.
+        np.testing.assert_array_equal(t["vertex"], covered)
+        np.testing.assert_allclose(np.column_stack([t["u_nm"], t["v_nm"], t["w_nm"]]), u[covered], atol=5e-4)  # %.3f
+        np.testing.assert_allclose(t["x_mm"], f["points_mm"][:, 0][covered], atol=5e-6)  # %.5f
+        np.testing.assert_allclose(t["abs_nm"], np.linalg.norm(u[covered], axis=1), atol=1e-3)
+        np.testing.assert_array_equal(t["tuple_size"], f["tuple_size"][...][covered])
+    with h5py.File(results / "strain.h5") as g:
+        np.testing.assert_allclose(t["E_max"], g["principal"][3, covered, 0], rtol=1e-6)
+
+
+def test_means_csv_is_the_mean_curve(exported):
+    results, out = exported
+    t = read_csv(out / "csv" / "means.csv")
+    with load_results(results) as r:
+        m = r.mean_curve()
+    np.testing.assert_array_equal(t["state"], np.arange(4))
+    np.testing.assert_allclose(t["iop_mmhg"], m["iop_mmhg"])
+    for key in ("mean_abs_nm", "mean_normal_nm", "std_normal_nm", "mean_sigma_nm"):
+        np.testing.assert_allclose(t[key], m[key], atol=5e-5)  # %.4f
+    assert (t["loading"] == 1).all()
+
+
+def test_matlab_order_and_values(exported):
+    results, out = exported
+    (mat,) = list((out / "matlab").iterdir())
+    m = scipy.io.loadmat(mat)
+    with h5py.File(results / "displacement.h5") as f, h5py.File(results / "strain.h5") as g:
+        s, n, _ = f["u_nm"].shape
+        assert m["u_nm"].shape == (n, 3, s) and m["sigma_nm"].shape == (n, 3, s)
+        assert m["abs_nm"].shape == (n, s) and m["iop_mmhg"].shape == (s, 1)
+        assert m["principal"].shape == (n, 2, s) and m["area_change"].shape == (n, s)
+        for i in range(s):
+            np.testing.assert_array_equal(m["u_nm"][:, :, i], f["u_nm"][i])
+            np.testing.assert_array_equal(m["E"][:, :, i], g["E"][i])
+        np.testing.assert_array_equal(m["faces"], f["faces"][...] + 1)  # MATLAB indexes from 1
+        np.testing.assert_array_equal(m["points_mm"], f["points_mm"][...])
+    readme = str(m["README"][0])
+    assert "N x 3 x S" in readme and "nm" in readme and "faces 1-based" in readme
+    assert [str(c[0]) for c in m["camera_names"].ravel()] == ["cam1", "cam2", "cam3", "cam4"]
