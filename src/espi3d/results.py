@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import Espi3dError
 
-__all__ = ["load_results", "Results", "StateResult", "STRAIN_STATE_FIELDS", "UNITS"]
+__all__ = ["load_results", "Results", "StateResult", "split_normal", "STRAIN_STATE_FIELDS", "UNITS"]
 
 #: Datasets ``displacement.h5`` must have for the API to work, with their rank.
 _REQUIRED = {"points_mm": 2, "faces": 2, "normals": 2, "u_nm": 3, "sigma_nm": 3, "tuple_size": 1, "time_s": 1, "iop_mmhg": 1}
@@ -361,7 +361,7 @@ class Results:
 
     @functools.cached_property
     def tuple_size(self) -> np.ndarray:
-        """(N,) uint8: cameras in each vertex's tuple (0, 3 or 4)."""
+        """(N,) uint8: cameras whose phase the vertex's displacement uses (3 or 4; fewer: no displacement)."""
         return self._read("tuple_size", np.uint8)
 
     @functools.cached_property

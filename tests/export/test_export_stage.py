@@ -68,3 +68,14 @@ def test_cli_prints_what_it_wrote(tmp_path, capsys):
     assert m["main"]["paraview"].endswith("results.xdmf")
     with pytest.raises(Espi3dError, match="unknown export format"):
         run_cli(["export", str(exp), "--format", "stl"])
+
+
+def test_experiment_object_gives_folder_and_mat_name(tmp_path):
+    """run_export takes an Experiment (duck-typed here: root and results_dir) as the pipeline passes it."""
+    from types import SimpleNamespace
+
+    results = make_results(tmp_path / "elsewhere" / "res", n_side=5, strain=False)
+    exp = SimpleNamespace(root=tmp_path / "cornea_01", results_dir=results)
+    out = run_export(exp, config=ExportConfig(formats=("matlab",)))
+    assert out == results / "exports"
+    assert [p.name for p in read_manifest(out)["files"]["matlab"]] == ["cornea_01.mat"]

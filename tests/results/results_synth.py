@@ -112,7 +112,11 @@ def make_results(folder: Path, *, n_states: int = 4, n_side: int = 9, strain: bo
                 v = np.asarray(v, np.float32).copy()
                 if v.ndim >= 2 and v.shape[0] == n_states and k != "basis":
                     v[:, gone] = np.nan
-                f[k] = v
+                    # Chunked by state and compressed, as the strain stage writes it (readers
+                    # that reference the file, such as the XDMF export, must cope).
+                    f.create_dataset(k, data=v, chunks=(1, min(n, 32)) + v.shape[2:], compression="gzip", shuffle=True)
+                else:
+                    f[k] = v
             f["n_gauge"] = np.full(n, 7, np.int32)
             f["time_s"] = time_s
             f["iop_mmhg"] = iop

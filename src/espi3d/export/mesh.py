@@ -21,7 +21,7 @@ freedom (``node, dof, dof, value``), to prescribe the measured field inside a ``
 is written here (three numbers a line).
 
 PLY: the whole mesh with per-vertex scalars of one state (plyfile, via :func:`espi3d.io.write_ply`):
-CloudCompare and MeshLab show each as a scalar field.
+CloudCompare shows each as a scalar field, MeshLab the one named ``quality``.
 """
 
 from __future__ import annotations
@@ -150,8 +150,8 @@ def ply_scalars(results, state) -> dict[str, np.ndarray]:
     """Per-vertex float32 scalars of a state for the PLY (NaN where not covered).
 
     ``u_nm``, ``v_nm``, ``w_nm``, ``abs_nm``, ``normal_nm``, ``inplane_nm``, ``sigma_u_nm`` ...,
-    ``tuple_size``, ``condition`` and, with strain, ``E_max``, ``E_min``, ``area_change``,
-    ``equivalent``.
+    ``tuple_size``, ``condition``, with strain ``E_max``, ``E_min``, ``area_change``,
+    ``equivalent``, and ``quality`` (= ``normal_nm``: MeshLab colours by vertex quality).
     """
     out = {}
     for k, name in enumerate("uvw"):
@@ -166,6 +166,7 @@ def ply_scalars(results, state) -> dict[str, np.ndarray]:
         out["E_min"] = state.strain["principal"][:, 1]
         for key in ("area_change", "equivalent"):
             out[key] = state.strain[key]
+    out["quality"] = state.normal_nm  # the property MeshLab reads as vertex quality
     return {k: np.asarray(v, np.float32) for k, v in out.items()}
 
 
