@@ -1,30 +1,41 @@
-"""The ``espi3d`` command: a thin layer over the stage functions.
+"""The ``espi3d`` command: a thin layer over the stage runners.
 
-Each stage module that has commands exposes ``register(subparsers)``, which adds its
-subcommands and sets ``func`` on each; ``func(args) -> int`` returns the exit status.
-Expected faults (:class:`espi3d.errors.Espi3dError`) are printed as one red line, exit 2,
-no traceback; ``--debug`` shows the traceback.
+Each stage's command module (``<package>/cli.py``, or ``<module>_cli.py`` beside a one-module
+stage) exposes ``register(subparsers, common)``, which adds its subcommands with ``common`` as a
+parent parser (``-v``/``-q`` after the subcommand too) and sets ``func(args) -> int`` on each.
+Expected faults (:class:`espi3d.errors.Espi3dError`) are printed as one red line, exit 2, no
+traceback; ``--debug`` shows the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 
-from . import __version__
-from .errors import Espi3dError
+# cv2 before pycolmap (imported by the shape stage): pycolmap's wheels export zlib symbols that
+# make cv2's PNG writer abort when pycolmap comes first.
+import cv2  # noqa: F401, I001
 
-# Modules that contribute subcommands, in the order of the pipeline.
-COMMAND_MODULES = (
-    "espi3d.experiment_cli",
-    "espi3d.rig.cli",
-    "espi3d.phase.cli",
-    "espi3d.shape.cli",
-    "espi3d.matching_cli",
-    "espi3d.pipeline",
-)
+from . import __version__, experiment_cli, displacement_cli, pipeline_cli
+from .errors import Espi3dError
+from .phase import cli as phase_cli
+from .rig import cli as rig_cli
+from .shape import cli as shape_cli
+
+# In the order of the pipeline.
+COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, displacement_cli, pipeline_cli)
+
+
+def _common() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    g = common.add_argument_group("output")
+    g.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log more detail")
+    g.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                   help="print only warnings, errors and the final result")
+    g.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks of expected errors")
+    return common
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,15 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"espi3d {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of expected errors")
     parser.add_argument("-v", "--verbose", action="store_true", help="log more detail")
+    parser.add_argument("-q", "--quiet", action="store_true", help="print only warnings, errors and the result")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name or (exc.name and name.startswith(exc.name + ".")):
-                continue  # stage not built yet
-            raise
-        mod.register(sub)
+    common = _common()
+    for mod in COMMAND_MODULES:
+        mod.register(sub, common)
     return parser
 
 
@@ -55,14 +62,10 @@ def _error(msg: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    # cv2 must be imported before pycolmap: pycolmap's wheels export zlib symbols that
-    # make cv2's PNG writer abort when pycolmap comes first.
-    import cv2  # noqa: F401
-
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO,
         format="%(message)s",
     )
     if not getattr(args, "func", None):

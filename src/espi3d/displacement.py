@@ -55,9 +55,10 @@ from . import __version__
 from .camera import Camera, load_cameras
 from .errors import StageError
 from .io import atomic_path, read_ply
+from .records import recorded
 from .matching import coverage, match_vertices, sample_map
 from .sensitivity import sensitivity_vectors
-from .visibility import orient_normals, smooth_normals, vertex_areas, vertex_normals
+from .visibility import MAX_VIEW_ANGLE_DEG, orient_normals, smooth_normals, vertex_areas, vertex_normals
 
 __all__ = [
     "DisplacementConfig",
@@ -77,8 +78,8 @@ log = logging.getLogger(__name__)
 class DisplacementConfig:
     """Options of the matching and displacement stage (defaults fit the paper's rig)."""
 
-    min_modulation: float = 0.05  # a camera's phase enters a tuple only where the reference modulation B/A >= this
-    max_view_angle_deg: float = 82.0  # grazing limit: largest angle between normal and view ray (default sclera, window 7: 82 -> coverage 94.7 %, RMS |u| 2.94 nm, worst state 0.90 of its limit; 80 -> 93.2 %, 2.84 nm, 0.86)
+    tuple_min_modulation: float = 0.05  # a camera's phase enters a tuple only where the reference modulation B/A >= this (the phase stage's min_modulation masks pixels; this selects cameras per vertex)
+    max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG  # grazing limit: largest angle between normal and view ray (choice measured in docs/measurements.md)
     normal_smoothing: int = 10  # 1-ring averaging passes on the vertex normals before the grazing test (rough meshes)
     depth_tol_px: float = 2.0  # visibility depth tolerance, in pixel footprints (x (1 + tan view angle))
     border_px: float = 1.0  # vertices closer than this to the image border are not matched
@@ -450,6 +451,25 @@ def _load_phase_headers(exp, phase_dir: Path, cameras: list[Camera]):
     return heads
 
 
+def _shape_files(results_dir: Path, cameras_json, mesh_ply, phase_dir) -> tuple[Path, Path, Path]:
+    results_dir = Path(results_dir)
+    return (Path(cameras_json) if cameras_json else results_dir / "cameras.json",
+            Path(mesh_ply) if mesh_ply else results_dir / "shape" / "mesh.ply",
+            Path(phase_dir) if phase_dir else results_dir / "phase")
+
+
+def displacement_inputs(exp, results_dir: Path, *, cameras_json=None, mesh_ply=None, phase_dir=None) -> list[Path]:
+    """experiment.toml, the cameras, the mesh and every camera's phase file."""
+    cams, mesh, phase = _shape_files(results_dir, cameras_json, mesh_ply, phase_dir)
+    return [exp.root / "experiment.toml", cams, mesh] + [phase / f"{c}.h5" for c in exp.camera_names]
+
+
+def displacement_outputs(exp, results_dir: Path, **_files) -> list[Path]:
+    """``results/displacement.h5``."""
+    return [Path(results_dir) / "displacement.h5"]
+
+
+@recorded("displacement", inputs=displacement_inputs, outputs=displacement_outputs)
 def run_displacement(
     exp,
     out_dir: Path,
@@ -501,15 +521,14 @@ def run_displacement(
     if out_path.exists() and not overwrite:
         try:
             with h5py.File(out_path, "r") as f:
-                if int(f.attrs.get("complete", 0)) == 1:
-                    log.info("%s exists; skipping (overwrite=True recomputes)", out_path)
+                same = json.loads(f.attrs.get("config_json", "null")) == asdict(config)
+                if int(f.attrs.get("complete", 0)) == 1 and same:
+                    log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
                     return out_path
-        except OSError:
+        except (OSError, ValueError):
             pass
     report = progress or (lambda frac, msg: None)
-    cameras_json = Path(cameras_json) if cameras_json else out_dir / "cameras.json"
-    mesh_ply = Path(mesh_ply) if mesh_ply else out_dir / "shape" / "mesh.ply"
-    phase_dir = Path(phase_dir) if phase_dir else out_dir / "phase"
+    cameras_json, mesh_ply, phase_dir = _shape_files(out_dir, cameras_json, mesh_ply, phase_dir)
 
     names = list(exp.camera_names)
     if len(names) < 3:
@@ -568,7 +587,7 @@ def run_displacement(
         modulation = [np.asarray(f["modulation"][...], dtype=np.float32) for _, f in heads]
         match = match_vertices(
             cameras, verts, faces, normals, modulation,
-            min_modulation=config.min_modulation, max_view_angle_deg=config.max_view_angle_deg,
+            min_modulation=config.tuple_min_modulation, max_view_angle_deg=config.max_view_angle_deg,
             depth_tol_px=config.depth_tol_px, border_px=config.border_px,
         )
         for j, cam in enumerate(cameras):

@@ -1,4 +1,4 @@
-"""Commands of the matching and displacement stage: ``espi3d displacement`` (alias ``match``), ``espi3d evaluate``."""
+"""``espi3d displacement`` (matching, Eq. 5, and displacement, Eq. 2) and ``espi3d evaluate``."""
 
 from __future__ import annotations
 
@@ -7,29 +7,21 @@ import logging
 from pathlib import Path
 
 from .errors import StageError
+from .options import add_arguments, from_args
 
 log = logging.getLogger(__name__)
 
 
-def _shape_inputs(exp, out: Path, shape_from: str) -> tuple[Path, Path]:
+def shape_inputs(exp, results_dir: Path, shape_from: str) -> dict[str, Path]:
+    """The cameras and mesh the displacement stage reads: from the shape stage or from ``truth/``."""
     if shape_from == "truth":
         if exp.truth_dir is None:
             raise StageError("--shape-from truth needs a simulated experiment with truth/", exp.root)
-        return Path(exp.truth_dir) / "cameras.json", Path(exp.truth_dir) / "shape.ply"
-    return out / "cameras.json", out / "shape" / "mesh.ply"
+        return {"cameras_json": Path(exp.truth_dir) / "cameras.json", "mesh_ply": Path(exp.truth_dir) / "shape.ply"}
+    return {}
 
 
-def _displacement_cli(args) -> int:
-    import dataclasses
-
-    from .displacement import DisplacementConfig, run_displacement
-    from .experiment import load_experiment
-
-    exp = load_experiment(args.experiment, results_dir=args.out)
-    out = Path(exp.results_dir)
-    cams, mesh = _shape_inputs(exp, out, args.shape_from)
-    cfg = dataclasses.replace(DisplacementConfig(), strict=args.strict)
-    path = run_displacement(exp, out, cfg, cameras_json=cams, mesh_ply=mesh, overwrite=args.overwrite)
+def _print_summary(path: Path) -> None:
     import h5py
 
     with h5py.File(path, "r") as f:
@@ -48,6 +40,27 @@ def _displacement_cli(args) -> int:
               "(about 0 for noise, near 1 for a systematic camera inconsistency)")
     for msg in cons.get("flags", []):
         print(f"WARNING: consistency check failed: {msg}")
+
+
+def _displacement_cli(args) -> int:
+    from .displacement import DisplacementConfig, run_displacement
+    from .experiment import load_experiment
+    from .progress import Progress
+
+    cfg = from_args(DisplacementConfig, args)
+    exp = load_experiment(args.experiment, results_dir=args.out)
+    files = shape_inputs(exp, exp.results_dir, args.shape_from)
+    with Progress(quiet=args.quiet) as prog:
+        path = run_displacement(exp, exp.results_dir, cfg, overwrite=args.overwrite,
+                                progress=prog.stage("displacement"), **files)
+    if args.json:
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            print(json.dumps({"path": str(path), "coverage": json.loads(f.attrs["coverage_json"]),
+                              "consistency": json.loads(f.attrs["consistency_json"])}, indent=1))
+    elif not args.quiet:
+        _print_summary(path)
     return 0
 
 
@@ -55,7 +68,7 @@ def _evaluate_cli(args) -> int:
     from .evaluate import evaluate
     from .experiment import load_experiment
 
-    exp = load_experiment(args.experiment, results_dir=args.results)
+    exp = load_experiment(args.experiment, results_dir=args.out)
     res = evaluate(exp, exp.results_dir)
     if args.json:
         print(json.dumps(res, indent=1))
@@ -68,24 +81,33 @@ def _evaluate_cli(args) -> int:
     print(f"{'consistency_ok':<26} {res['consistency_ok']}")
     for msg in res["consistency_flags"]:
         print(f"  flag: {msg}")
+    strain = res.get("strain")
+    if isinstance(strain, dict):
+        for k, v in strain.items():
+            if isinstance(v, (int, float)):
+                print(f"strain.{k:<19} {v:.3f}")
     return 0
 
 
-def register(sub) -> None:
+def register(sub, common) -> None:
+    from .displacement import DisplacementConfig
+
     p = sub.add_parser(
-        "displacement", aliases=["match"],
+        "displacement", parents=[common],
         help="matching (Eq. 5) and 3D displacement (Eq. 2) of every mesh vertex -> results/displacement.h5",
     )
-    p.add_argument("experiment", type=Path)
+    p.add_argument("experiment", type=Path, help="experiment folder")
     p.add_argument("--out", type=Path, default=None, help="results folder (default EXPERIMENT/results)")
     p.add_argument("--shape-from", choices=("results", "truth"), default="results",
                    help="cameras and mesh from the shape stage (results) or from the rig's truth/")
-    p.add_argument("--overwrite", action="store_true", help="recompute even if displacement.h5 is complete")
-    p.add_argument("--strict", action="store_true", help="fail when a consistency check fails")
+    p.add_argument("--overwrite", action="store_true", help="recompute even if displacement.h5 is current")
+    p.add_argument("--json", action="store_true", help="print coverage and consistency as JSON")
+    add_arguments(p, DisplacementConfig)
     p.set_defaults(func=_displacement_cli)
 
-    p = sub.add_parser("evaluate", help="accuracy of results/ against a simulated experiment's truth/")
-    p.add_argument("experiment", type=Path)
-    p.add_argument("--results", type=Path, default=None, help="results folder (default EXPERIMENT/results)")
+    p = sub.add_parser("evaluate", parents=[common], help="accuracy of results/ against a simulated experiment's truth/")
+    p.add_argument("experiment", type=Path, help="experiment folder (simulated: with truth/)")
+    p.add_argument("--out", "--results", dest="out", type=Path, default=None,
+                   help="results folder (default EXPERIMENT/results)")
     p.add_argument("--json", action="store_true", help="print all figures as JSON")
     p.set_defaults(func=_evaluate_cli)

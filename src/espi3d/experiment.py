@@ -274,6 +274,13 @@ class Experiment:
         e = self._espi[camera]
         return FrameStack(camera, e["kind"], e["shape"], e["dtype"], files=e.get("files"), path=e.get("path"))
 
+    def espi_files(self, camera: str) -> list[Path]:
+        """The files (or folder) holding the speckle frames of ``camera``: its stack or its frames."""
+        e = self._espi[camera]
+        if e.get("path") is not None:
+            return [Path(e["path"])]
+        return [Path(f) for f in np.asarray(e.get("files", []), dtype=object).ravel()]
+
     def espi_form(self, camera: str) -> str:
         """``'files'``, ``'h5'`` or ``'tiff'``: how the frames of ``camera`` are stored."""
         return self._espi[camera]["kind"]
@@ -325,8 +332,8 @@ class Experiment:
 
 
 # --- image headers --------------------------------------------------------------------------
-def _png_header(f: Path) -> tuple[int, int, np.dtype]:
-    """(height, width, dtype) from a greyscale PNG's IHDR; checks the IEND trailer."""
+def _png_header(f: Path) -> tuple[int, int, np.dtype, int]:
+    """(height, width, dtype, colour type) from a PNG's IHDR; checks the IEND trailer."""
     with open(f, "rb") as fh:
         head = fh.read(33)
         if len(head) < 33 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":

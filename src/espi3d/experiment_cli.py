@@ -1,4 +1,4 @@
-"""``espi3d check`` and ``espi3d convert``: validate an experiment, convert frames to stacks."""
+"""``espi3d check`` and ``espi3d convert``: validate an experiment folder, convert frames to stacks."""
 
 from __future__ import annotations
 
@@ -35,7 +35,13 @@ def _convert(args) -> int:
     from .experiment import convert_to_stacks, load_experiment
 
     exp = load_experiment(args.experiment)
-    written = convert_to_stacks(exp)
+    from .progress import Progress
+
+    with Progress(quiet=args.quiet) as prog:
+        written = convert_to_stacks(exp, progress=prog.stage("convert"))
+    if args.json:
+        print(json.dumps([str(p) for p in written]))
+        return 0
     if not written:
         print("nothing to convert: every camera is already a stack")
     for p in written:
@@ -43,11 +49,13 @@ def _convert(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    p = sub.add_parser("check", help="validate an experiment folder and print a summary")
-    p.add_argument("experiment", type=Path)
+def register(sub, common) -> None:
+    p = sub.add_parser("check", parents=[common], help="validate an experiment folder and print a summary")
+    p.add_argument("experiment", type=Path, help="experiment folder")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_check)
-    p = sub.add_parser("convert", help="convert per-frame ESPI images into one HDF5 stack per camera")
-    p.add_argument("experiment", type=Path)
+    p = sub.add_parser("convert", parents=[common],
+                       help="convert per-frame ESPI images into one HDF5 stack per camera (inside the experiment)")
+    p.add_argument("experiment", type=Path, help="experiment folder")
+    p.add_argument("--json", action="store_true", help="print the written files as JSON")
     p.set_defaults(func=_convert)

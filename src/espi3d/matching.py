@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from .camera import Camera
-from .visibility import visible_vertices
+from .visibility import MAX_VIEW_ANGLE_DEG, visible_vertices
 
 __all__ = ["SamplingPlan", "sampling_plan", "sample_map", "Matching", "match_vertices", "coverage"]
 
@@ -220,7 +220,7 @@ def match_vertices(
     modulation_maps: list[np.ndarray] | None = None,
     *,
     min_modulation: float = 0.05,
-    max_view_angle_deg: float = 80.0,
+    max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG,
     depth_tol_px: float = 2.0,
     border_px: float = 1.0,
 ) -> Matching:

@@ -1,63 +1,120 @@
-"""The whole chain: phase, shape, matching + displacement (``espi3d run``, ``espi3d demo``).
+"""The whole chain (``espi3d run``, ``espi3d demo``): every stage in order, each redone only when needed.
 
-Each stage is skipped when its outputs are newer than its inputs and were made with the same
-configuration. That is recorded, per stage, in ``results/.stages/<stage>.json`` (configuration
-hash, the size and modification time of every input file, the outputs), written atomically
-*after* the stage's outputs, so a run interrupted mid-stage redoes that stage (the stages
-themselves resume at a finer grain: the phase stage skips finished cameras) and a finished
-stage is never redone.
+Stages, in the order data flows: phase (Eq. 1), shape (Eq. 3, 4), displacement (Eq. 5, 2),
+strain, export and report (the last three when installed). Each stage's runner writes its record
+(:mod:`espi3d.records`) whether it was started here or by hand, and :func:`run` decides per stage
+from that record:
+
+* **kept (current)**: same options, same inputs, outputs as written;
+* **kept (made with other options)**: the record differs from run's options only in options that
+  run was not asked to set (run's value is the default and no config file names it), and its files
+  are unchanged: work done by hand, e.g. ``espi3d phase --no-spin``, is not discarded; the stages
+  after it use it. ``overwrite=True`` or naming the option redoes it;
+* **redone**, with the reason in one line: no record (never run, or interrupted: the phase stage
+  then resumes from its checkpoints), an input or an output changed, or an option that run was
+  asked to set differs.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
+import importlib
 import logging
 import time
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
-from . import __version__
+from . import records
 from .errors import StageError
-from .io import atomic_write_text
+from .options import ConfigError, from_mapping, to_mapping
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .displacement import DisplacementConfig
+    from .export.stage import ExportConfig
+    from .phase import PhaseConfig
+    from .report.stage import ReportConfig
+    from .shape import ShapeConfig
+    from .strain.stage import StrainConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RunConfig", "run", "stage_is_current", "demo"]
-
-STAGES = ("phase", "shape", "displacement")
+__all__ = ["RunConfig", "StageOutcome", "run", "demo", "stage_specs", "load_run_config"]
 
 
-def _default_phase():
-    from .phase import PhaseConfig
+@dataclass(frozen=True)
+class StageSpec:
+    """Where a stage's runner and options live (imported only when the stage runs)."""
 
-    return PhaseConfig()
+    name: str
+    module: str
+    runner: str
+    config_class: str
+    resumes: bool = False
+    """The runner resumes unfinished work itself (phase: finished cameras and checkpoints)."""
+    optional: bool = False
+    """Skipped with a log line when its package is not installed."""
+
+    def load(self) -> tuple[Callable, type]:
+        mod = importlib.import_module(self.module)
+        return getattr(mod, self.runner), getattr(mod, self.config_class)
 
 
-def _default_shape():
-    from .shape import ShapeConfig
+_SPECS = (
+    StageSpec("phase", "espi3d.phase.stage", "run_phase", "PhaseConfig", resumes=True),
+    StageSpec("shape", "espi3d.shape.stage", "run_shape", "ShapeConfig"),
+    StageSpec("displacement", "espi3d.displacement", "run_displacement", "DisplacementConfig"),
+    StageSpec("strain", "espi3d.strain.stage", "run_strain", "StrainConfig", optional=True),
+    StageSpec("export", "espi3d.export.stage", "run_export", "ExportConfig", optional=True),
+    StageSpec("report", "espi3d.report.stage", "run_report", "ReportConfig", optional=True),
+)
 
-    return ShapeConfig()
+
+def stage_specs() -> tuple[StageSpec, ...]:
+    """The stages of ``espi3d run`` whose code is present, in order."""
+    out = []
+    for s in _SPECS:
+        if s.optional:
+            try:
+                runner, _ = s.load()
+            except ImportError:
+                continue
+            if not hasattr(runner, "stage_inputs"):  # not yet a recorded runner (records.recorded)
+                continue
+        out.append(s)
+    return tuple(out)
 
 
-def _default_displacement():
-    from .displacement import DisplacementConfig
+def _default(stage: str):
+    def make():
+        for s in _SPECS:
+            if s.name == stage:
+                try:
+                    return s.load()[1]()
+                except ImportError:
+                    return None
+        raise KeyError(stage)
 
-    return DisplacementConfig()
+    return make
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Options of ``espi3d run``: one configuration per stage."""
+    """Options of ``espi3d run``: one table per stage, as in ``run.toml``."""
 
-    phase: object = field(default_factory=_default_phase)
-    """Phase stage options (:class:`espi3d.phase.PhaseConfig`)."""
-    shape: object = field(default_factory=_default_shape)
-    """Shape stage options (:class:`espi3d.shape.ShapeConfig`)."""
-    displacement: object = field(default_factory=_default_displacement)
-    """Matching and displacement options (:class:`espi3d.displacement.DisplacementConfig`)."""
+    phase: PhaseConfig = field(default_factory=_default("phase"))
+    """Phase stage (:class:`espi3d.phase.PhaseConfig`)."""
+    shape: ShapeConfig = field(default_factory=_default("shape"))
+    """Shape stage (:class:`espi3d.shape.ShapeConfig`)."""
+    displacement: DisplacementConfig = field(default_factory=_default("displacement"))
+    """Matching and displacement (:class:`espi3d.displacement.DisplacementConfig`)."""
+    strain: StrainConfig | None = field(default_factory=_default("strain"))
+    """Strain stage (:class:`espi3d.strain.stage.StrainConfig`)."""
+    export: ExportConfig | None = field(default_factory=_default("export"))
+    """Exports (:class:`espi3d.export.stage.ExportConfig`)."""
+    report: ReportConfig | None = field(default_factory=_default("report"))
+    """Report (:class:`espi3d.report.stage.ReportConfig`)."""
     shape_from: str = "results"
     """``results``: reconstruct the shape; ``truth``: use ``truth/`` cameras and mesh (simulated data)."""
 
@@ -65,71 +122,109 @@ class RunConfig:
         if self.shape_from not in ("results", "truth"):
             raise ValueError(f"shape_from must be 'results' or 'truth', got {self.shape_from!r}")
 
-
-def _config_hash(cfg) -> str:
-    d = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg
-    text = json.dumps(d, sort_keys=True, default=str)
-    return hashlib.sha256((text + __version__).encode()).hexdigest()[:16]
-
-
-def _files(paths) -> list[Path]:
-    out = []
-    for p in paths:
-        p = Path(p)
-        if p.is_dir():
-            out.extend(sorted(q for q in p.rglob("*") if q.is_file() and not q.name.startswith(".")))
-        elif p.is_file():
-            out.append(p)
-    return out
+    def to_tables(self) -> dict[str, Any]:
+        """The full configuration as TOML tables (what ``--print-config`` writes)."""
+        out: dict[str, Any] = {"shape_from": self.shape_from}
+        for s in stage_specs():
+            out[s.name] = to_mapping(getattr(self, s.name))
+        return out
 
 
-def _fingerprint(paths) -> dict[str, list[int]]:
-    fp = {}
-    for f in _files(paths):
-        st = f.stat()
-        fp[str(f)] = [st.st_size, st.st_mtime_ns]
-    return fp
+def _flat_keys(d: Mapping[str, Any], prefix: str = "") -> set[str]:
+    keys = set()
+    for k, v in d.items():
+        keys |= _flat_keys(v, f"{prefix}{k}.") if isinstance(v, Mapping) else {prefix + k}
+    return keys
 
 
-def _record_path(results: Path, stage: str) -> Path:
-    return results / ".stages" / f"{stage}.json"
+def _non_default_keys(cfg) -> set[str]:
+    if cfg is None:
+        return set()
+    return {k for k, *_ in records._diff(to_mapping(type(cfg)()), to_mapping(cfg))}
 
 
-def stage_is_current(results: Path, stage: str, cfg, inputs, outputs) -> bool:
-    """True when ``stage`` finished with this configuration and its inputs have not changed."""
-    rec = _record_path(results, stage)
-    if not rec.is_file():
-        return False
+def load_run_config(tables: Mapping[str, Any] | None = None, *, source: str = "run.toml",
+                    base: RunConfig | None = None) -> tuple[RunConfig, dict[str, set[str]]]:
+    """A :class:`RunConfig` from TOML tables, and the options each table names.
+
+    Raises
+    ------
+    ConfigError
+        A table or key that does not exist (removed in this version, or misspelt), a wrong type
+        or an invalid value; one line naming it.
+    """
+    tables = dict(tables or {})
+    base = base or RunConfig()
+    specs = {s.name: s for s in stage_specs()}
+    unknown = [k for k in tables if k not in specs and k != "shape_from"]
+    if unknown:
+        raise ConfigError(f"{source}: unknown table or key {unknown[0]!r} (known: shape_from, "
+                          f"{', '.join(specs)})")
+    changes: dict[str, Any] = {}
+    named: dict[str, set[str]] = {}
+    for name, spec in specs.items():
+        table = tables.get(name, {})
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{source}: {name} must be a table ([{name}]), got {table!r}")
+        _, cls = spec.load()
+        changes[name] = from_mapping(cls, table, base=getattr(base, name), source=f"{source} [{name}]")
+        named[name] = _flat_keys(table)
+    if "shape_from" in tables:
+        changes["shape_from"] = tables["shape_from"]
     try:
-        data = json.loads(rec.read_text())
-    except json.JSONDecodeError:
-        return False
-    if data.get("config_hash") != _config_hash(cfg):
-        return False
-    if not all(Path(o).exists() for o in outputs):
-        return False
-    return data.get("inputs") == _fingerprint(inputs)
+        return dataclasses.replace(base, **changes), named
+    except ValueError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
 
 
-def _record(results: Path, stage: str, cfg, inputs, outputs, seconds: float) -> None:
-    data = {
-        "stage": stage,
-        "config_hash": _config_hash(cfg),
-        "config": dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg,
-        "inputs": _fingerprint(inputs),
-        "outputs": [str(o) for o in outputs],
-        "seconds": seconds,
-        "espi3d_version": __version__,
-    }
-    atomic_write_text(_record_path(results, stage), json.dumps(data, indent=1, default=str))
+def read_run_toml(path: Path) -> dict[str, Any]:
+    """The tables of a ``run.toml`` (one-line error when unreadable)."""
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: not a readable TOML file ({exc})") from None
 
 
-def _espi_inputs(exp) -> list[Path]:
-    paths = [exp.root / "experiment.toml", exp.root / "pressure.csv"]
-    for c in exp.camera_names:
-        e = exp._espi[c]
-        paths.append(Path(e["path"]))
-    return paths
+@dataclass
+class StageOutcome:
+    """What :func:`run` did with one stage."""
+
+    stage: str
+    action: str
+    """``ran``, ``kept`` or ``from truth``."""
+    reason: str
+    seconds: float | None = None
+    outputs: list[Path] = field(default_factory=list)
+
+    def line(self) -> str:
+        """One line for the terminal."""
+        if self.action == "ran":
+            return f"{self.stage:<13} {self.seconds:8.1f} s  ({self.reason})"
+        return f"{self.stage:<13} {self.action}: {self.reason}"
+
+
+def _stage_files(spec: StageSpec, exp, results: Path, config: RunConfig) -> dict[str, Path]:
+    """Extra file arguments of a runner (the shape taken from ``truth/``)."""
+    if spec.name != "displacement" or config.shape_from != "truth":
+        return {}
+    if exp.truth_dir is None:
+        raise StageError("--shape-from truth needs a simulated experiment with truth/", exp.root)
+    return {"cameras_json": Path(exp.truth_dir) / "cameras.json", "mesh_ply": Path(exp.truth_dir) / "shape.ply"}
+
+
+def _decide(spec: StageSpec, chk: records.Check, explicit: set[str], overwrite: bool) -> tuple[str, str]:
+    """(``keep`` or ``run``, reason) for one stage."""
+    if overwrite:
+        return "run", "--overwrite"
+    if chk.current:
+        return "keep", "current"
+    if chk.files_ok and chk.config_changes and not ({k for k, *_ in chk.config_changes} & explicit):
+        who = (chk.record or {}).get("started_by") or "by hand"
+        return "keep", (f"made {who} with other options ({records.describe_changes(chk.config_changes)}, "
+                        f"recorded -> run's default); --overwrite or naming them in --config redoes it")
+    return "run", chk.reason
 
 
 def run(
@@ -139,8 +234,10 @@ def run(
     *,
     overwrite: bool = False,
     progress: Callable[[str, float, str], None] | None = None,
+    explicit: Mapping[str, set[str]] | None = None,
+    announce: Callable[[StageOutcome], None] | None = None,
 ) -> dict:
-    """Run phase, shape, matching and displacement on an experiment.
+    """Run every stage of the chain on an experiment, redoing only what is not current.
 
     Parameters
     ----------
@@ -149,98 +246,78 @@ def run(
     out_dir : str or Path, optional
         Results folder; default ``<experiment>/results``.
     config : RunConfig, optional
-        Per-stage options.
+        Per-stage options (default: every stage's defaults).
     overwrite : bool
         Redo every stage even when it is current.
     progress : callable, optional
         ``progress(stage, fraction, message)``.
+    explicit : mapping, optional
+        Per stage, the options the caller asked for (``run.toml``'s keys). Default: the options
+        whose value differs from the stage's default. A recorded stage that differs from
+        ``config`` only in other options is kept (see the module docstring).
+    announce : callable, optional
+        Called with each :class:`StageOutcome` as soon as the stage is decided or done.
 
     Returns
     -------
     dict
-        ``{"results": Path, "displacement": Path, "seconds": {stage: s}, "skipped": [stage, ...]}``.
+        ``results`` (Path), ``outcomes`` (list of :class:`StageOutcome`), ``seconds`` (stage ->
+        s, the stages that ran), ``skipped`` (the stages kept), and each stage's outputs by name.
     """
     from .experiment import Experiment, load_experiment
 
     exp = experiment if isinstance(experiment, Experiment) else load_experiment(experiment, results_dir=out_dir)
-    results = Path(out_dir) if out_dir is not None else exp.results_dir
-    results.mkdir(parents=True, exist_ok=True)
+    results = Path(out_dir) if out_dir is not None else Path(exp.results_dir)
     config = config or RunConfig()
-    seconds: dict[str, float] = {}
-    skipped: list[str] = []
+    outcomes: list[StageOutcome] = []
+    token = records._started_by.set("by espi3d run")
+    try:
+        for spec in stage_specs():
+            outcome = _run_stage(spec, exp, results, config, explicit, overwrite, progress)
+            outcomes.append(outcome)
+            if announce:
+                announce(outcome)
+    finally:
+        records._started_by.reset(token)
+    res: dict[str, Any] = {
+        "results": results,
+        "outcomes": outcomes,
+        "seconds": {o.stage: o.seconds for o in outcomes if o.action == "ran"},
+        "skipped": [o.stage for o in outcomes if o.action != "ran"],
+    }
+    for o in outcomes:
+        res[o.stage] = o.outputs
+    res["displacement"] = results / "displacement.h5"
+    return res
 
-    def cb(stage):
-        return (lambda f, m="": progress(stage, f, m)) if progress else None
 
-    # --- phase ---
-    from .phase import run_phase
-
-    phase_dir = results / "phase"
-    phase_out = [phase_dir / f"{c}.h5" for c in exp.camera_names]
-    inputs = _espi_inputs(exp)
-    if not overwrite and stage_is_current(results, "phase", config.phase, inputs, phase_out):
-        skipped.append("phase")
-    else:
-        t0 = time.perf_counter()
-        run_phase(exp, results, config.phase, overwrite=overwrite, progress=cb("phase"))
-        seconds["phase"] = time.perf_counter() - t0
-        _record(results, "phase", config.phase, inputs, phase_out, seconds["phase"])
+def _run_stage(spec, exp, results, config, explicit, overwrite, progress) -> StageOutcome:
+    if spec.name == "shape" and config.shape_from == "truth":
+        return StageOutcome("shape", "from truth", "cameras and mesh of truth/ (--shape-from truth)")
+    runner, _ = spec.load()
+    cfg = getattr(config, spec.name)
+    files = _stage_files(spec, exp, results, config)
+    ins = runner.stage_inputs(exp, results, **files)
+    outs = runner.stage_outputs(exp, results, **files)
+    chk = records.check(results, spec.name, to_mapping(cfg), inputs=ins, outputs=outs, experiment_root=exp.root)
+    asked = set(explicit[spec.name]) if explicit is not None and spec.name in explicit else _non_default_keys(cfg)
+    action, reason = _decide(spec, chk, asked, overwrite)
+    if action == "keep":
+        if progress:
+            progress(spec.name, 1.0, "kept")
+        return StageOutcome(spec.name, "kept", reason, outputs=outs)
+    # A resuming stage keeps its finished parts unless its inputs changed or all is asked anew.
+    redo = overwrite or not spec.resumes or chk.inputs_changed or "output" in chk.reason
+    cb = (lambda f, m="": progress(spec.name, f, m)) if progress else None
+    t0 = time.perf_counter()
+    runner(exp, results, cfg, overwrite=redo, progress=cb, **files)
     if progress:
-        progress("phase", 1.0, "done")
-
-    # --- shape ---
-    if config.shape_from == "truth":
-        if exp.truth_dir is None:
-            raise StageError("--shape-from truth needs a simulated experiment with truth/", exp.root)
-        cameras_json = exp.truth_dir / "cameras.json"
-        mesh_ply = exp.truth_dir / "shape.ply"
-        skipped.append("shape")
-    else:
-        from .shape import run_shape
-
-        cameras_json = results / "cameras.json"
-        mesh_ply = results / "shape" / "mesh.ply"
-        shape_out = [cameras_json, mesh_ply]
-        inputs = [exp.root / "experiment.toml"] + [p for c in exp.camera_names for p in exp.multiview_images(c)]
-        if not overwrite and stage_is_current(results, "shape", config.shape, inputs, shape_out):
-            skipped.append("shape")
-        else:
-            t0 = time.perf_counter()
-            run_shape(exp, results, config.shape, overwrite=True, progress=cb("shape"))
-            seconds["shape"] = time.perf_counter() - t0
-            _record(results, "shape", config.shape, inputs, shape_out, seconds["shape"])
-    if progress:
-        progress("shape", 1.0, "done")
-
-    # --- matching + displacement ---
-    from .displacement import run_displacement
-
-    disp = results / "displacement.h5"
-    inputs = [exp.root / "experiment.toml", cameras_json, mesh_ply] + phase_out
-    dcfg = {"displacement": config.displacement, "shape_from": config.shape_from}
-    if not overwrite and stage_is_current(results, "displacement", dcfg, inputs, [disp]):
-        skipped.append("displacement")
-    else:
-        t0 = time.perf_counter()
-        run_displacement(
-            exp,
-            results,
-            config.displacement,
-            cameras_json=cameras_json,
-            mesh_ply=mesh_ply,
-            phase_dir=phase_dir,
-            overwrite=True,
-            progress=cb("displacement"),
-        )
-        seconds["displacement"] = time.perf_counter() - t0
-        _record(results, "displacement", dcfg, inputs, [disp], seconds["displacement"])
-    if progress:
-        progress("displacement", 1.0, "done")
-    return {"results": results, "displacement": disp, "seconds": seconds, "skipped": skipped}
+        progress(spec.name, 1.0, "done")
+    return StageOutcome(spec.name, "ran", reason, time.perf_counter() - t0, outs)
 
 
 def demo(out: str | Path, *, specimen: str = "sclera", small: bool = False, seed: int = 0,
-         config: RunConfig | None = None, progress=None) -> dict:
+         config: RunConfig | None = None, progress=None, announce=None) -> dict:
     """Simulate the default experiment (unless already there) and run the chain on it.
 
     Returns the :func:`run` result with ``"evaluation"`` (the figures of ``espi3d evaluate``).
@@ -258,85 +335,7 @@ def demo(out: str | Path, *, specimen: str = "sclera", small: bool = False, seed
         if progress:
             progress("simulate", 1.0, f"{time.perf_counter() - t0:.0f} s")
     exp = load_experiment(out)
-    res = run(exp, config=config, progress=progress)
+    res = run(exp, config=config, progress=progress, announce=announce)
     res["evaluation"] = evaluate(exp, res["results"])
     return res
 
-
-# --- CLI ---------------------------------------------------------------------------------------
-class _Progress:
-    """One rich progress display with a bar per stage."""
-
-    def __init__(self):
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.p = Progress(
-            TextColumn("[bold]{task.fields[stage]:<12}"),
-            BarColumn(),
-            TextColumn("{task.percentage:>3.0f}%"),
-            TimeElapsedColumn(),
-            TextColumn("{task.fields[msg]}"),
-            transient=False,
-        )
-        self.tasks = {}
-
-    def __enter__(self):
-        self.p.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        self.p.__exit__(*exc)
-
-    def __call__(self, stage: str, fraction: float, message: str = ""):
-        if stage not in self.tasks:
-            self.tasks[stage] = self.p.add_task("", total=1.0, stage=stage, msg="")
-        self.p.update(self.tasks[stage], completed=min(max(fraction, 0.0), 1.0), msg=message[:60])
-
-
-def _print_run(res: dict) -> None:
-    for s in STAGES:
-        if s in res["seconds"]:
-            print(f"  {s:<13} {res['seconds'][s]:8.1f} s")
-        elif s in res["skipped"]:
-            print(f"  {s:<13}  skipped (current)")
-    print(f"results: {res['results']}")
-    print(f"displacement: {res['displacement']}")
-
-
-def _run_cli(args) -> int:
-    cfg = RunConfig(shape_from=args.shape_from)
-    with _Progress() as prog:
-        res = run(args.experiment, args.out, cfg, overwrite=args.overwrite, progress=prog)
-    _print_run(res)
-    return 0
-
-
-def _demo_cli(args) -> int:
-    cfg = RunConfig(shape_from=args.shape_from)
-    with _Progress() as prog:
-        res = demo(args.out, specimen=args.specimen, small=args.small, seed=args.seed, config=cfg, progress=prog)
-    _print_run(res)
-    ev = res["evaluation"]
-    print("accuracy against the rig's ground truth (espi3d evaluate):")
-    for k in ("coverage_pct", "coverage_4_pct", "coverage_3_pct", "rms_normal_nm", "rms_inplane_nm",
-              "rms_abs_nm", "worst_state_rel_err_pct", "sigma_coverage_pct"):
-        if k in ev:
-            print(f"  {k:<26} {ev[k]:.3f}")
-    return 0
-
-
-def register(sub) -> None:
-    p = sub.add_parser("run", help="phase, shape, matching and displacement in one command (resumable)")
-    p.add_argument("experiment", type=Path)
-    p.add_argument("--out", type=Path, default=None, help="results folder (default EXPERIMENT/results)")
-    p.add_argument("--overwrite", action="store_true", help="redo every stage")
-    p.add_argument("--shape-from", choices=("results", "truth"), default="results",
-                   help="reconstruct the shape (default) or take truth/ of a simulated experiment")
-    p.set_defaults(func=_run_cli)
-    p = sub.add_parser("demo", help="simulate the default experiment on the virtual rig and run it")
-    p.add_argument("--out", type=Path, default=Path("espi3d-demo"), help="experiment folder (default ./espi3d-demo)")
-    p.add_argument("--specimen", default="sclera", choices=("sclera", "cornea", "ball", "pyramid"))
-    p.add_argument("--small", action="store_true", help="the reduced rig used by the tests (seconds)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--shape-from", choices=("results", "truth"), default="results")
-    p.set_defaults(func=_demo_cli)

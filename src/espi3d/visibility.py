@@ -25,9 +25,14 @@ from numba import njit
 
 from .camera import Camera
 
-__all__ = ["vertex_normals", "smooth_normals", "vertex_areas", "depth_buffer", "visible_vertices", "orient_normals"]
+__all__ = ["MAX_VIEW_ANGLE_DEG", "vertex_normals", "smooth_normals", "vertex_areas", "depth_buffer",
+           "visible_vertices", "orient_normals"]
 
 log = logging.getLogger(__name__)
+
+MAX_VIEW_ANGLE_DEG = 82.0
+"""Grazing limit (deg between the normal and the view ray), the one default of every function and
+stage that takes it; the choice is measured in docs/measurements.md."""
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -211,7 +216,7 @@ def visible_vertices(
     faces: np.ndarray,
     normals: np.ndarray,
     *,
-    max_view_angle_deg: float = 80.0,
+    max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG,
     depth_tol_px: float = 2.0,
     border_px: float = 1.0,
     zbuf: np.ndarray | None = None,

@@ -1,9 +1,10 @@
-"""A stage is current only with the same configuration and unchanged inputs."""
+"""A stage is current only with the same options, the same input files and its outputs as written."""
 
-import os
+import shutil
 from dataclasses import dataclass
 
-from espi3d.pipeline import _record, stage_is_current
+from espi3d import records
+from espi3d.options import to_mapping
 
 
 @dataclass(frozen=True)
@@ -11,19 +12,52 @@ class Cfg:
     window: int = 5
 
 
-def test_stage_record_tracks_config_inputs_and_outputs(tmp_path):
-    inp = tmp_path / "in.txt"
+def _check(results, cfg, inp, out, root):
+    return records.check(results, "x", to_mapping(cfg), inputs=[inp], outputs=[out], experiment_root=root)
+
+
+def test_record_tracks_options_inputs_and_outputs(tmp_path):
+    root = tmp_path / "exp"
+    results = root / "results"
+    results.mkdir(parents=True)
+    inp, out = root / "in.txt", results / "out.txt"
     inp.write_text("a")
-    out = tmp_path / "out.txt"
-    assert not stage_is_current(tmp_path, "x", Cfg(), [inp], [out])
+    assert _check(results, Cfg(), inp, out, root).reason == "no record of a finished run"
     out.write_text("result")
-    _record(tmp_path, "x", Cfg(), [inp], [out], 1.0)
-    assert stage_is_current(tmp_path, "x", Cfg(), [inp], [out])
-    assert not stage_is_current(tmp_path, "x", Cfg(window=7), [inp], [out])  # other configuration
-    st = inp.stat()
-    os.utime(inp, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # input touched
-    assert not stage_is_current(tmp_path, "x", Cfg(), [inp], [out])
-    _record(tmp_path, "x", Cfg(), [inp], [out], 1.0)
-    assert stage_is_current(tmp_path, "x", Cfg(), [inp], [out])
-    out.unlink()  # output lost
-    assert not stage_is_current(tmp_path, "x", Cfg(), [inp], [out])
+    records.write_record(results, "x", to_mapping(Cfg()), inputs=[inp], outputs=[out], experiment_root=root)
+    assert _check(results, Cfg(), inp, out, root)
+    other = _check(results, Cfg(window=7), inp, out, root)
+    assert not other and other.files_ok and other.config_changes == (("window", 5, 7),)
+    inp.write_text("b")  # same size, other content
+    changed = _check(results, Cfg(), inp, out, root)
+    assert not changed and changed.inputs_changed and "experiment/in.txt" in changed.reason
+    inp.write_text("a")
+    assert _check(results, Cfg(), inp, out, root)  # content identity, not the modification time
+    out.write_text("resul")  # truncated output
+    assert "truncated" in _check(results, Cfg(), inp, out, root).reason
+    out.unlink()
+    assert "missing" in _check(results, Cfg(), inp, out, root).reason
+
+
+def test_a_moved_experiment_stays_current(tmp_path):
+    root = tmp_path / "exp"
+    (root / "results").mkdir(parents=True)
+    (root / "in.bin").write_bytes(bytes(range(256)) * 4096)
+    (root / "results" / "out.bin").write_bytes(b"x" * 1000)
+    records.write_record(root / "results", "x", {"a": 1}, inputs=[root / "in.bin"],
+                         outputs=[root / "results" / "out.bin"], experiment_root=root)
+    moved = tmp_path / "elsewhere" / "exp"
+    shutil.copytree(root, moved)
+    shutil.rmtree(root)
+    assert records.check(moved / "results", "x", {"a": 1}, inputs=[moved / "in.bin"],
+                         outputs=[moved / "results" / "out.bin"], experiment_root=moved)
+
+
+def test_large_files_are_identified_by_sampled_blocks(tmp_path):
+    big = tmp_path / "big.bin"
+    with open(big, "wb") as f:
+        f.truncate((records._WHOLE_MAX) + (1 << 20))
+    before = records.file_identity(big)
+    with open(big, "r+b") as f:  # rewrite the start (an HDF5 header, say)
+        f.write(b"\x01" * 16)
+    assert records.file_identity(big) != before

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from espi3d.errors import StageError
-from espi3d.shape.mesh import MeshOptions, poisson_mesh, subdivide, trim_mesh, vertex_normals
+from espi3d.shape.mesh import MeshOptions, poisson_mesh, subdivide, trim_mesh
+from espi3d.visibility import vertex_normals
 
 
 def _hemisphere(R=12.0, spacing=0.6, seed=0):

@@ -83,6 +83,7 @@ import cv2
 import numpy as np
 
 from ..errors import StageError
+from ..records import recorded
 from . import kernels, mapstore
 from .filtering import (FILTER_METHODS, estimate_noise, filter_phasor, noise_from_sums, spin_correction,
                         window_choice_cosines)
@@ -823,6 +824,20 @@ def _camera_job(args):
         )
 
 
+def phase_inputs(exp, results_dir: Path) -> list[Path]:
+    """The raw data the phase stage reads: experiment.toml, pressure.csv and every camera's frames."""
+    paths = [exp.root / "experiment.toml", exp.root / "pressure.csv"]
+    for c in exp.camera_names:
+        paths += exp.espi_files(c)
+    return paths
+
+
+def phase_outputs(exp, results_dir: Path) -> list[Path]:
+    """``results/phase/<camera>.h5`` of every camera."""
+    return [Path(results_dir) / "phase" / f"{c}.h5" for c in exp.camera_names]
+
+
+@recorded("phase", inputs=phase_inputs, outputs=phase_outputs)
 def run_phase(
     exp,
     out_dir: str | Path,

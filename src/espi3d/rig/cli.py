@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
 from pathlib import Path
@@ -12,15 +13,18 @@ from .config import SPECIMENS, RigConfig
 log = logging.getLogger(__name__)
 
 
-def register(subparsers) -> None:
+def register(subparsers, common) -> None:
+    from . import validate_shape
+
     p = subparsers.add_parser(
-        "simulate",
+        "simulate", parents=[common],
         help="write a simulated experiment (virtual ESPI-3D rig) with ground truth",
         description="Simulate an inflation test on the virtual four-camera ESPI-3D rig and write a complete "
         "experiment folder (docs/experiment-format.md) with its ground truth in truth/.",
     )
     p.add_argument("--specimen", choices=SPECIMENS, default="sclera", help="specimen (default: sclera)")
-    p.add_argument("--out", type=Path, required=True, help="experiment folder to create")
+    p.add_argument("--out", type=Path, required=True,
+                   help="the experiment folder to create (simulate writes an experiment, not results)")
     p.add_argument("--force", action="store_true", help="write into a non-empty folder")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed -> same files)")
     p.add_argument("--small", action="store_true", help="small fast variant for tests (320x256, 8 positions, 12 states)")
@@ -37,7 +41,9 @@ def register(subparsers) -> None:
     p.add_argument("--peak-displacement-nm", type=float, help="largest |u| at the peak IOP, nm")
     p.add_argument("--rigid-body-nm", type=float, help="rigid-body translation at the peak IOP, nm (default 0)")
     p.add_argument("--espi-format", choices=("h5", "png"), help="ESPI frames as espi/<cam>.h5 (default) or PNGs")
+    p.add_argument("--json", action="store_true", help="print what was written as JSON")
     p.set_defaults(func=run)
+    validate_shape.register(subparsers, common)
 
 
 _OPTION_FIELDS = {
@@ -70,16 +76,16 @@ def run(args: argparse.Namespace) -> int:
     from .writer import simulate
 
     cfg = config_from_args(args)
-    t0 = time.perf_counter()
-    try:
-        from rich.progress import Progress
+    from ..progress import Progress
 
-        with Progress(transient=True) as bar:
-            task = bar.add_task("simulating", total=1.0)
-            out = simulate(args.out, cfg, force=args.force,
-                           progress=lambda f, msg: bar.update(task, completed=f, description=msg))
-    except ImportError:  # pragma: no cover - rich is a dependency
-        out = simulate(args.out, cfg, force=args.force)
-    log.info("wrote %s (%s, %d states, %d positions) in %.1f s", out, cfg.specimen, cfg.n_states, cfg.positions,
-             time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    with Progress(quiet=args.quiet) as prog:
+        out = simulate(args.out, cfg, force=args.force, progress=prog.stage("simulate"))
+    seconds = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps({"experiment": str(out), "specimen": cfg.specimen, "states": cfg.n_states,
+                          "positions": cfg.positions, "seconds": seconds}, indent=1))
+    else:
+        log.info("wrote %s (%s, %d states, %d positions) in %.1f s", out, cfg.specimen, cfg.n_states,
+                 cfg.positions, seconds)
     return 0

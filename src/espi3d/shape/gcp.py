@@ -119,7 +119,7 @@ def _line_fit(pts: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def refine_cross_center(
     image: np.ndarray, center_xy: np.ndarray, radius_px: float, disk_level: float, options: MarkerOptions = MarkerOptions()
-) -> tuple[np.ndarray, float] | None:
+) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]] | None:
     """Sub-pixel intersection of a marker's cross arms.
 
     Parameters

@@ -24,10 +24,11 @@ from scipy.spatial import cKDTree
 
 from ..errors import StageError
 from ..io import read_ply, write_ply
+from ..visibility import vertex_normals
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MeshOptions", "poisson_mesh", "vertex_normals", "subdivide", "trim_mesh"]
+__all__ = ["MeshOptions", "poisson_mesh", "subdivide", "trim_mesh"]
 
 
 @dataclass(frozen=True)
@@ -42,16 +43,6 @@ class MeshOptions:
     trim_distance_factor: float = 3.0  # drop vertices farther than this times the cloud spacing from any point
     subdivisions: int = 0  # midpoint subdivisions after trimming (each about quadruples the vertices)
     num_threads: int = 1  # threads of the Poisson solver (all cores: 17x slower on a shared 2-core machine, measured)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N, 3) unit area-weighted vertex normals of a triangle mesh."""
-    v = vertices
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
 def trim_mesh(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

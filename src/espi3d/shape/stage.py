@@ -26,6 +26,8 @@ from ..camera import Camera, save_cameras
 from ..errors import StageError
 from ..experiment import Experiment
 from ..io import atomic_write_text, write_ply
+from ..options import to_mapping
+from ..records import check, recorded
 from .dense import DenseOptions, DenseView, dense_cloud, select_pairs
 from .gcp import MarkerOptions, detect_markers, identify_markers, refine_point, triangulate
 from .mesh import MeshOptions, poisson_mesh
@@ -187,6 +189,18 @@ def _closed_ring(angles: np.ndarray | None) -> bool:
     return bool(gaps[-1] <= 1.5 * np.median(gaps[:-1]))
 
 
+def shape_inputs(exp: Experiment, results_dir: Path) -> list[Path]:
+    """The raw data the shape stage reads: experiment.toml and every multi-view image."""
+    return [exp.root / "experiment.toml"] + [p for c in exp.camera_names for p in exp.multiview_images(c)]
+
+
+def shape_outputs(exp: Experiment, results_dir: Path) -> list[Path]:
+    """The files later stages read: the mesh, the summary and the measuring cameras."""
+    shape = Path(results_dir) / "shape"
+    return [shape / "mesh.ply", shape / "summary.json", Path(results_dir) / "cameras.json"]
+
+
+@recorded("shape", inputs=shape_inputs, outputs=shape_outputs)
 def run_shape(
     exp: Experiment,
     out_dir: Path,
@@ -222,7 +236,12 @@ def run_shape(
     out_dir = Path(out_dir)
     final = out_dir / "shape"
     if final.exists() and not overwrite:
-        raise StageError("results exist; pass overwrite=True (--overwrite) to replace them", final)
+        if check(out_dir, "shape", to_mapping(config), inputs=shape_inputs(exp, out_dir),
+                 outputs=shape_outputs(exp, out_dir), experiment_root=exp.root):
+            log.info("%s is current (same options and images); kept", final)
+            return final
+        raise StageError("results exist from other options or images; pass overwrite=True (--overwrite) to "
+                         "replace them", final)
     if not exp.gcp_mm:
         raise StageError("experiment.toml has no [gcp.markers_mm]: the shape stage needs ground control points", exp.root / "experiment.toml")
     out_dir.mkdir(parents=True, exist_ok=True)
