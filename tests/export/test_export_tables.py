@@ -60,4 +60,27 @@ def test_matlab_order_and_values(exported):
         np.testing.assert_array_equal(m["points_mm"], f["points_mm"][...])
     readme = str(m["README"][0])
     assert "N x 3 x S" in readme and "nm" in readme and "faces 1-based" in readme
-    assert [str(c[0]) for c in m["camera_names"].ravel()] == ["cam1", "cam2", "cam3", "cam4"]
+    assert str(m["camera_names"][0]) == "cam1,cam2,cam3,cam4"
+
+
+def test_matlab_v73_when_large(exported, tmp_path):
+    """Above the v5 size limit the file is MAT v7.3: HDF5 behind MATLAB's header, axes reversed."""
+    import h5py
+
+    from espi3d.export.tables import write_matlab
+
+    results, _ = exported
+    with load_results(results) as r:
+        path = write_matlab(r, tmp_path / "big.mat", v5_max_bytes=0)
+        s, n = r.n_states, r.n_vertices
+    head = path.read_bytes()[:128]
+    assert head.startswith(b"MATLAB 7.3 MAT-file") and head[124:128] == b"\x00\x02IM"
+    with h5py.File(path) as m, h5py.File(results / "displacement.h5") as f:
+        # MATLAB shows an HDF5 dataset with its axes reversed: (S, 3, N) here is N x 3 x S there.
+        assert m["u_nm"].shape == (s, 3, n) and m["u_nm"].attrs["MATLAB_class"] == b"single"
+        for i in range(s):
+            np.testing.assert_array_equal(m["u_nm"][i].T, f["u_nm"][i])
+        np.testing.assert_array_equal(m["faces"][...].T, f["faces"][...] + 1)
+        assert m["iop_mmhg"].shape == (1, s) and m["iop_mmhg"].attrs["MATLAB_class"] == b"double"
+        readme = m["README"][...].ravel().astype("<u2").tobytes().decode("utf-16-le")
+        assert readme.startswith("espi3d results, MAT v7.3") and m["README"].attrs["MATLAB_class"] == b"char"

@@ -5,7 +5,7 @@ and writes, for each format asked for (default all):
 
 ========== ==================================================================================
 paraview   ``paraview/results.xdmf`` (+ ``derived.h5``): time series over the HDF5 files
-matlab     ``matlab/<experiment>.mat``: every array in MATLAB's order, with a ``README`` variable
+matlab     ``matlab/<experiment>.mat`` (v5, or v7.3 when large): MATLAB's axis order, ``README``
 csv        ``csv/means.csv`` (per-state means, Fig. 9) and ``csv/state_NNN.csv`` per exported state
 fe         ``fe/shell.inp`` (Abaqus), ``fe/shell.msh`` (Gmsh), nodal tables and ``*BOUNDARY`` includes
 ply        ``ply/state_NNN.ply``: the mesh with the scalars of one state
@@ -52,6 +52,8 @@ class ExportConfig:
     """Rows of a point table written at a time (bounds the memory of a full-size state)."""
     fe_min_tuple: int = 3
     """A vertex belongs to the FE mesh's measured region when its tuple has at least this many cameras."""
+    matlab_v5_max_mb: float = 1024.0
+    """Per-state data up to this size (MB) goes in a MAT v5 file (built in memory); larger in MAT v7.3 (HDF5, streamed)."""
 
     def __post_init__(self):
         bad = [f for f in self.formats if f not in FORMATS]
@@ -209,7 +211,7 @@ def run_export(
             elif fmt == "matlab":
                 from .tables import write_matlab
 
-                files[fmt] = [write_matlab(r, out / "matlab" / f"{name}.mat")]
+                files[fmt] = [write_matlab(r, out / "matlab" / f"{name}.mat", v5_max_bytes=int(config.matlab_v5_max_mb * 1e6))]
         manifest = {
             "version": __version__,
             "results_dir": str(results_dir),
