@@ -52,13 +52,13 @@ import numpy as np
 from numba import njit
 
 from . import __version__
-from .camera import Camera, load_cameras
+from .camera import Camera
 from .errors import StageError
-from .io import atomic_path, read_ply
+from .io import atomic_path
+from .matching import (Matching, MatchingConfig, MeshMatching, matching_is_for, matching_sources, open_phase_files,
+                       read_matching, run_matching, sample_map, shape_files)
 from .records import recorded
-from .matching import coverage, match_vertices, sample_map
 from .sensitivity import sensitivity_vectors
-from .visibility import MAX_VIEW_ANGLE_DEG, orient_normals, smooth_normals, vertex_areas, vertex_normals
 
 __all__ = [
     "DisplacementConfig",
@@ -68,6 +68,9 @@ __all__ = [
     "residual_ratio",
     "residual_coherence",
     "cell_grid",
+    "noise_model",
+    "calibrate_state",
+    "consistency_flags",
     "run_displacement",
 ]
 
@@ -76,13 +79,8 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class DisplacementConfig:
-    """Options of the matching and displacement stage (defaults fit the paper's rig)."""
+    """Options of the displacement stage, Eq. (2) (defaults fit the paper's rig; matching: :class:`MatchingConfig`)."""
 
-    tuple_min_modulation: float = 0.05  # a camera's phase enters a tuple only where the reference modulation B/A >= this (the phase stage's min_modulation masks pixels; this selects cameras per vertex)
-    max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG  # grazing limit: largest angle between normal and view ray (choice measured in docs/measurements.md)
-    normal_smoothing: int = 10  # 1-ring averaging passes on the vertex normals before the grazing test (rough meshes)
-    depth_tol_px: float = 2.0  # visibility depth tolerance, in pixel footprints (x (1 + tan view angle))
-    border_px: float = 1.0  # vertices closer than this to the image border are not matched
     jump_rad: float = math.pi  # neighbouring pixels differing by more are never interpolated across
     max_condition: float = 50.0  # tuples whose sensitivity matrix has a larger condition number are rejected
     max_chi2_per_dof: float = 25.0  # a 4-tuple whose cameras disagree more (chi2/dof vs the calibrated noise; 5 sigma for 1 dof) gets no displacement in that state
@@ -96,7 +94,6 @@ class DisplacementConfig:
     residual_ratio_max: float = 3.0  # flag states whose robust RMS normalised 4-tuple residual exceeds this
     expect_inflation: bool = True  # flag a normal displacement that falls as the pressure rises (sign error)
     strict: bool = False  # raise instead of warning when a consistency check fails
-    min_coverage_pct: float = 50.0  # warn when less of the surface than this has a tuple
     chunk_bytes: int = 1 << 19  # target HDF5 chunk size of u_nm / sigma_nm (balances per-state and per-point reads)
 
     def __post_init__(self):
@@ -418,55 +415,282 @@ def _chunks(n_states: int, n_points: int, chunk_bytes: int) -> tuple[int, int]:
     return cs, cn
 
 
-def _load_phase_headers(exp, phase_dir: Path, cameras: list[Camera]):
-    import h5py
-
-    heads = []
-    for cam in cameras:
-        path = phase_dir / f"{cam.name}.h5"
-        if not path.is_file():
-            raise StageError(f"phase file of camera {cam.name} not found (run the phase stage first)", path)
-        try:
-            f = h5py.File(path, "r")
-        except OSError as exc:
-            raise StageError(f"not a readable HDF5 phase file: {exc}", path) from None
-        for key in ("phase_rad", "modulation", "noise_rad"):
-            if key not in f:
-                f.close()
-                raise StageError(f"phase file has no dataset {key!r}", path)
-        if int(f.attrs.get("complete", 0)) != 1:
-            f.close()
-            raise StageError("phase file is incomplete (attribute complete != 1); rerun the phase stage", path)
-        s, h, w = f["phase_rad"].shape
-        if (h, w) != (cam.height, cam.width):
-            f.close()
-            raise StageError(
-                f"phase maps are {h}x{w} (HxW) but camera {cam.name} is {cam.height}x{cam.width} in cameras.json",
-                path,
-            )
-        if s != exp.n_states:
-            f.close()
-            raise StageError(f"phase file has {s} states, the experiment has {exp.n_states}", path)
-        heads.append((path, f))
-    return heads
-
-
-def _shape_files(results_dir: Path, cameras_json, mesh_ply, phase_dir) -> tuple[Path, Path, Path]:
-    results_dir = Path(results_dir)
-    return (Path(cameras_json) if cameras_json else results_dir / "cameras.json",
-            Path(mesh_ply) if mesh_ply else results_dir / "shape" / "mesh.ply",
-            Path(phase_dir) if phase_dir else results_dir / "phase")
-
-
 def displacement_inputs(exp, results_dir: Path, *, cameras_json=None, mesh_ply=None, phase_dir=None) -> list[Path]:
-    """experiment.toml, the cameras, the mesh and every camera's phase file."""
-    cams, mesh, phase = _shape_files(results_dir, cameras_json, mesh_ply, phase_dir)
-    return [exp.root / "experiment.toml", cams, mesh] + [phase / f"{c}.h5" for c in exp.camera_names]
+    """experiment.toml, the matching (``results/matching.h5``) and every camera's phase file."""
+    _, _, phase = shape_files(results_dir, cameras_json, mesh_ply, phase_dir)
+    return ([exp.root / "experiment.toml", Path(results_dir) / "matching.h5"]
+            + [phase / f"{c}.h5" for c in exp.camera_names])
 
 
 def displacement_outputs(exp, results_dir: Path, **_files) -> list[Path]:
     """``results/displacement.h5``."""
     return [Path(results_dir) / "displacement.h5"]
+
+
+def _is_done(out_path: Path, config: DisplacementConfig) -> bool:
+    import h5py
+
+    try:
+        with h5py.File(out_path, "r") as f:
+            same = json.loads(f.attrs.get("config_json", "null")) == asdict(config)
+            return int(f.attrs.get("complete", 0)) == 1 and same
+    except (OSError, ValueError):
+        return False
+
+
+def ensure_matching(exp, out_dir: Path, cameras_json=None, mesh_ply=None, phase_dir=None, progress=None) -> Path:
+    """``results/matching.h5`` made from these cameras, mesh and phase files; matched now if not.
+
+    A matching made by hand (``espi3d match`` with other options) from the same files is kept.
+    """
+    cams, mesh, phase = shape_files(out_dir, cameras_json, mesh_ply, phase_dir)
+    path = Path(out_dir) / "matching.h5"
+    if not matching_is_for(path, matching_sources(exp, out_dir, cams, mesh, phase)):
+        log.info("matching the mesh to the cameras first (%s)", path)
+        run_matching(exp, out_dir, MatchingConfig(), overwrite=True, progress=progress,
+                     cameras_json=cams, mesh_ply=mesh, phase_dir=phase)
+    return path
+
+
+def phase_attribute_flags(exp, heads, cameras: list[Camera]) -> list[str]:
+    """Consistency flags from the phase files' attributes against experiment.toml."""
+    flags = []
+    exp_step = getattr(exp, "phase_step_rad", None)
+    for (path, f), cam in zip(heads, cameras):
+        wl = f.attrs.get("wavelength_nm")
+        if wl is not None and abs(float(wl) - exp.wavelength_nm) > 1e-6 * exp.wavelength_nm:
+            flags.append(f"wavelength: phase file of {cam.name} says {float(wl)} nm, experiment.toml {exp.wavelength_nm} nm")
+        ps = f.attrs.get("phase_sign")
+        if ps is not None and int(ps) != int(exp.phase_sign):
+            flags.append(f"phase_sign: phase file of {cam.name} says {int(ps)}, experiment.toml {exp.phase_sign}")
+        step = f.attrs.get("phase_step_rad")
+        if step is not None and exp_step is not None and abs(float(step) - float(exp_step)) > 1e-9:
+            flags.append(f"phase_step_rad: phase file of {cam.name} was retrieved with {float(step):.6g} rad, "
+                         f"experiment.toml says {float(exp_step):.6g}")
+        cam_from = f.attrs.get("camera")
+        if cam_from is not None and str(cam_from) != cam.name:
+            flags.append(f"camera: phase file {path.name} was computed for camera {cam_from!r}")
+    return flags
+
+
+def noise_model(noise: np.ndarray, match: Matching, config: DisplacementConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per camera and state phase noise, its per-camera median, and the per-vertex noise scale.
+
+    Parameters
+    ----------
+    noise : (K, S) ndarray
+        The phase stage's ``noise_rad``; missing or zero values (state 0 excepted) are replaced by
+        the camera's median.
+
+    Returns
+    -------
+    noise : (K, S) ndarray, rad
+    ref_noise : (K,) ndarray, rad
+    scale : (K, N) ndarray
+        1, or ``median(modulation) / modulation`` clipped to [0.25, 10] (``noise_model="modulation"``).
+    """
+    noise = np.array(noise, dtype=np.float64)
+    ref_noise = np.array([
+        np.median(nk[1:][np.isfinite(nk[1:]) & (nk[1:] > 0)]) if np.any(np.isfinite(nk[1:]) & (nk[1:] > 0)) else 1.0
+        for nk in noise
+    ])
+    bad_noise = ~(np.isfinite(noise[:, 1:]) & (noise[:, 1:] > 0))
+    if bad_noise.any():
+        log.warning("noise_rad missing or zero for %d camera-states; using each camera's median", bad_noise.sum())
+        noise[:, 1:] = np.where(bad_noise, ref_noise[:, None], noise[:, 1:])
+    noise[:, 0] = np.where(np.isfinite(noise[:, 0]), noise[:, 0], 0.0)
+    k, n = match.matched.shape
+    scale = np.ones((k, n))
+    if config.noise_model == "modulation":
+        for j in range(k):
+            mj = match.modulation[j]
+            med = np.nanmedian(mj[match.matched[j]]) if match.matched[j].any() else 1.0
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale[j] = np.clip(med / mj, 0.25, 10.0)
+        scale = np.where(np.isfinite(scale), scale, 1.0)
+    return noise, ref_noise, scale
+
+
+def _check_solvable(solver: Solver, tuple_size: np.ndarray, config: DisplacementConfig, where) -> None:
+    tuple3 = tuple_size >= 3
+    degenerate = tuple3 & ~solver.solvable
+    if tuple3.any() and degenerate[tuple3].all():
+        raise StageError(f"sensitivity matrix degenerate (condition > {config.max_condition}) at every matched "
+                         "vertex: check illumination and calibrated sensitivity vectors", where)
+    if degenerate.any():
+        log.warning("%.1f%% of the matched vertices have a degenerate sensitivity matrix (condition > %g); "
+                    "left without displacement", 100 * degenerate.mean() / max(tuple3.mean(), 1e-12),
+                    config.max_condition)
+
+
+def sample_phases(heads, match: Matching, s0: int, s1: int, to_nm: float, jump_rad: float) -> np.ndarray:
+    """(s1 - s0, K, N) phase changes of the states s0..s1 at the matched vertices, in nm along each camera."""
+    k, n = match.matched.shape
+    d = np.empty((s1 - s0, k, n))
+    for j, (_, f) in enumerate(heads):
+        ph = f["phase_rad"][s0:s1]
+        mk = f["mask"][s0:s1] if "mask" in f else None
+        for b in range(s1 - s0):
+            vals = sample_map(ph[b], match.plans[j], None if mk is None else mk[b] > 0, jump_rad=jump_rad)
+            d[b, j] = np.where(match.matched[j], vals * to_nm, np.nan)
+    return d
+
+
+@dataclass
+class StateChecks:
+    """Per-state figures of the consistency checks and the noise calibration, each (S,)."""
+
+    ratios: np.ndarray
+    coherence: np.ndarray
+    noise_scale: np.ndarray
+    rejected: np.ndarray
+
+    @classmethod
+    def empty(cls, n_states: int) -> "StateChecks":
+        return cls(np.full(n_states, np.nan), np.full(n_states, np.nan), np.ones(n_states),
+                   np.zeros(n_states, dtype=np.int64))
+
+
+def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_cells, config: DisplacementConfig,
+                    checks: StateChecks) -> None:
+    """Residual checks of one state; noise calibration and outlier rejection, in place on u, su, chi2."""
+    checks.ratios[s] = residual_ratio(chi2, dof)
+    checks.coherence[s] = residual_coherence(verts, rn, dof, grid=coh_grid)
+    n_red = int(np.sum((dof > 0) & np.isfinite(chi2)))
+    if config.noise_source == "auto" and n_red >= config.min_redundant:
+        # the redundancy of the 4-tuples measures the phase noise actually present
+        c = residual_ratio(chi2, dof, quantile=0.5)
+        if np.isfinite(c) and c > 0:
+            checks.noise_scale[s] = c
+            su *= c
+            chi2 /= c * c
+        if cell_of is not None:
+            su *= _local_inflation(cell_of, n_cells, chi2, dof)[:, None]
+    if config.max_chi2_per_dof > 0:
+        # one camera's phase is off by far more than the noise (a phase error at a sharp feature, a
+        # vertex off the true surface seen at a grazing angle): with one redundant equation the
+        # culprit cannot be told apart, so the vertex is left without a displacement in this state
+        with np.errstate(invalid="ignore", divide="ignore"):
+            bad = (dof > 0) & (chi2 / np.maximum(dof, 1) > config.max_chi2_per_dof)
+        u[bad] = np.nan
+        su[bad] = np.nan
+        checks.rejected[s] = int(bad.sum())
+
+
+def consistency_flags(checks: StateChecks, mean_un: np.ndarray, iop_mmhg: np.ndarray,
+                      config: DisplacementConfig) -> tuple[list[str], dict]:
+    """Flags of the residual and sign checks over all states, and the consistency summary."""
+    flags = []
+    n_s = len(checks.ratios)
+    ratios, coherence = checks.ratios, checks.coherence
+    bad = np.flatnonzero(ratios > config.residual_ratio_max)
+    if len(bad):
+        flags.append(f"residuals: {len(bad)} of {n_s} states have 4-tuple residuals {np.nanmax(ratios):.1f}x the phase "
+                     f"noise (limit {config.residual_ratio_max}); swapped cameras, wrong illumination direction, wrong "
+                     "camera poses or underestimated noise")
+    incoherent = np.flatnonzero(coherence > config.coherence_max)
+    if len(incoherent):
+        flags.append(f"residuals: {len(incoherent)} of {n_s} states have spatially coherent 4-tuple residuals "
+                     f"(correlation {np.nanmax(coherence):.2f} between {config.coherence_cell_mm:g} mm cells, limit "
+                     f"{config.coherence_max}): a systematic inconsistency between the cameras (swapped cameras, "
+                     "wrong poses or sensitivity vectors), not noise")
+    inflation = _check_inflation_means(mean_un, np.asarray(iop_mmhg)) if config.expect_inflation else None
+    if inflation is not None and inflation[0] < 0 and inflation[1] < -0.5:
+        flags.append("sign: the mean normal displacement falls as the pressure rises (slope "
+                     f"{inflation[0]:.3g} nm/mmHg): phase_sign or the sign of phase_step_rad looks inverted")
+    finite = np.isfinite(ratios).any()
+    summary = {
+        "residual_ratio_max": float(np.nanmax(ratios)) if finite else None,
+        "residual_ratio_median": float(np.nanmedian(ratios)) if finite else None,
+        "residual_coherence_max": float(np.nanmax(coherence)) if np.isfinite(coherence).any() else None,
+        "noise_scale": [float(x) for x in checks.noise_scale],
+        "normal_slope_nm_per_mmhg": None if inflation is None else inflation[0],
+        "normal_pressure_corr": None if inflation is None else inflation[1],
+    }
+    return flags, summary
+
+
+def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: DisplacementConfig) -> dict:
+    """The per-vertex datasets and the empty (S, N) datasets of displacement.h5."""
+    m = mm.matching
+    n_s, n_pts = exp.n_states, len(mm.vertices)
+    cs, cn = _chunks(n_s, n_pts, config.chunk_bytes)
+    out["points_mm"] = mm.vertices
+    out["normals"] = mm.normals.astype(np.float32)
+    out["faces"] = np.asarray(mm.faces, dtype=np.int32)
+    out["tuple_size"] = m.tuple_size
+    out["matched"] = m.matched.astype(np.uint8)
+    out["pixels_xy"] = np.where(m.visible[..., None], m.xy, np.nan).astype(np.float32)
+    out["condition"] = np.where(np.isfinite(solver.cond), solver.cond, np.nan).astype(np.float32)
+    out["vertex_area_mm2"] = mm.areas
+    out["time_s"] = np.asarray(exp.time_s, dtype=np.float64)
+    out["iop_mmhg"] = np.asarray(exp.iop_mmhg, dtype=np.float64)
+    per_state = (cs, min(cn * 3, n_pts))
+    return {
+        "cs": cs,
+        "u": out.create_dataset("u_nm", (n_s, n_pts, 3), np.float32, chunks=(cs, cn, 3), fillvalue=np.nan),
+        "sigma": out.create_dataset("sigma_nm", (n_s, n_pts, 3), np.float32, chunks=(cs, cn, 3), fillvalue=np.nan),
+        "chi2": out.create_dataset("residual_chi2", (n_s, n_pts), np.float32, chunks=per_state, fillvalue=np.nan),
+        "dof": out.create_dataset("residual_dof", (n_s, n_pts), np.int8, chunks=per_state),
+    }
+
+
+def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white, ds: dict, exp,
+                      config: DisplacementConfig, report) -> tuple[StateChecks, np.ndarray]:
+    """Sample, solve, calibrate and write every state, by chunks; returns the checks and mean u_n."""
+    verts, normals, match = mm.vertices, mm.normals, mm.matching
+    noise, scale = sig_phase
+    to_nm = exp.wavelength_nm / (2 * np.pi * exp.phase_sign)
+    n_s, cs = exp.n_states, ds["cs"]
+    coh_grid = cell_grid(verts, config.coherence_cell_mm)
+    cell_of, n_cells = None, 0
+    if config.noise_source == "auto" and config.local_noise_cell_mm > 0:
+        cell_of = (coh_grid[0] if config.local_noise_cell_mm == config.coherence_cell_mm
+                   else cell_grid(verts, config.local_noise_cell_mm)[0])
+        n_cells = int(cell_of.max()) + 1
+    checks = StateChecks.empty(n_s)
+    mean_un = []
+    for s0 in range(0, n_s, cs):
+        s1 = min(s0 + cs, n_s)
+        d = sample_phases(heads, match, s0, s1, to_nm, config.jump_rad)
+        sig = np.abs(to_nm) * noise[:, s0:s1].T[:, :, None] * scale[None]
+        u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True)
+        for b in range(s1 - s0):
+            calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
+                            config, checks)
+        ds["u"][s0:s1] = u.astype(np.float32)
+        ds["sigma"][s0:s1] = su.astype(np.float32)
+        ds["chi2"][s0:s1] = chi2.astype(np.float32)
+        ds["dof"][s0:s1] = dof.astype(np.int8)
+        mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
+                       if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
+        report(0.05 + 0.9 * s1 / n_s, f"displacement: state {s1}/{n_s}")
+    return checks, np.concatenate(mean_un)
+
+
+def _log_checks(checks: StateChecks, config: DisplacementConfig) -> None:
+    if checks.rejected.any():
+        log.info("%d vertex-states left without displacement: their 4-tuple disagrees by chi2/dof > %g "
+                 "(at most %d vertices in one state)", checks.rejected.sum(), config.max_chi2_per_dof,
+                 checks.rejected.max())
+    if config.noise_source == "auto" and np.any(checks.noise_scale[1:] != 1.0):
+        log.info("4-tuple residuals put the phase noise at %.2f-%.2f x the phase stage's noise_rad",
+                 np.min(checks.noise_scale[1:]), np.max(checks.noise_scale[1:]))
+
+
+def _write_attrs(out, exp, names, mm: MeshMatching, flags, consistency, config, sources) -> None:
+    out.attrs["wavelength_nm"] = float(exp.wavelength_nm)
+    out.attrs["phase_sign"] = int(exp.phase_sign)
+    out.attrs["camera_names"] = json.dumps(names)
+    out.attrs["units_json"] = json.dumps({"points_mm": "mm", "u_nm": "nm", "sigma_nm": "nm", "time_s": "s",
+                                          "iop_mmhg": "mmHg", "frame": "world (Z up)"})
+    out.attrs["coverage_json"] = json.dumps({"area": mm.coverage, "vertex": mm.coverage_vertex})
+    out.attrs["consistency_json"] = json.dumps(consistency)
+    out.attrs["consistency_ok"] = int(not flags)
+    out.attrs["config_json"] = json.dumps(asdict(config))
+    out.attrs["sources_json"] = json.dumps(sources)
+    out.attrs["version"] = __version__
+    out.attrs["complete"] = 1
 
 
 @recorded("displacement", inputs=displacement_inputs, outputs=displacement_outputs)
@@ -481,323 +705,82 @@ def run_displacement(
     overwrite: bool = False,
     progress: Callable[[float, str], None] | None = None,
 ) -> Path:
-    """Matching (Eq. 5) and displacement (Eq. 2) of every mesh vertex and state.
+    """Displacement (Eq. 2) of every mesh vertex and state from the matching (Eq. 5) and the phases.
 
     Parameters
     ----------
     exp : Experiment
         The experiment (wavelength, phase sign, illumination, cameras, pressure table).
     out_dir : Path
-        The results folder; writes ``out_dir / "displacement.h5"``.
+        The results folder; reads ``matching.h5`` (matched first when it is missing or was made
+        from other files) and writes ``out_dir / "displacement.h5"``.
     config : DisplacementConfig, optional
-    cameras_json : Path, optional
-        Cameras (default ``out_dir / "cameras.json"``; ``truth/cameras.json`` to check the chain).
-    mesh_ply : Path, optional
-        Surface mesh (default ``out_dir / "shape" / "mesh.ply"``).
+    cameras_json, mesh_ply : Path, optional
+        Cameras and mesh of the matching (default the shape stage's; ``truth/`` files to check the
+        chain).
     phase_dir : Path, optional
         Phase files ``<camera>.h5`` (default ``out_dir / "phase"``).
     overwrite : bool, optional
-        Recompute when a complete output exists.
+        Recompute when a complete output made with these options exists.
     progress : callable, optional
         ``progress(fraction, message)``.
 
     Returns
     -------
     Path
-        The written ``displacement.h5``. Datasets: ``points_mm`` (N, 3) f8, ``normals`` (N, 3),
-        ``faces`` (M, 3), ``u_nm`` (S, N, 3) f4 (NaN where no tuple), ``sigma_nm`` (S, N, 3) f4,
-        ``tuple_size`` (N,) u1, ``matched`` (K, N) u1, ``pixels_xy`` (K, N, 2) f4, ``condition``
-        (N,) f4, ``residual_chi2`` (S, N) f4, ``residual_dof`` (S, N) i1, ``residual_ratio`` (S,)
-        (vs ``noise_rad``), ``residual_coherence`` (S,), ``noise_scale`` (S,), ``rejected_inconsistent`` (S,)
-        (vertices whose 4-tuple disagreed beyond ``max_chi2_per_dof``: NaN in that state),
-        ``vertex_area_mm2`` (N,), ``time_s`` (S,), ``iop_mmhg`` (S,); attributes ``wavelength_nm``,
-        ``phase_sign``, ``camera_names``, ``units_json``, ``coverage_json``, ``consistency_json``,
-        ``consistency_ok``, ``config_json``, ``version``, ``complete``.
+        The written ``displacement.h5`` (docs/results-format.md).
     """
     import h5py
 
     out_dir = Path(out_dir)
     out_path = out_dir / "displacement.h5"
-    if out_path.exists() and not overwrite:
-        try:
-            with h5py.File(out_path, "r") as f:
-                same = json.loads(f.attrs.get("config_json", "null")) == asdict(config)
-                if int(f.attrs.get("complete", 0)) == 1 and same:
-                    log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
-                    return out_path
-        except (OSError, ValueError):
-            pass
     report = progress or (lambda frac, msg: None)
-    cameras_json, mesh_ply, phase_dir = _shape_files(out_dir, cameras_json, mesh_ply, phase_dir)
-
-    names = list(exp.camera_names)
-    if len(names) < 3:
-        raise StageError(
-            f"the experiment has {len(names)} camera(s); Eq. (2) needs at least 3 for 3D displacement",
-            getattr(exp, "root", None),
-        )
-    all_cams = load_cameras(cameras_json)
-    missing = [n for n in names if n not in all_cams]
-    if missing:
-        raise StageError(f"no camera {', '.join(missing)} in cameras.json (has {sorted(all_cams)})", cameras_json)
-    cameras = [all_cams[n] for n in names]
-    for cam, spec in zip(cameras, exp.cameras):
-        if (cam.width, cam.height) != (spec.width_px, spec.height_px):
-            raise StageError(
-                f"camera {cam.name} is {cam.width}x{cam.height} px in cameras.json but "
-                f"{spec.width_px}x{spec.height_px} in experiment.toml",
-                cameras_json,
-            )
-
-    mesh = read_ply(mesh_ply)
-    verts = mesh["vertices"]
-    faces = mesh.get("faces")
-    if faces is None or len(faces) == 0:
-        raise StageError("mesh has no faces; visibility needs a triangle mesh", mesh_ply)
-    if "normals" in mesh and np.all(np.isfinite(mesh["normals"])):
-        normals = mesh["normals"] / np.maximum(np.linalg.norm(mesh["normals"], axis=1, keepdims=True), 1e-12)
-    else:
-        normals = vertex_normals(verts, faces)
-    normals = orient_normals(smooth_normals(normals, faces, config.normal_smoothing), verts, cameras)
-    n_pts = len(verts)
-
-    heads = _load_phase_headers(exp, phase_dir, cameras)
-    flags: list[str] = []
+    mpath = ensure_matching(exp, out_dir, cameras_json, mesh_ply, phase_dir)
+    _, _, phase_dir = shape_files(out_dir, cameras_json, mesh_ply, phase_dir)
+    if out_path.exists() and not overwrite and _is_done(out_path, config):
+        log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
+        return out_path
+    mm = read_matching(mpath)
+    cameras, names = mm.cameras, mm.matching.camera_names
+    if names != list(exp.camera_names):
+        raise StageError(f"matching.h5 is for cameras {names}, the experiment has {list(exp.camera_names)}", mpath)
+    heads = open_phase_files(exp, phase_dir, cameras)
     try:
-        for (path, f), cam in zip(heads, cameras):
-            wl = f.attrs.get("wavelength_nm")
-            if wl is not None and abs(float(wl) - exp.wavelength_nm) > 1e-6 * exp.wavelength_nm:
-                flags.append(
-                    f"wavelength: phase file of {cam.name} says {float(wl)} nm, experiment.toml {exp.wavelength_nm} nm"
-                )
-            ps = f.attrs.get("phase_sign")
-            if ps is not None and int(ps) != int(exp.phase_sign):
-                flags.append(f"phase_sign: phase file of {cam.name} says {int(ps)}, experiment.toml {exp.phase_sign}")
-            step = f.attrs.get("phase_step_rad")
-            exp_step = getattr(exp, "phase_step_rad", None)
-            if step is not None and exp_step is not None and abs(float(step) - float(exp_step)) > 1e-9:
-                flags.append(
-                    f"phase_step_rad: phase file of {cam.name} was retrieved with {float(step):.6g} rad, "
-                    f"experiment.toml says {float(exp_step):.6g}"
-                )
-            cam_from = f.attrs.get("camera")
-            if cam_from is not None and str(cam_from) != cam.name:
-                flags.append(f"camera: phase file {path.name} was computed for camera {cam_from!r}")
-        report(0.02, "visibility and matching")
-        modulation = [np.asarray(f["modulation"][...], dtype=np.float32) for _, f in heads]
-        match = match_vertices(
-            cameras, verts, faces, normals, modulation,
-            min_modulation=config.tuple_min_modulation, max_view_angle_deg=config.max_view_angle_deg,
-            depth_tol_px=config.depth_tol_px, border_px=config.border_px,
-        )
-        for j, cam in enumerate(cameras):
-            seen = match.visible[j].mean()
-            if not match.visible[j].any():
-                raise StageError(
-                    f"camera {cam.name} sees none of the {n_pts} mesh vertices (wrong pose, camera order or "
-                    "mesh frame?)",
-                    cameras_json,
-                )
-            log.info("camera %s sees %.1f%% of the vertices (%.1f%% with good modulation)",
-                     cam.name, 100 * seen, 100 * match.matched[j].mean())
-        areas = vertex_areas(verts, faces)
-        cov = coverage(match.tuple_size, areas)
-        cov_vertex = coverage(match.tuple_size)
-        if cov["coverage_pct"] < config.min_coverage_pct:
-            log.warning("only %.1f%% of the surface is seen by 3 or more cameras", cov["coverage_pct"])
-
-        calibrated = [spec.sensitivity for spec in exp.cameras]
-        illum = exp.illumination_at(verts)
-        E = sensitivity_vectors(verts, np.array([c.center_mm for c in cameras]), illum, calibrated)
-
-        noise = np.stack([np.asarray(f["noise_rad"][...], dtype=np.float64) for _, f in heads])  # (K, S)
-        if noise.shape[1] != exp.n_states:
-            raise StageError(f"noise_rad has {noise.shape[1]} states, expected {exp.n_states}", heads[0][0])
-        ref_noise = np.array([
-            np.median(nk[1:][np.isfinite(nk[1:]) & (nk[1:] > 0)]) if np.any(np.isfinite(nk[1:]) & (nk[1:] > 0)) else 1.0
-            for nk in noise
-        ])
-        bad_noise = ~(np.isfinite(noise[:, 1:]) & (noise[:, 1:] > 0))
-        if bad_noise.any():
-            log.warning("noise_rad missing or zero for %d camera-states; using each camera's median", bad_noise.sum())
-            noise[:, 1:] = np.where(bad_noise, ref_noise[:, None], noise[:, 1:])
-        noise[:, 0] = np.where(np.isfinite(noise[:, 0]), noise[:, 0], 0.0)
-        if config.noise_model == "modulation":
-            scale = np.ones((len(cameras), n_pts))
-            for j in range(len(cameras)):
-                mj = match.modulation[j]
-                med = np.nanmedian(mj[match.matched[j]]) if match.matched[j].any() else 1.0
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    scale[j] = np.clip(med / mj, 0.25, 10.0)
-            scale = np.where(np.isfinite(scale), scale, 1.0)
-        else:
-            scale = np.ones((len(cameras), n_pts))
-        weights = 1.0 / (ref_noise[:, None] * scale) ** 2
-        solver = prepare_solver(E, match.matched, weights, max_condition=config.max_condition)
-        tuple3 = match.tuple_size >= 3
-        degenerate = tuple3 & ~solver.solvable
-        if tuple3.any() and degenerate[tuple3].all():
-            raise StageError(
-                f"sensitivity matrix degenerate (condition > {config.max_condition}) at every matched vertex: "
-                "check illumination and calibrated sensitivity vectors",
-                getattr(exp, "root", None),
-            )
-        if degenerate.any():
-            log.warning("%.1f%% of the matched vertices have a degenerate sensitivity matrix (condition > %g); "
-                        "left without displacement", 100 * degenerate.mean() / max(tuple3.mean(), 1e-12),
-                        config.max_condition)
-        if config.interp_noise == "white":
-            white = np.stack([np.sqrt(np.sum(p.weight**2, axis=1)) for p in match.plans])
-        else:
-            white = None
-
-        to_nm = exp.wavelength_nm / (2 * np.pi * exp.phase_sign)
-        n_s = exp.n_states
-        cs, cn = _chunks(n_s, n_pts, config.chunk_bytes)
+        flags = phase_attribute_flags(exp, heads, cameras)
+        E = sensitivity_vectors(mm.vertices, np.array([c.center_mm for c in cameras]), exp.illumination_at(mm.vertices),
+                                [spec.sensitivity for spec in exp.cameras])
+        raw = np.stack([np.asarray(f["noise_rad"][...], dtype=np.float64) for _, f in heads])  # (K, S)
+        if raw.shape[1] != exp.n_states:
+            raise StageError(f"noise_rad has {raw.shape[1]} states, expected {exp.n_states}", heads[0][0])
+        noise, ref_noise, scale = noise_model(raw, mm.matching, config)
+        solver = prepare_solver(E, mm.matching.matched, 1.0 / (ref_noise[:, None] * scale) ** 2,
+                                max_condition=config.max_condition)
+        _check_solvable(solver, mm.matching.tuple_size, config, getattr(exp, "root", None))
+        white = (np.stack([np.sqrt(np.sum(p.weight**2, axis=1)) for p in mm.matching.plans])
+                 if config.interp_noise == "white" else None)
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
-                out["points_mm"] = verts
-                out["normals"] = normals.astype(np.float32)
-                out["faces"] = np.asarray(faces, dtype=np.int32)
-                out["tuple_size"] = match.tuple_size
-                out["matched"] = match.matched.astype(np.uint8)
-                out["pixels_xy"] = np.where(match.visible[..., None], match.xy, np.nan).astype(np.float32)
-                out["condition"] = np.where(np.isfinite(solver.cond), solver.cond, np.nan).astype(np.float32)
-                out["vertex_area_mm2"] = areas
-                out["time_s"] = np.asarray(exp.time_s, dtype=np.float64)
-                out["iop_mmhg"] = np.asarray(exp.iop_mmhg, dtype=np.float64)
-                du = out.create_dataset("u_nm", (n_s, n_pts, 3), np.float32, chunks=(cs, cn, 3), fillvalue=np.nan)
-                dsg = out.create_dataset("sigma_nm", (n_s, n_pts, 3), np.float32, chunks=(cs, cn, 3),
-                                         fillvalue=np.nan)
-                dchi = out.create_dataset("residual_chi2", (n_s, n_pts), np.float32, chunks=(cs, min(cn * 3, n_pts)),
-                                          fillvalue=np.nan)
-                ddof = out.create_dataset("residual_dof", (n_s, n_pts), np.int8, chunks=(cs, min(cn * 3, n_pts)))
-                coh_grid = cell_grid(verts, config.coherence_cell_mm)
-                cell_of, n_cells = None, 0
-                if config.noise_source == "auto" and config.local_noise_cell_mm > 0:
-                    cell_of = (coh_grid[0] if config.local_noise_cell_mm == config.coherence_cell_mm
-                               else cell_grid(verts, config.local_noise_cell_mm)[0])
-                    n_cells = int(cell_of.max()) + 1
-                ratios = np.full(n_s, np.nan)
-                coherence = np.full(n_s, np.nan)
-                noise_scale = np.ones(n_s)
-                rejected = np.zeros(n_s, dtype=np.int64)
-                mean_un = []
-                for s0 in range(0, n_s, cs):
-                    s1 = min(s0 + cs, n_s)
-                    d = np.empty((s1 - s0, len(cameras), n_pts))
-                    for j, (_, f) in enumerate(heads):
-                        ph = f["phase_rad"][s0:s1]
-                        mk = f["mask"][s0:s1] if "mask" in f else None
-                        for b in range(s1 - s0):
-                            vals = sample_map(ph[b], match.plans[j], None if mk is None else mk[b] > 0,
-                                              jump_rad=config.jump_rad)
-                            d[b, j] = np.where(match.matched[j], vals * to_nm, np.nan)
-                    sig = np.abs(to_nm) * noise[:, s0:s1].T[:, :, None] * scale[None]
-                    u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True)
-                    for b in range(s1 - s0):
-                        s = s0 + b
-                        ratios[s] = residual_ratio(chi2[b], dof[b])
-                        coherence[s] = residual_coherence(verts, rn[b], dof[b], grid=coh_grid)
-                        n_red = int(np.sum((dof[b] > 0) & np.isfinite(chi2[b])))
-                        if config.noise_source == "auto" and n_red >= config.min_redundant:
-                            # the redundancy of the 4-tuples measures the phase noise actually present
-                            c = residual_ratio(chi2[b], dof[b], quantile=0.5)
-                            if np.isfinite(c) and c > 0:
-                                noise_scale[s] = c
-                                su[b] *= c
-                                chi2[b] /= c * c
-                            if cell_of is not None:
-                                su[b] *= _local_inflation(cell_of, n_cells, chi2[b], dof[b])[:, None]
-                        if config.max_chi2_per_dof > 0:
-                            # one camera's phase is off by far more than the noise (a phase error at a
-                            # sharp feature, a vertex off the true surface seen at a grazing angle): with
-                            # one redundant equation the culprit cannot be told apart, so the vertex is
-                            # left without a displacement in this state rather than given a wrong one
-                            with np.errstate(invalid="ignore", divide="ignore"):
-                                bad = (dof[b] > 0) & (chi2[b] / np.maximum(dof[b], 1) > config.max_chi2_per_dof)
-                            u[b, bad] = np.nan
-                            su[b, bad] = np.nan
-                            rejected[s] = int(bad.sum())
-                    du[s0:s1] = u.astype(np.float32)
-                    dsg[s0:s1] = su.astype(np.float32)
-                    dchi[s0:s1] = chi2.astype(np.float32)
-                    ddof[s0:s1] = dof.astype(np.int8)
-                    mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
-                                   if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
-                    report(0.05 + 0.9 * s1 / n_s, f"displacement: state {s1}/{n_s}")
-                out["residual_ratio"] = ratios.astype(np.float32)
-                out["residual_coherence"] = coherence.astype(np.float32)
-                out["noise_scale"] = noise_scale.astype(np.float32)
-                out["rejected_inconsistent"] = rejected.astype(np.int32)
-                if rejected.any():
-                    log.info("%d vertex-states left without displacement: their 4-tuple disagrees by chi2/dof > %g "
-                             "(at most %d vertices in one state)", rejected.sum(), config.max_chi2_per_dof,
-                             rejected.max())
-                if config.noise_source == "auto" and np.any(noise_scale[1:] != 1.0):
-                    log.info("4-tuple residuals put the phase noise at %.2f-%.2f x the phase stage's noise_rad",
-                             np.min(noise_scale[1:]), np.max(noise_scale[1:]))
-
-                bad = np.flatnonzero(ratios > config.residual_ratio_max)
-                if len(bad):
-                    flags.append(
-                        f"residuals: {len(bad)} of {n_s} states have 4-tuple residuals {np.nanmax(ratios):.1f}x "
-                        f"the phase noise (limit {config.residual_ratio_max}); swapped cameras, wrong illumination "
-                        "direction, wrong camera poses or underestimated noise"
-                    )
-                incoherent = np.flatnonzero(coherence > config.coherence_max)
-                if len(incoherent):
-                    flags.append(
-                        f"residuals: {len(incoherent)} of {n_s} states have spatially coherent 4-tuple residuals "
-                        f"(correlation {np.nanmax(coherence):.2f} between {config.coherence_cell_mm:g} mm cells, "
-                        f"limit {config.coherence_max}): a systematic inconsistency between the cameras (swapped "
-                        "cameras, wrong poses or sensitivity vectors), not noise"
-                    )
-                mean_un = np.concatenate(mean_un)
-                inflation = None
-                if config.expect_inflation:
-                    inflation = _check_inflation_means(mean_un, np.asarray(exp.iop_mmhg))
-                    if inflation is not None and inflation[0] < 0 and inflation[1] < -0.5:
-                        flags.append(
-                            "sign: the mean normal displacement falls as the pressure rises (slope "
-                            f"{inflation[0]:.3g} nm/mmHg): phase_sign or the sign of phase_step_rad looks inverted"
-                        )
-                consistency = {
-                    "ok": not flags,
-                    "flags": flags,
-                    "residual_ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else None,
-                    "residual_ratio_median": float(np.nanmedian(ratios)) if np.isfinite(ratios).any() else None,
-                    "residual_coherence_max": float(np.nanmax(coherence)) if np.isfinite(coherence).any() else None,
-                    "noise_scale": [float(x) for x in noise_scale],
-                    "normal_slope_nm_per_mmhg": None if inflation is None else inflation[0],
-                    "normal_pressure_corr": None if inflation is None else inflation[1],
-                }
+                ds = _create_outputs(out, mm, solver, exp, config)
+                checks, mean_un = _solve_all_states(heads, mm, solver, (noise, scale), white, ds, exp, config, report)
+                out["residual_ratio"] = checks.ratios.astype(np.float32)
+                out["residual_coherence"] = checks.coherence.astype(np.float32)
+                out["noise_scale"] = checks.noise_scale.astype(np.float32)
+                out["rejected_inconsistent"] = checks.rejected.astype(np.int32)
+                _log_checks(checks, config)
+                more, summary = consistency_flags(checks, mean_un, exp.iop_mmhg, config)
+                flags += more
                 for msg in flags:
                     log.warning("consistency check failed: %s", msg)
                 if flags and config.strict:
                     raise StageError("consistency check failed: " + "; ".join(flags), out_path)
-                out.attrs["wavelength_nm"] = float(exp.wavelength_nm)
-                out.attrs["phase_sign"] = int(exp.phase_sign)
-                out.attrs["camera_names"] = json.dumps(names)
-                out.attrs["units_json"] = json.dumps(
-                    {"points_mm": "mm", "u_nm": "nm", "sigma_nm": "nm", "time_s": "s", "iop_mmhg": "mmHg",
-                     "frame": "world (Z up)"}
-                )
-                out.attrs["coverage_json"] = json.dumps({"area": cov, "vertex": cov_vertex})
-                out.attrs["consistency_json"] = json.dumps(consistency)
-                out.attrs["consistency_ok"] = int(not flags)
-                out.attrs["config_json"] = json.dumps(asdict(config))
-                out.attrs["sources_json"] = json.dumps(
-                    {"cameras_json": str(cameras_json), "mesh_ply": str(mesh_ply), "phase_dir": str(phase_dir)}
-                )
-                out.attrs["version"] = __version__
-                out.attrs["complete"] = 1
+                _write_attrs(out, exp, names, mm, flags, {"ok": not flags, "flags": flags, **summary}, config,
+                             {"matching": str(mpath), "phase_dir": str(phase_dir)})
     finally:
         for _, f in heads:
             f.close()
     report(1.0, "displacement done")
     log.info("displacement: %d vertices, %.1f%% of the surface with a tuple (%.1f%% 4-tuples)",
-             n_pts, cov["coverage_pct"], cov["coverage_4_pct"])
+             len(mm.vertices), mm.coverage["coverage_pct"], mm.coverage["coverage_4_pct"])
     return out_path
 
 

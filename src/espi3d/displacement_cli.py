@@ -1,4 +1,4 @@
-"""``espi3d displacement`` (matching, Eq. 5, and displacement, Eq. 2) and ``espi3d evaluate``."""
+"""``espi3d match`` (Eq. 5), ``espi3d displacement`` (Eq. 2) and ``espi3d evaluate``."""
 
 from __future__ import annotations
 
@@ -64,6 +64,30 @@ def _displacement_cli(args) -> int:
     return 0
 
 
+def _match_cli(args) -> int:
+    from .experiment import load_experiment
+    from .matching import MatchingConfig, run_matching
+    from .progress import Progress
+
+    cfg = from_args(MatchingConfig, args)
+    exp = load_experiment(args.experiment, results_dir=args.out)
+    files = shape_inputs(exp, exp.results_dir, args.shape_from)
+    with Progress(quiet=args.quiet) as prog:
+        path = run_matching(exp, exp.results_dir, cfg, overwrite=args.overwrite, progress=prog.stage("matching"),
+                            **files)
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        cov = json.loads(f.attrs["coverage_json"])
+    if args.json:
+        print(json.dumps({"path": str(path), "coverage": cov}, indent=1))
+    elif not args.quiet:
+        a = cov["area"]
+        print(f"{path}: {a['coverage_pct']:.1f}% of the surface with a tuple ({a['coverage_4_pct']:.1f}% 4-tuples, "
+              f"{a['coverage_3_pct']:.1f}% 3-tuples)")
+    return 0
+
+
 def _evaluate_cli(args) -> int:
     from .evaluate import evaluate
     from .experiment import load_experiment
@@ -89,18 +113,30 @@ def _evaluate_cli(args) -> int:
     return 0
 
 
+def _files_args(p) -> None:
+    p.add_argument("experiment", type=Path, help="experiment folder")
+    p.add_argument("--out", type=Path, default=None, help="results folder (default EXPERIMENT/results)")
+    p.add_argument("--shape-from", choices=("results", "truth"), default="results",
+                   help="cameras and mesh from the shape stage (results) or from the rig's truth/")
+    p.add_argument("--overwrite", action="store_true", help="recompute even if the output is current")
+
+
 def register(sub, common) -> None:
     from .displacement import DisplacementConfig
+    from .matching import MatchingConfig
+
+    p = sub.add_parser("match", parents=[common],
+                       help="matching function (Eq. 5): which camera sees each mesh vertex, where -> results/matching.h5")
+    _files_args(p)
+    p.add_argument("--json", action="store_true", help="print the coverage as JSON")
+    add_arguments(p, MatchingConfig)
+    p.set_defaults(func=_match_cli)
 
     p = sub.add_parser(
         "displacement", parents=[common],
         help="matching (Eq. 5) and 3D displacement (Eq. 2) of every mesh vertex -> results/displacement.h5",
     )
-    p.add_argument("experiment", type=Path, help="experiment folder")
-    p.add_argument("--out", type=Path, default=None, help="results folder (default EXPERIMENT/results)")
-    p.add_argument("--shape-from", choices=("results", "truth"), default="results",
-                   help="cameras and mesh from the shape stage (results) or from the rig's truth/")
-    p.add_argument("--overwrite", action="store_true", help="recompute even if displacement.h5 is current")
+    _files_args(p)
     p.add_argument("--json", action="store_true", help="print coverage and consistency as JSON")
     add_arguments(p, DisplacementConfig)
     p.set_defaults(func=_displacement_cli)

@@ -15,15 +15,27 @@ The geometry (indices, weights) is computed once; a state costs one gather per c
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from numba import njit
 
-from .camera import Camera
-from .visibility import MAX_VIEW_ANGLE_DEG, visible_vertices
+from . import __version__
+from .camera import Camera, load_cameras
+from .errors import StageError
+from .io import atomic_path, read_ply
+from .records import recorded
+from .visibility import (MAX_VIEW_ANGLE_DEG, orient_normals, smooth_normals, vertex_areas, vertex_normals,
+                         visible_vertices)
 
-__all__ = ["SamplingPlan", "sampling_plan", "sample_map", "Matching", "match_vertices", "coverage"]
+log = logging.getLogger(__name__)
+
+__all__ = ["SamplingPlan", "sampling_plan", "sample_map", "Matching", "match_vertices", "coverage",
+           "MatchingConfig", "MeshMatching", "match_mesh", "run_matching", "read_matching"]
 
 
 @dataclass(frozen=True)
@@ -296,3 +308,302 @@ def coverage(tuple_size: np.ndarray, areas: np.ndarray | None = None) -> dict[st
         "coverage_3_pct": float(100 * w[t == 3].sum() / tot),
         "weighting": "vertex" if areas is None else "area",
     }
+
+
+# --- stage ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Options of the matching stage (Eq. 5): which camera sees which vertex, where, how well."""
+
+    tuple_min_modulation: float = 0.05
+    """A camera's phase enters a vertex's tuple only where the reference modulation B/A is at least
+    this (the phase stage's ``min_modulation`` masks pixels; this selects cameras per vertex)."""
+    max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG
+    """Grazing limit: largest angle between the vertex normal and the ray to the camera, deg."""
+    normal_smoothing: int = 10
+    """1-ring averaging passes on the vertex normals before the grazing test (rough meshes)."""
+    depth_tol_px: float = 2.0
+    """Visibility depth tolerance, in pixel footprints (x (1 + tan view angle))."""
+    border_px: float = 1.0
+    """Vertices closer than this to the image border are not matched."""
+    min_coverage_pct: float = 50.0
+    """Warn when less of the surface than this has a tuple of 3 or more cameras."""
+
+
+@dataclass(frozen=True)
+class MeshMatching:
+    """The matching function on a mesh, with what the displacement stage needs of the mesh.
+
+    Attributes
+    ----------
+    vertices : (N, 3) ndarray
+        mm, world frame.
+    faces : (M, 3) int ndarray
+    normals : (N, 3) ndarray
+        Smoothed outward unit normals (towards the cameras).
+    areas : (N,) ndarray
+        Vertex areas, mm^2 (a third of each adjacent triangle).
+    matching : Matching
+    cameras : list of Camera
+    coverage, coverage_vertex : dict
+        :func:`coverage` by area and by vertex count.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    areas: np.ndarray
+    matching: Matching
+    cameras: list[Camera]
+    coverage: dict
+    coverage_vertex: dict
+
+
+def match_mesh(cameras: list[Camera], vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None,
+               modulation_maps: list[np.ndarray] | None, config: MatchingConfig = MatchingConfig()) -> MeshMatching:
+    """Orient and smooth the normals, then evaluate the matching function (Eq. 5) on the mesh.
+
+    ``normals`` are the mesh's own (None: area-weighted from the faces).
+    """
+    if normals is None or not np.all(np.isfinite(normals)):
+        normals = vertex_normals(vertices, faces)
+    else:
+        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    normals = orient_normals(smooth_normals(normals, faces, config.normal_smoothing), vertices, cameras)
+    match = match_vertices(cameras, vertices, faces, normals, modulation_maps,
+                           min_modulation=config.tuple_min_modulation, max_view_angle_deg=config.max_view_angle_deg,
+                           depth_tol_px=config.depth_tol_px, border_px=config.border_px)
+    areas = vertex_areas(vertices, faces)
+    return MeshMatching(vertices, faces, normals, areas, match, list(cameras),
+                        coverage(match.tuple_size, areas), coverage(match.tuple_size))
+
+
+def shape_files(results_dir: Path, cameras_json=None, mesh_ply=None, phase_dir=None) -> tuple[Path, Path, Path]:
+    """The cameras, mesh and phase folder a stage reads (defaults: those of ``results_dir``)."""
+    results_dir = Path(results_dir)
+    return (Path(cameras_json) if cameras_json else results_dir / "cameras.json",
+            Path(mesh_ply) if mesh_ply else results_dir / "shape" / "mesh.ply",
+            Path(phase_dir) if phase_dir else results_dir / "phase")
+
+
+def matching_inputs(exp, results_dir: Path, *, cameras_json=None, mesh_ply=None, phase_dir=None) -> list[Path]:
+    """experiment.toml, the cameras, the mesh and the phase files (their modulation maps)."""
+    cams, mesh, phase = shape_files(results_dir, cameras_json, mesh_ply, phase_dir)
+    return [exp.root / "experiment.toml", cams, mesh] + [phase / f"{c}.h5" for c in exp.camera_names]
+
+
+def matching_outputs(exp, results_dir: Path, **_files) -> list[Path]:
+    """``results/matching.h5``."""
+    return [Path(results_dir) / "matching.h5"]
+
+
+def load_measuring_cameras(exp, cameras_json: Path) -> list[Camera]:
+    """The experiment's cameras, in its order, from ``cameras_json`` (sizes checked)."""
+    names = list(exp.camera_names)
+    if len(names) < 3:
+        raise StageError(f"the experiment has {len(names)} camera(s); Eq. (2) needs at least 3 for 3D displacement",
+                         getattr(exp, "root", None))
+    all_cams = load_cameras(cameras_json)
+    missing = [n for n in names if n not in all_cams]
+    if missing:
+        raise StageError(f"no camera {', '.join(missing)} in cameras.json (has {sorted(all_cams)})", cameras_json)
+    cameras = [all_cams[n] for n in names]
+    for cam, spec in zip(cameras, exp.cameras):
+        if (cam.width, cam.height) != (spec.width_px, spec.height_px):
+            raise StageError(f"camera {cam.name} is {cam.width}x{cam.height} px in cameras.json but "
+                             f"{spec.width_px}x{spec.height_px} in experiment.toml", cameras_json)
+    return cameras
+
+
+def open_phase_files(exp, phase_dir: Path, cameras: list[Camera]) -> list[tuple[Path, "h5py.File"]]:  # noqa: F821
+    """Open every camera's phase file, checked against the cameras and the experiment.
+
+    The caller closes the files. Raises :class:`StageError` naming the file on any mismatch.
+    """
+    import h5py
+
+    heads = []
+    try:
+        for cam in cameras:
+            heads.append(_open_phase_file(exp, Path(phase_dir) / f"{cam.name}.h5", cam, h5py))
+    except BaseException:
+        for _, f in heads:
+            f.close()
+        raise
+    return heads
+
+
+def _open_phase_file(exp, path: Path, cam: Camera, h5py):
+    if not path.is_file():
+        raise StageError(f"phase file of camera {cam.name} not found (run the phase stage first)", path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise StageError(f"not a readable HDF5 phase file: {exc}", path) from None
+    problem = None
+    for key in ("phase_rad", "modulation", "noise_rad"):
+        if key not in f:
+            problem = f"phase file has no dataset {key!r}"
+            break
+    else:
+        s, h, w = f["phase_rad"].shape
+        if int(f.attrs.get("complete", 0)) != 1:
+            problem = "phase file is incomplete (attribute complete != 1); rerun the phase stage"
+        elif (h, w) != (cam.height, cam.width):
+            problem = (f"phase maps are {h}x{w} (HxW) but camera {cam.name} is {cam.height}x{cam.width} in "
+                       "cameras.json")
+        elif s != exp.n_states:
+            problem = f"phase file has {s} states, the experiment has {exp.n_states}"
+    if problem:
+        f.close()
+        raise StageError(problem, path)
+    return path, f
+
+
+def read_mesh(mesh_ply: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(vertices, faces, normals or None) of a triangle mesh PLY."""
+    mesh = read_ply(mesh_ply)
+    faces = mesh.get("faces")
+    if faces is None or len(faces) == 0:
+        raise StageError("mesh has no faces; visibility needs a triangle mesh", mesh_ply)
+    return mesh["vertices"], faces, mesh.get("normals")
+
+
+@recorded("matching", inputs=matching_inputs, outputs=matching_outputs)
+def run_matching(exp, out_dir: Path, config: MatchingConfig = MatchingConfig(), *, overwrite: bool = False,
+                 progress: Callable[[float, str], None] | None = None, cameras_json=None, mesh_ply=None,
+                 phase_dir=None) -> Path:
+    """Matching function (Eq. 5) of every mesh vertex in every camera -> ``results/matching.h5``.
+
+    Parameters
+    ----------
+    exp : Experiment
+    out_dir : Path
+        The results folder.
+    config : MatchingConfig, optional
+    overwrite : bool, optional
+        Recompute when a complete output made with these options and files exists.
+    progress : callable, optional
+        ``progress(fraction, message)``.
+    cameras_json, mesh_ply, phase_dir : Path, optional
+        Default: those of the results folder (``truth/`` files to check the chain on the rig).
+
+    Returns
+    -------
+    Path
+        ``matching.h5``: ``points_mm`` (N, 3) f8, ``faces`` (M, 3) i4, ``normals`` (N, 3) f8 (smoothed,
+        outward), ``vertex_area_mm2`` (N,), ``visible``/``matched`` (K, N) u1, ``pixels_xy`` (K, N, 2) f8,
+        ``cos_view`` (K, N) f4, ``modulation`` (K, N) f8, ``tuple_size`` (N,) u1; attributes
+        ``camera_names``, ``cameras_json`` (each camera's schema), ``coverage_json``, ``sources_json``,
+        ``config_json``, ``complete``.
+    """
+    out_dir = Path(out_dir)
+    out_path = out_dir / "matching.h5"
+    cameras_json, mesh_ply, phase_dir = shape_files(out_dir, cameras_json, mesh_ply, phase_dir)
+    sources = matching_sources(exp, out_dir, cameras_json, mesh_ply, phase_dir)
+    if not overwrite and matching_is_for(out_path, sources, asdict(config)):
+        log.info("%s is current; kept", out_path)
+        return out_path
+    report = progress or (lambda frac, msg: None)
+    cameras = load_measuring_cameras(exp, cameras_json)
+    verts, faces, normals = read_mesh(mesh_ply)
+    heads = open_phase_files(exp, phase_dir, cameras)
+    try:
+        modulation = [np.asarray(f["modulation"][...], dtype=np.float32) for _, f in heads]
+    finally:
+        for _, f in heads:
+            f.close()
+    report(0.05, "visibility and matching")
+    mm = match_mesh(cameras, verts, faces, normals, modulation, config)
+    for j, cam in enumerate(cameras):
+        if not mm.matching.visible[j].any():
+            raise StageError(f"camera {cam.name} sees none of the {len(verts)} mesh vertices (wrong pose, camera "
+                             "order or mesh frame?)", cameras_json)
+        log.info("camera %s sees %.1f%% of the vertices (%.1f%% with good modulation)",
+                 cam.name, 100 * mm.matching.visible[j].mean(), 100 * mm.matching.matched[j].mean())
+    if mm.coverage["coverage_pct"] < config.min_coverage_pct:
+        log.warning("only %.1f%% of the surface is seen by 3 or more cameras", mm.coverage["coverage_pct"])
+    write_matching(out_path, mm, sources, asdict(config))
+    report(1.0, "matching done")
+    return out_path
+
+
+def matching_sources(exp, results_dir: Path, cameras_json: Path, mesh_ply: Path, phase_dir: Path) -> dict:
+    """Identities of the files a matching was made from (to tell whether it is theirs)."""
+    from .records import identities
+
+    roots = {"results": Path(results_dir), "experiment": Path(exp.root)}
+    files = [cameras_json, mesh_ply] + [Path(phase_dir) / f"{c}.h5" for c in exp.camera_names]
+    return {"files": identities([p for p in files if p.exists()], roots),
+            "names": {"cameras_json": str(cameras_json), "mesh_ply": str(mesh_ply), "phase_dir": str(phase_dir)}}
+
+
+def matching_is_for(path: Path, sources: dict, config: dict | None = None) -> bool:
+    """True when ``path`` is a complete matching made from ``sources`` (and with ``config``, if given)."""
+    import h5py
+
+    if not Path(path).is_file():
+        return False
+    try:
+        with h5py.File(path, "r") as f:
+            if int(f.attrs.get("complete", 0)) != 1:
+                return False
+            same = json.loads(f.attrs.get("sources_json", "{}")).get("files") == sources["files"]
+            if config is not None:
+                same = same and json.loads(f.attrs.get("config_json", "null")) == config
+            return bool(same)
+    except (OSError, ValueError):
+        return False
+
+
+def write_matching(out_path: Path, mm: MeshMatching, sources: dict, config: dict) -> Path:
+    """Write a :class:`MeshMatching` to ``matching.h5`` atomically."""
+    import h5py
+
+    m = mm.matching
+    with atomic_path(out_path, suffix=".h5") as tmp:
+        with h5py.File(tmp, "w") as out:
+            out["points_mm"] = mm.vertices
+            out["faces"] = np.asarray(mm.faces, dtype=np.int32)
+            out["normals"] = mm.normals
+            out["vertex_area_mm2"] = mm.areas
+            out["visible"] = m.visible.astype(np.uint8)
+            out["matched"] = m.matched.astype(np.uint8)
+            out["pixels_xy"] = m.xy
+            out["cos_view"] = m.cos_view.astype(np.float32)
+            out["modulation"] = m.modulation
+            out["tuple_size"] = m.tuple_size
+            out.attrs["camera_names"] = json.dumps(m.camera_names)
+            out.attrs["cameras_json"] = json.dumps({c.name: c.to_dict() for c in mm.cameras})
+            out.attrs["coverage_json"] = json.dumps({"area": mm.coverage, "vertex": mm.coverage_vertex})
+            out.attrs["sources_json"] = json.dumps(sources)
+            out.attrs["config_json"] = json.dumps(config)
+            out.attrs["units_json"] = json.dumps({"points_mm": "mm", "vertex_area_mm2": "mm^2", "pixels_xy": "px"})
+            out.attrs["version"] = __version__
+            out.attrs["complete"] = 1
+    return out_path
+
+
+def read_matching(path: Path) -> MeshMatching:
+    """A :class:`MeshMatching` from ``matching.h5`` (sampling plans rebuilt from the pixels)."""
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise StageError(f"not a readable matching file: {exc}", path) from None
+    with f:
+        if int(f.attrs.get("complete", 0)) != 1:
+            raise StageError("matching file is incomplete; rerun espi3d match", path)
+        names = json.loads(f.attrs["camera_names"])
+        cams_d = json.loads(f.attrs["cameras_json"])
+        cameras = [Camera.from_dict(n, cams_d[n]) for n in names]
+        xy = f["pixels_xy"][...]
+        plans = [sampling_plan(xy[j], (c.height, c.width)) for j, c in enumerate(cameras)]
+        match = Matching(names, xy, f["visible"][...] > 0, f["cos_view"][...].astype(np.float64),
+                         f["modulation"][...], f["matched"][...] > 0, plans)
+        cov = json.loads(f.attrs["coverage_json"])
+        return MeshMatching(f["points_mm"][...], f["faces"][...].astype(np.int64), f["normals"][...],
+                            f["vertex_area_mm2"][...], match, cameras, cov["area"], cov["vertex"])

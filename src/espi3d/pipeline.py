@@ -1,7 +1,7 @@
 """The whole chain (``espi3d run``, ``espi3d demo``): every stage in order, each redone only when needed.
 
-Stages, in the order data flows: phase (Eq. 1), shape (Eq. 3, 4), displacement (Eq. 5, 2),
-strain, export and report (the last three when installed). Each stage's runner writes its record
+Stages, in the order data flows: phase (Eq. 1), shape (Eq. 3, 4), matching (Eq. 5), displacement
+(Eq. 2), strain, export and report (the last three when installed). Each stage's runner writes its record
 (:mod:`espi3d.records`) whether it was started here or by hand, and :func:`run` decides per stage
 from that record:
 
@@ -33,6 +33,7 @@ from .options import ConfigError, from_mapping, to_mapping
 if TYPE_CHECKING:  # pragma: no cover
     from .displacement import DisplacementConfig
     from .export.stage import ExportConfig
+    from .matching import MatchingConfig
     from .phase import PhaseConfig
     from .report.stage import ReportConfig
     from .shape import ShapeConfig
@@ -64,6 +65,7 @@ class StageSpec:
 _SPECS = (
     StageSpec("phase", "espi3d.phase.stage", "run_phase", "PhaseConfig", resumes=True),
     StageSpec("shape", "espi3d.shape.stage", "run_shape", "ShapeConfig"),
+    StageSpec("matching", "espi3d.matching", "run_matching", "MatchingConfig"),
     StageSpec("displacement", "espi3d.displacement", "run_displacement", "DisplacementConfig"),
     StageSpec("strain", "espi3d.strain.stage", "run_strain", "StrainConfig", optional=True),
     StageSpec("export", "espi3d.export.stage", "run_export", "ExportConfig", optional=True),
@@ -107,8 +109,10 @@ class RunConfig:
     """Phase stage (:class:`espi3d.phase.PhaseConfig`)."""
     shape: ShapeConfig = field(default_factory=_default("shape"))
     """Shape stage (:class:`espi3d.shape.ShapeConfig`)."""
+    matching: MatchingConfig = field(default_factory=_default("matching"))
+    """Matching function, Eq. (5) (:class:`espi3d.matching.MatchingConfig`)."""
     displacement: DisplacementConfig = field(default_factory=_default("displacement"))
-    """Matching and displacement (:class:`espi3d.displacement.DisplacementConfig`)."""
+    """Displacement, Eq. (2) (:class:`espi3d.displacement.DisplacementConfig`)."""
     strain: StrainConfig | None = field(default_factory=_default("strain"))
     """Strain stage (:class:`espi3d.strain.stage.StrainConfig`)."""
     export: ExportConfig | None = field(default_factory=_default("export"))
@@ -207,7 +211,7 @@ class StageOutcome:
 
 def _stage_files(spec: StageSpec, exp, results: Path, config: RunConfig) -> dict[str, Path]:
     """Extra file arguments of a runner (the shape taken from ``truth/``)."""
-    if spec.name != "displacement" or config.shape_from != "truth":
+    if spec.name not in ("matching", "displacement") or config.shape_from != "truth":
         return {}
     if exp.truth_dir is None:
         raise StageError("--shape-from truth needs a simulated experiment with truth/", exp.root)

@@ -10,6 +10,7 @@ import pytest
 from matching_scene import make_scene, write_stage_inputs
 
 from espi3d.displacement import DisplacementConfig, prepare_solver, residual_ratio, run_displacement, solve_states
+from espi3d.matching import MatchingConfig, run_matching
 from espi3d.errors import StageError
 
 WL = 532.0
@@ -182,8 +183,8 @@ def test_camera_that_sees_nothing(tmp_path):
 
 def test_partial_coverage_warns_with_fraction(scene, tmp_path, caplog):
     exp = write_stage_inputs(scene, tmp_path)
-    with caplog.at_level(logging.WARNING, logger="espi3d.displacement"):
-        run_displacement(exp, exp.results_dir, DisplacementConfig(min_coverage_pct=100.0))  # the scene is covered all but a sliver
+    with caplog.at_level(logging.WARNING, logger="espi3d.matching"):
+        run_matching(exp, exp.results_dir, MatchingConfig(min_coverage_pct=100.0))  # the scene is covered all but a sliver
     assert "% of the surface" in caplog.text
 
 

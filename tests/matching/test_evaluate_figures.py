@@ -123,7 +123,9 @@ def test_cli_commands_are_registered(capsys, tmp_path):
     p = build_parser()
     a = p.parse_args(["displacement", "EXP", "--shape-from", "truth", "--out", "R"])
     assert a.shape_from == "truth" and str(a.out) == "R"
-    assert p.parse_args(["displacement", "EXP", "--no-strict", "--max-view-angle-deg", "80"]).func is a.func
+    assert p.parse_args(["displacement", "EXP", "--no-strict", "--max-chi2-per-dof", "20"]).func is a.func
+    m = p.parse_args(["match", "EXP", "--max-view-angle-deg", "80", "--shape-from", "truth"])
+    assert m.func is not a.func and m.shape_from == "truth"
     assert p.parse_args(["evaluate", "EXP", "--json"]).json
     # an expected fault is one line on stderr, exit 2
     assert main(["evaluate", str(tmp_path / "nope")]) == 2

@@ -31,7 +31,7 @@ def _stages(stdout: str) -> dict[str, str]:
     out = {}
     for line in stdout.splitlines():
         parts = line.split(None, 1)
-        if len(parts) == 2 and parts[0] in ("phase", "shape", "displacement", "strain", "export", "report"):
+        if len(parts) == 2 and parts[0] in ("phase", "shape", "matching", "displacement", "strain", "export", "report"):
             out[parts[0]] = parts[1]
     return out
 
@@ -59,20 +59,20 @@ def test_run_keeps_a_phase_made_by_hand_then_reruns_only_what_an_option_changes(
     assert r.returncode == 0, r.stderr[-2000:]
     assert all(v.startswith(("kept", "from truth")) for v in _stages(r.stdout).values()), r.stdout
 
-    # One option of the displacement stage changed in run.toml: it and the stages after it rerun.
+    # One option of the matching stage changed in run.toml: it and the stages after it rerun.
     toml = tmp_path / "run.toml"
-    toml.write_text('shape_from = "truth"\n[displacement]\nmax_view_angle_deg = 75.0\n')
+    toml.write_text('shape_from = "truth"\n[matching]\nmax_view_angle_deg = 75.0\n')
     r = _espi3d("run", str(exp), "--config", str(toml))
     assert r.returncode == 0, r.stderr[-2000:]
     st = _stages(r.stdout)
     assert st["phase"].startswith("kept"), st["phase"]
-    assert "options changed: max_view_angle_deg 82.0 -> 75.0" in st["displacement"], st["displacement"]
-    for later in ("strain", "export", "report"):
+    assert "options changed: max_view_angle_deg 82.0 -> 75.0" in st["matching"], st["matching"]
+    for later in ("displacement", "strain", "export", "report"):
         if later in st:
             assert "s  (" in st[later] and "input changed" in st[later], st[later]
 
     # Naming the option in run.toml redoes the hand-made phase with the requested value.
-    toml.write_text('shape_from = "truth"\n[phase]\nspin = true\n[displacement]\nmax_view_angle_deg = 75.0\n')
+    toml.write_text('shape_from = "truth"\n[phase]\nspin = true\n[matching]\nmax_view_angle_deg = 75.0\n')
     r = _espi3d("run", str(exp), "--config", str(toml))
     assert r.returncode == 0, r.stderr[-2000:]
     assert "options changed: spin False -> True" in _stages(r.stdout)["phase"]
