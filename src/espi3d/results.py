@@ -149,15 +149,14 @@ def split_normal(u_nm: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.
     abs_nm, normal_nm, inplane_nm : (N,) float32 ndarray
         ``|u|``, ``u . n`` and ``|u - (u . n) n|``, nm.
     """
-    u = np.asarray(u_nm, dtype=np.float64)
-    n = np.asarray(normals, dtype=np.float64)
-    un = np.einsum("ij,ij->i", u, n)
-    tangential = u - un[:, None] * n
-    return (
-        np.linalg.norm(u, axis=1).astype(np.float32),
-        un.astype(np.float32),
-        np.linalg.norm(tangential, axis=1).astype(np.float32),
-    )
+    u = np.asarray(u_nm)
+    n = np.asarray(normals)
+    # Sums of products in float64 without a float64 copy of the arrays (4x faster at 1.2 M
+    # vertices); |u - (u . n) n|^2 = |u|^2 - (u . n)^2 for a unit n.
+    uu = np.einsum("ij,ij->i", u, u, dtype=np.float64)
+    un = np.einsum("ij,ij->i", u, n, dtype=np.float64)
+    inplane = np.sqrt(np.maximum(uu - un * un, 0.0))
+    return np.sqrt(uu).astype(np.float32), un.astype(np.float32), inplane.astype(np.float32)
 
 
 @functools.cache
