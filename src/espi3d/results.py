@@ -189,6 +189,10 @@ def _backend_array_class():
                         key = key[:axis] + (uniq,) + key[axis + 1 :]
                         reorder = (axis, inverse)
             with self._lock:
+                if not self._ds.id.valid:
+                    raise Espi3dError(
+                        "read after Results.close(): index the xarray Dataset (or .load() it) while the results are open"
+                    )
                 out = np.asarray(self._ds[key])
             if reorder is not None:
                 axis = reorder[0] - sum(1 for k in key[: reorder[0]] if isinstance(k, (int, np.integer)))

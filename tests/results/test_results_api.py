@@ -104,7 +104,7 @@ def test_to_xarray_lazy_labelled(results_dir):
     np.testing.assert_array_equal(ds["iop_mmhg"].values, r.iop_mmhg)
     r.close()
     # The big variables were never read into memory: once the file is closed they cannot be.
-    with pytest.raises(Exception):
+    with pytest.raises(Espi3dError, match="after Results.close"):
         ds["u_nm"].isel(state=1).values
 
 
