@@ -1,0 +1,131 @@
+"""The static figures of a results folder (part 1 of the report), each with its caption."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .. import figures as F
+from .data import grey01, phase_quality
+
+__all__ = ["make_figures", "camera_arrays", "truth_distance"]
+
+
+def camera_arrays(results, camera: str, state: int) -> dict:
+    """One camera's phase map of ``state``, its reference mean intensity, and the vertices' pixels.
+
+    Returns ``phase_rad`` (H, W), ``image`` (H, W), ``pixels_xy`` (N, 2), ``seen`` (N,) bool;
+    the images are None when ``phase/<camera>.h5`` is missing.
+    """
+    import h5py
+
+    k = results.camera_names.index(camera)
+    with h5py.File(results.paths["displacement"], "r") as f:
+        px = f["pixels_xy"][k] if "pixels_xy" in f else np.full((results.n_vertices, 2), np.nan, np.float32)
+        seen = f["matched"][k].astype(bool) if "matched" in f else np.isfinite(px).all(1)
+    out = {"pixels_xy": px, "seen": seen, "phase_rad": None, "image": None}
+    ph = Path(results.results_dir) / "phase" / f"{camera}.h5"
+    if ph.is_file():
+        with h5py.File(ph, "r") as f:
+            out["phase_rad"] = f["phase_rad"][state]
+            out["image"] = f["mean_intensity"][:] if "mean_intensity" in f else f["modulation"][:]
+    return out
+
+
+def truth_distance(results, truth_dir) -> np.ndarray | None:
+    """Signed distance (mm) of every vertex to ``truth/shape.ply``, or None without it."""
+    p = Path(truth_dir) / "shape.ply" if truth_dir else None
+    if p is None or not p.is_file():
+        return None
+    from ..io import read_ply
+
+    t = read_ply(p)
+    if t.get("normals") is None:
+        return None
+    return F.distance_to_truth(results.points_mm, t["vertices"], t["normals"])
+
+
+def make_figures(results, data, *, state: int, camera: str | None = None, view=(35.0, -60.0),
+                 truth_dir=None) -> dict:
+    """Every static figure: ``{name: (Figure, caption)}``.
+
+    Parameters
+    ----------
+    results : espi3d.results.Results
+    data : espi3d.report.payload.ReportData
+        The display mesh and the curves (from :func:`espi3d.report.payload.collect`).
+    state : int
+        The state of the per-state figures (Fig. 7a, 8, strain).
+    camera : str, optional
+        The camera of Fig. 7a and of the field over an image (default the first).
+    truth_dir : Path, optional
+        A simulated experiment's ``truth/``: adds the shape error figure.
+    """
+    m = data.mesh
+    g = grey01(results)
+    gd = m.sample(g) if g is not None else None
+    st = results.state(state)
+    t, p = st.time_s, st.iop_mmhg
+    camera = camera or results.camera_names[0]
+    if camera not in results.camera_names:
+        from ..errors import StageError
+
+        raise StageError(f"no camera {camera!r} (cameras: {', '.join(results.camera_names)})", results.paths["displacement"])
+    out = {}
+    out["shape"] = (F.shape_view(m.points_mm, m.faces, m.normals, gd, view=view),
+                    "The reconstructed 3D model with its grey texture.")
+    dist = truth_distance(results, truth_dir)
+    if dist is not None:
+        fig = F.shape_error(m.points_mm, m.faces, m.normals, m.sample(dist), weights=m.sample(results.vertex_area_mm2))
+        out["shape_error"] = (fig, "Distance of the reconstruction to the true surface (Table 1 as a picture).")
+    cam = camera_arrays(results, camera, state)
+    if cam["phase_rad"] is not None:
+        out["fig7a_vertices_on_phase"] = (
+            F.vertices_on_phase(cam["phase_rad"], cam["pixels_xy"], cam["seen"], camera=camera, state=state),
+            f"Fig. 7a: the mesh vertices projected on {camera}'s phase map (matching function, Eq. 5).")
+    pct = F.coverage_percentages(results.tuple_size, results.vertex_area_mm2)
+    out["fig7b_coverage"] = (F.coverage_model(m.points_mm, m.faces, m.normals, m.sample(results.tuple_size),
+                                              percentages=pct, view=view),
+                             "Fig. 7b: 3- and 4-tuple coverage on the 3D model (shares of the surface area).")
+    u = m.sample(st.u_nm)
+    out["fig8_maps"] = (F.displacement_maps(m.points_mm, m.faces, m.normals, u, state=state, time_s=t, iop_mmhg=p),
+                        "Fig. 8: |u| and each component, the shell projected along its axis.")
+    out["fig8_model"] = (F.field_on_model(m.points_mm, m.faces, m.normals, m.sample(st.abs_nm), grey=gd, view=view,
+                                          state=state, time_s=t, iop_mmhg=p),
+                         "Fig. 8: |u| on the textured 3D model.")
+    if cam["image"] is not None:
+        out["fig8_image"] = (F.field_on_image(cam["image"], m.sample(cam["pixels_xy"]), m.sample(st.normal_nm),
+                                              name="normal", camera=camera, state=state, time_s=t, iop_mmhg=p),
+                             f"Fig. 8: the normal displacement over {camera}'s reference image.")
+    whole = data.curves["whole surface"]
+    out["fig9_curves"] = (F.mean_curves(whole),
+                          "Fig. 9: area-weighted mean |u| and normal displacement; band: spread over the surface "
+                          "(1 SD), bars: mean sigma; solid loading, dashed unloading.")
+    regions = {k: v for k, v in data.curves.items() if k != "whole surface"}
+    if regions:
+        out["fig9_regions"] = (F.region_curves(regions, title="regions"),
+                               "Fig. 9 by region: mean normal displacement against IOP.")
+    if st.strain is not None:
+        s = st.strain
+        out["strain_maps"] = (F.strain_maps(m.points_mm, m.faces, m.normals, m.sample(s["principal"]),
+                                            m.sample(s["area_change"]), state=state, time_s=t, iop_mmhg=p),
+                              "Max and min principal Green-Lagrange strain and area change.")
+        out["strain_glyphs"] = (F.principal_glyphs(m.points_mm, m.faces, m.normals, m.sample(s["direction_max"]),
+                                                   m.sample(s["principal"]), grey=gd),
+                                "Principal strain directions on the 3D model.")
+        sc = {k: {kk: (1e6 * vv if kk.startswith("mean_") else vv) for kk, vv in c.items()}
+              for k, c in data.strain_curves.items()}
+        out["strain_regions"] = (F.region_curves(sc, quantity="mean_max_principal", unit="microstrain",
+                                                 ylabel="mean max principal strain (microstrain)", title="strain by region"),
+                                 "Mean max principal strain by region against IOP.")
+    q = phase_quality(results.results_dir)
+    if q:
+        out["quality_cameras"] = (F.camera_quality(q), "Per camera and state: valid pixels, speckle correlation, noise.")
+    out["quality_vertices"] = (F.vertex_quality(m.points_mm, m.faces, m.normals, m.sample(st.sigma_nm),
+                                                m.sample(results.tuple_size), state=state),
+                               "Per vertex: propagated uncertainty and tuple size.")
+    cons = results.attrs.get("consistency_json")
+    if isinstance(cons, dict):
+        out["consistency"] = (F.consistency_summary(cons), "Consistency check of the 4-tuple residuals.")
+    return out
