@@ -79,3 +79,9 @@ def test_experiment_object_gives_folder_and_mat_name(tmp_path):
     out = run_export(exp, config=ExportConfig(formats=("matlab",)))
     assert out == results / "exports"
     assert [p.name for p in read_manifest(out)["files"]["matlab"]] == ["cornea_01.mat"]
+
+
+def test_ply_state_out_of_range(tmp_path):
+    results = make_results(tmp_path / "results", n_side=5, strain=False)
+    with pytest.raises(Espi3dError, match="state -5 out of range"):
+        run_export(None, results, ExportConfig(formats=("ply",), ply_state=-5))

@@ -4,6 +4,6 @@
 (:mod:`.paraview`, :mod:`.tables`, :mod:`.mesh`) each take an :class:`espi3d.results.Results`.
 """
 
-from .stage import FORMATS, ExportConfig, parse_states, read_manifest, run_export
+from .stage import FORMATS, ExportConfig, main_lines, parse_states, read_manifest, run_export
 
-__all__ = ["ExportConfig", "run_export", "FORMATS", "parse_states", "read_manifest"]
+__all__ = ["ExportConfig", "run_export", "FORMATS", "parse_states", "read_manifest", "main_lines"]

@@ -6,7 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from .stage import FORMATS, ExportConfig, read_manifest, run_export
+from .stage import FORMATS, ExportConfig, main_lines, read_manifest, run_export
 
 __all__ = ["register"]
 
@@ -56,7 +56,6 @@ def _run(args) -> int:
     for fmt, paths in m["files"].items():
         for path in paths:
             print(f"{fmt:9s} {path}")
-    for key, label in (("paraview", "open in ParaView"), ("means_csv", "per-state means")):
-        if key in m["main"]:
-            print(f"{label}: {m['main'][key]}")
+    for line in main_lines(out):
+        print(line)
     return 0

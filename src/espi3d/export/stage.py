@@ -30,7 +30,7 @@ from ..errors import Espi3dError
 from ..io import atomic_write_text
 from ..results import load_results
 
-__all__ = ["ExportConfig", "run_export", "FORMATS", "parse_states", "read_manifest"]
+__all__ = ["ExportConfig", "run_export", "FORMATS", "parse_states", "read_manifest", "main_lines"]
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +107,16 @@ def read_manifest(exports_dir: str | Path) -> dict:
     return m
 
 
+def main_lines(exports_dir: str | Path) -> list[str]:
+    """The closing lines of a command that exported: where the ParaView file and the CSV means are.
+
+    ``espi3d export`` prints them last, and so can ``espi3d demo`` and ``espi3d run``.
+    """
+    m = read_manifest(exports_dir)
+    labels = (("paraview", "open in ParaView"), ("means_csv", "per-state means"))
+    return [f"{label}: {m['main'][key]}" for key, label in labels if key in m["main"]]
+
+
 def _sources_stamp(paths: dict[str, Path]) -> dict[str, list]:
     return {k: [str(p), p.stat().st_mtime_ns, p.stat().st_size] for k, p in sorted(paths.items())}
 
@@ -160,8 +170,8 @@ def run_export(
         manifest_path = out / "manifest.json"
         try:
             states = parse_states(config.states, r.n_states)
-            ply_state = r.state(config.ply_state).index if "ply" in config.formats else None
-        except (ValueError, IndexError) as exc:
+            ply_state = parse_states(str(config.ply_state), r.n_states)[0]
+        except ValueError as exc:
             raise Espi3dError(str(exc), r.paths["displacement"]) from None
         sources = _sources_stamp(r.paths)
         cfg = dataclasses.asdict(config)
