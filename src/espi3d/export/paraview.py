@@ -7,15 +7,16 @@ mesh is the same two datasets (``points_mm``, ``faces``) for every state. Only t
 files do not hold are written, once, to ``derived.h5`` beside the XDMF file: ``|u|``, the normal
 component and the in-plane magnitude (S, N) and, with strain, the min principal direction
 (S, N, 3) = ``n x direction_max``. XDMF's own ``Function`` DataItems could compute them on the fly,
-but their expression syntax differs between ParaView's XDMF 2 and XDMF 3 readers; a file works in
-both.
+but their expression syntax differs between readers (``vtkXdmfReader`` evaluates ``sqrt`` and
+silently ignores ``SQRT``); a small file works in any reader.
 
 No library writes XDMF that references existing HDF5 datasets (meshio's and VTK's XDMF writers
 copy the arrays into a file of their own), so the XML is built with :mod:`xml.etree` here. The
 references are relative paths, so the results folder can be moved or shared as a whole.
 
-Reading: ParaView's "XDMF Reader" (``vtkXdmfReader``, in the ``vtk`` wheel), the Xdmf3 readers, and
-VisIt. Point data per state: ``displacement_nm`` (vector), ``sigma_nm`` (vector), ``abs_nm``,
+Reading: ParaView's "XDMF Reader" (``vtkXdmfReader``, in the ``vtk`` wheel; the tests use it).
+The file is plain XDMF 2 (HyperSlab and HDF DataItems only), which the Xdmf3 readers and VisIt
+also read, but only the XDMF Reader is tested. Point data per state: ``displacement_nm`` (vector), ``sigma_nm`` (vector), ``abs_nm``,
 ``normal_nm``, ``inplane_nm``, ``tuple_size``, ``condition`` and with strain ``E11``, ``E22``,
 ``E12``, ``E_max``, ``E_min``, ``E_max_sigma``, ``E_min_sigma``, ``direction_max``,
 ``direction_min``, ``area_change``, ``equivalent``, ``max_shear``; field data per state:
