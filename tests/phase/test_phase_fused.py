@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from espi3d.phase import PhaseConfig, kernels, phase_camera
+from espi3d.phase.stage import CameraRun
 from espi3d.phase.filtering import estimate_noise, noise_from_sums
 from espi3d.phase.retrieval import step_weights
 from espi3d.phase.synthetic import SpeckleSimulator
@@ -187,7 +188,7 @@ def test_phase_camera_fused_gives_the_same_file(tmp_path, mode):
     cfg = PhaseConfig(mode=mode, chunk_states=3, spin=False)  # the fused path runs without spin
     kw = dict(camera="c", phase_step_rad=STEP, phase_sign=-1, wavelength_nm=532.0)
     pf = phase_camera(frames, tmp_path / "fused" / "c.h5", cfg, **kw)
-    po = phase_camera(frames, tmp_path / "old" / "c.h5", cfg, **kw, _fused=False)
+    po = CameraRun(frames, tmp_path / "old" / "c.h5", cfg, **kw, fused=False).run()
     with h5py.File(pf) as a, h5py.File(po) as b:
         assert sorted(a.keys()) == sorted(b.keys())
         assert dict(a.attrs) == dict(b.attrs)  # config_json, warnings, ... unchanged

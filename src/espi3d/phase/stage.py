@@ -1,70 +1,39 @@
-"""The phase stage: speckle frames of every camera -> ``results/phase/<camera>.h5``.
+"""The phase stage, Eq. (1) and unwrapping: speckle frames of every camera -> ``results/phase/<camera>.h5``.
 
-Per camera, the states are streamed in chunks: for each state (or, in ``sliding`` mode, each
-frame) one fused pass forms the complex phase change against the reference
-(:func:`~espi3d.phase.kernels.phasor_difference`), a wrap-respecting filter smooths it, and
-one more pass takes its argument, unwraps it in time and writes the mask
-(:func:`~espi3d.phase.kernels.unwrap_accumulate`). With the default single box filter and
-temporal unwrapping all of it is one pass over the rows
-(:func:`~espi3d.phase.kernels.fused_box_map`, no full-size intermediate maps). The maps go
-to the file from a writer thread, by direct I/O where the file system allows it
-(:mod:`~espi3d.phase.mapstore`), while the next maps are computed. Memory holds one chunk of
-frames, four maps in the writer's buffers and a few (H, W) maps, whatever the number of states.
+Per camera (:class:`CameraRun`), the states are streamed in chunks: for each state (or, in
+``sliding`` mode, each frame) one pass forms the complex phase change against the reference
+(:func:`~espi3d.phase.kernels.phasor_difference`), a wrap-respecting filter smooths it, and one
+more pass takes its argument, unwraps it in time and writes the mask
+(:func:`~espi3d.phase.kernels.unwrap_accumulate`). With a single box filter and temporal
+unwrapping all of it is one pass over the rows (:func:`~espi3d.phase.kernels.fused_box_map`, no
+full-size intermediate maps). The maps go to the file from a writer thread, by direct I/O where
+the file system allows it (:mod:`~espi3d.phase.mapstore`), while the next maps are computed.
+Memory holds one chunk of frames, four maps in the writer's buffers and a few (H, W) maps,
+whatever the number of states.
 
 Where the box smooths the fringe itself (a displacement feature narrower than a few windows,
 e.g. the limbal ring of a cornea), the phase of a pixel is taken from another window, as a
-correction to the box's phase: the unwrapping still follows the box, so the correction can
-never slip a later map by 2 pi. Two ways, measured on the default cornea (camera 1, RMS phase
-error against the rig's truth at state 30; worst state's |u| error over its limit, chain with
-the reconstructed shape; all on the 2-core machine):
+correction to the box's phase, so the unwrapping still follows the box and the correction can
+never slip a later map by 2 pi: ``spin`` (the default, an 11 x 3 px window along the fringe,
+:func:`~espi3d.phase.filtering.spin_correction`) or ``window_choice`` (a smaller box,
+:func:`~espi3d.phase.kernels.select_window`, inside the fused kernel: the real-time
+configuration, ``spin=False``). Their accuracy and cost are in docs/measurements.md.
 
-- the box alone: 0.069 rad (0.19 rad where the fringes are steep), worst state 1.19 (fails);
-- ``window_choice`` (:func:`~espi3d.phase.kernels.select_window`, in the fused kernel):
-  0.049 rad (0.12), worst state 1.09; 2.2 ms more per 1280x1024 map over the specimen's box
-  (6.3 -> 8.5 ms), 6 ms over a full frame. The real-time configuration (``spin=False``);
-- ``spin`` (the default; :func:`~espi3d.phase.filtering.spin_correction`, an 11 x 3 px window
-  along the fringe): 0.043 rad (0.083), worst state 0.985 (every state passes); the stage
-  takes 30 s instead of 8 s for the four cameras of that test (not fused).
-
-When the speckle correlation with the reference (``correlation``, below) drops under
-``PhaseConfig.refresh_correlation`` times its value for the first state after the reference, the reference is refreshed: the previous state becomes
-the new reference and the increments are chained from it (the unwrapped phase continues; the
-state is recorded in ``refresh_states``).
-
-Output schema (HELPERS-COMMON.md, kept exactly; extra datasets marked +):
-
-- ``phase_rad`` (S, H, W) float32: unwrapped phase change against state 0 (raw, not multiplied
-  by ``phase_sign``), NaN where invalid; state 0 is 0.
-- ``mask`` (S, H, W) uint8, ``modulation`` (H, W) float32 (B/A of the reference),
-  ``mean_intensity`` (H, W) float32, ``noise_rad`` (S,) float32 (estimated standard deviation
-  of the error of ``phase_rad`` at the state: the filtered map's noise against its reference,
-  and after refreshes also the noise frozen in at each refresh), ``refresh_states`` (R,) int32
-  (each is the state that became the new reference; later states are chained from it).
-- + ``correlation`` (S,) float32: speckle intensity correlation of the state with its
-  reference (correlation coefficient of the high-passed mean intensity on every 4th row;
-  1 = the same speckle, 0 = fully decorrelated; camera noise lowers it a little).
-- + ``lost_fraction`` (S,) float32: fraction of the valid reference pixels invalid at the state.
-- + ``reference_state`` (S,) int32: the reference each state was differenced against.
-- + ``time_s`` (S,) float64; in ``sliding`` mode also ``frame_index`` (S,) int32 (the first
-  frame of each map's window, frames counted state-major).
-- attrs ``camera``, ``wavelength_nm``, ``phase_sign``, ``config_json``, ``complete`` = 1,
-  + ``mode``, ``phase_step_rad``, ``phase_steps``, ``warnings`` (JSON list).
+When the speckle correlation with the reference (``correlation``) drops under
+``PhaseConfig.refresh_correlation`` times its value for the first state after the reference,
+the reference is refreshed: the previous state becomes the new reference and the increments
+are chained from it (the unwrapped phase continues; the state is recorded in
+``refresh_states``).
 
 Sliding mode (``mode='sliding'``): map ``j`` is the N-frame window ``j .. j+N-1`` (frames counted
-state-major, the phase steps cycling), so a test gives ``S*N - N + 1`` maps, each the phase
-change at its window's centre time against the first window. Its error against that truth,
-measured: (a) continuous deformation, synthetic (``tests/phase``, 0.4 rad per frame at the
-peak): RMS < 0.2 rad, the four-step formula's ~delta/2 sin(2 phi) error under a drift of
-delta per frame; (b) the virtual rig at full rate (``--small --full-rate``, 3 s of loading,
-decorrelation off; the rig holds each state's displacement over its 4 frames, so a window
-straddles a step): at 0.03 and 0.55 rad per frame peak rate the sliding maps' RMS against
-the truth at the window centre equals that of the classic maps (0.024 vs 0.024 rad and
-0.12 vs 0.12 rad); at 1.4 rad per frame (5.5 rad per state, more than pi) both modes lose
-the temporal unwrapping. Sliding runs are not checkpointed: an interrupted one restarts.
+state-major, the phase steps cycling), so a test gives ``S*N - N + 1`` maps, each the phase change
+at its window's centre time against the first window. Sliding runs are not checkpointed: an
+interrupted one restarts.
 
-A file is written under a fixed partial name ``.<camera>.h5.part`` with a checkpoint
-``.<camera>.resume.npz`` every ``checkpoint_states`` maps; an interrupted run resumes from the
-last checkpoint, and a finished file is renamed into place atomically.
+The output schema is in docs/results-format.md. A file is written under the partial name
+``.<camera>.h5.part`` with a checkpoint ``.<camera>.resume.npz`` every ``checkpoint_states`` maps;
+an interrupted run resumes from the last checkpoint, and a finished file is renamed into place
+atomically.
 """
 
 from __future__ import annotations
@@ -111,22 +80,16 @@ class PhaseConfig:
     filter: str = "box"
     """Wrap-respecting filter of the complex phase change: 'none', 'box', 'gauss' or 'wff'."""
     window: int = 7
-    """Filter window side, px (WFF: block side). 7 measured on the default sclera run with the
-    reconstructed shape (evaluate, area-weighted): RMS |u| error 2.84 nm, worst state 0.86 of its
-    limit; window 5: 3.57 nm, 1.13 (fails); window 9: 2.80 nm, 0.85 for a window 1.65x the area.
-    7 px are 0.29 mm on the rig's specimen (41 um/px at 213 mm), under the 0.35 mm width of
-    its sharpest feature (the ring at the nerve head). Fringes denser than the window resolves
-    are dropped by the coherence test, not wrapped (``tests/phase``); use 5 for them."""
+    """Filter window side, px (WFF: block side); the choice is measured in docs/measurements.md.
+    Fringes denser than the window resolves are dropped by the coherence test, not wrapped."""
     passes: int = 1
     """Repetitions of the box/gauss filter (2 = triangle window, 3 ~ Gaussian)."""
     spin: bool = True
     """Single box filter: where the fringes have a direction (smoothed phase gradient above
     0.05 rad/px), take the phase of an 11 x 3 px window oriented along them instead
-    (:func:`~espi3d.phase.filtering.spin_correction`, spin filtering): most accurate on
-    sharp features (default cornea, camera 1, state 30: 0.043 rad RMS against 0.049 with the
-    window choice and 0.069 with the box alone), at about 4x the stage's time (not fused).
-    Replaces the window choice; ignored for the other filters. False = the real-time
-    configuration."""
+    (:func:`~espi3d.phase.filtering.spin_correction`, spin filtering): most accurate on sharp
+    features, at about 4x the stage's time (not fused; docs/measurements.md). Replaces the window
+    choice; ignored for the other filters. False = the real-time configuration."""
     window_choice: float = 0.5
     """Single box filter: where the phase of the ``window`` box and of the ``window - 2`` box,
     their difference averaged over 9 px, differ by more than this many noise standard
@@ -134,8 +97,7 @@ class PhaseConfig:
     feature) and the smaller box is used, and so on down to ``window - 4``
     (:func:`~espi3d.phase.kernels.select_window`,
     :func:`~espi3d.phase.filtering.window_choice_cosines`; the noise is the previous map's
-    estimate). Default cornea, 7 px box, camera 1, state 30: RMS phase error 0.069 -> 0.049
-    rad. 0 = always ``window``."""
+    estimate). 0 = always ``window``."""
     wff_threshold: float = 3.0
     """WFF coefficient threshold, in units of the block's noise level."""
     weight_power: float = 0.25
@@ -357,7 +319,6 @@ def phase_camera(
     time_s: np.ndarray | None = None,
     frame_rate_hz: float | None = None,
     progress: Callable[[float, str], None] | None = None,
-    _fused: bool = True,
 ) -> Path:
     """Process the frames of one camera into ``out_path`` (the schema of the module docstring).
 
@@ -376,394 +337,445 @@ def phase_camera(
         State times (recorded; in sliding mode interpolated per frame).
     frame_rate_hz : float, optional
         Frame rate, for the per-frame times of sliding mode.
-    _fused : bool
-        Private (tests): False forces the unfused kernel chain where the fused one
-        (:func:`~espi3d.phase.kernels.fused_box_map`) would run; the results are the same.
 
     Returns
     -------
     Path
     """
-    import h5py
+    run = CameraRun(stack, out_path, config, camera=camera, phase_step_rad=phase_step_rad, phase_sign=phase_sign,
+                    wavelength_nm=wavelength_nm, time_s=time_s, frame_rate_hz=frame_rate_hz)
+    return run.run(progress)
 
-    if isinstance(stack, np.ndarray):
-        stack = _ArrayStack(stack)
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    S, N, H, W = (int(x) for x in stack.shape)
-    if S < 1:
-        raise StageError(f"camera {camera}: no states", out_path)
-    w_re, w_im, w_a = step_weights(N, phase_step_rad, with_mean=True)
-    sat = saturation_level(stack.dtype) if config.saturation is None else float(config.saturation)
-    sliding = config.mode == "sliding"
-    n_maps = S * N - N + 1 if sliding else S
-    part = out_path.with_name(f".{out_path.name}.part")
-    resume_file = out_path.with_name(f".{out_path.stem}.resume.npz")
-    cfg_json = config.to_json()
 
-    # Times of the maps.
-    t_states = np.arange(S, dtype=float) if time_s is None else np.asarray(time_s, float)
-    if sliding:
-        if frame_rate_hz:
-            t_frames = np.concatenate([t_states[s] + np.arange(N) / frame_rate_hz for s in range(S)])
-        else:
-            t_next = np.append(t_states[1:], t_states[-1] + (t_states[-1] - t_states[-2] if S > 1 else 1.0))
-            t_frames = np.concatenate([t_states[s] + (t_next[s] - t_states[s]) * np.arange(N) / N for s in range(S)])
-        t_maps = np.array([t_frames[m:m + N].mean() for m in range(n_maps)])
+def _map_times(t_states: np.ndarray, n_steps: int, n_maps: int, sliding: bool, frame_rate_hz) -> np.ndarray:
+    """Time of every map: the state's, or in sliding mode the mean of its window's frame times."""
+    if not sliding:
+        return t_states
+    S, N = len(t_states), n_steps
+    if frame_rate_hz:
+        t_frames = np.concatenate([t_states[s] + np.arange(N) / frame_rate_hz for s in range(S)])
     else:
-        t_maps = t_states
+        t_next = np.append(t_states[1:], t_states[-1] + (t_states[-1] - t_states[-2] if S > 1 else 1.0))
+        t_frames = np.concatenate([t_states[s] + (t_next[s] - t_states[s]) * np.arange(N) / N for s in range(S)])
+    return np.array([t_frames[m:m + N].mean() for m in range(n_maps)])
 
-    mm_frames = _MappedStack.open(stack)
 
-    def read_states(s0, s1):
-        block = stack.read_range(s0, s1) if mm_frames is None else mm_frames.states(s0, s1)
+class CameraRun:
+    """One camera's maps: retrieval (Eq. 1), filtering and unwrapping, written as they are made.
+
+    The state of the temporal chain (``prev``, ``accum``, ``alive``, the reference and its
+    refreshes) lives on the object, so that checkpoints can save it and a resumed run restores it.
+    ``fused=False`` forces the unfused kernel chain where the fused one
+    (:func:`~espi3d.phase.kernels.fused_box_map`) would run (tests: the results are the same).
+    """
+
+    def __init__(self, stack, out_path, config: PhaseConfig, *, camera: str, phase_step_rad: float,
+                 phase_sign: int = 1, wavelength_nm: float = float("nan"), time_s=None, frame_rate_hz=None,
+                 fused: bool = True):
+        if isinstance(stack, np.ndarray):
+            stack = _ArrayStack(stack)
+        self.stack, self.config, self.camera = stack, config, camera
+        self.phase_step_rad, self.phase_sign, self.wavelength_nm = phase_step_rad, phase_sign, wavelength_nm
+        self.out_path = Path(out_path)
+        self.out_path.parent.mkdir(parents=True, exist_ok=True)
+        S, N, H, W = (int(x) for x in stack.shape)
+        if S < 1:
+            raise StageError(f"camera {camera}: no states", self.out_path)
+        self.S, self.N, self.H, self.W = S, N, H, W
+        self.w_re, self.w_im, self.w_a = step_weights(N, phase_step_rad, with_mean=True)
+        self.sat = saturation_level(stack.dtype) if config.saturation is None else float(config.saturation)
+        self.sliding = config.mode == "sliding"
+        self.n_maps = S * N - N + 1 if self.sliding else S
+        self.part = self.out_path.with_name(f".{self.out_path.name}.part")
+        self.resume_file = self.out_path.with_name(f".{self.out_path.stem}.resume.npz")
+        t_states = np.arange(S, dtype=float) if time_s is None else np.asarray(time_s, float)
+        self.t_maps = _map_times(t_states, N, self.n_maps, self.sliding, frame_rate_hz)
+        self.mm_frames = _MappedStack.open(stack)
+        self.use_coh = config.filter in ("box", "gauss") and config.min_coherence > 0 and config.window > 1
+        self.fast_box = config.filter == "box" and config.passes == 1 and config.window > 1
+        self.spin = config.spin and self.fast_box
+        # One pass per map, no full-size intermediate planes (kernels.fused_box_map).
+        self.fused = fused and self.fast_box and config.unwrap == "temporal" and not self.spin
+        self.kbox = (int(config.window),) * 2
+        # Filtered maps are valid by their window (see _Reference.support): a pixel's own bad
+        # frames only remove its weight. Unfiltered maps need the pixel itself.
+        self.no_bad = np.zeros((H, W), np.uint8)
+        self.alive_before = np.empty((H, W), np.uint8)
+        self.buf = {k: np.empty((H, W), np.float32) for k in ("Cre", "Cim", "Wt", "Fre", "Fim", "Fw")}
+        self.bad = np.empty((H, W), np.uint8)
+        self.spatial_prev = None
+
+    # ---------------------------------------------------------------- frames
+    def read_states(self, s0, s1):
+        S, N, H, W = self.S, self.N, self.H, self.W
+        block = self.stack.read_range(s0, s1) if self.mm_frames is None else self.mm_frames.states(s0, s1)
         if block.shape != (s1 - s0, N, H, W):
-            raise StageError(
-                f"camera {camera}: states {s0}:{s1} read as shape {block.shape}, expected {(s1 - s0, N, H, W)}",
-                out_path,
-            )
+            raise StageError(f"camera {self.camera}: states {s0}:{s1} read as shape {block.shape}, expected "
+                             f"{(s1 - s0, N, H, W)}", self.out_path)
         return block
 
-    def frames_of_map(m, timeline, t0):
+    def frames_of_map(self, m, timeline, t0):
         """Frames (N, H, W) of map m from a timeline array starting at frame t0."""
-        if sliding:
-            return timeline[m - t0:m - t0 + N]
+        if self.sliding:
+            return timeline[m - t0:m - t0 + self.N]
         return timeline[m - t0]
 
-    # ---------------------------------------------------------------- state: fresh or resumed
-    resume = None
-    if part.exists() and resume_file.exists():
-        try:
-            with np.load(resume_file) as z:
-                if str(z["config_json"]) == config.result_json() and tuple(z["shape"]) == (S, N, H, W):
-                    resume = {k: z[k] for k in z.files}
-        except Exception:  # a torn checkpoint: start again
-            resume = None
-    if resume is not None and not _maps_contiguous(part):
-        resume = None  # begun by a version that chunked the maps: begin again
-    if resume is None:
-        for p in (part, resume_file):
-            p.unlink(missing_ok=True)
+    def weights(self, m: int, with_mean: bool = False):
+        return _weights_for(m if self.sliding else 0, self.N, self.w_re, self.w_im, self.w_a if with_mean else None)
 
-    # The reference: state 0 (or the refreshed one of the checkpoint).
-    ref0_frames = read_states(0, 1)[0]
-    ref0 = _Reference(ref0_frames, w_re, w_im, w_a, config, sat)
-    valid_ref_fraction = float(ref0.support.mean())
-    warnings: list[str] = []
-    if ref0.saturated_fraction > 0.99:
-        raise StageError(f"camera {camera}: the reference state is saturated ({ref0.saturated_fraction:.0%} of pixels)", out_path)
-    if ref0.dark_fraction > 0.99:
-        raise StageError(f"camera {camera}: the reference state is dark ({ref0.dark_fraction:.0%} of pixels under-exposed)", out_path)
-    if valid_ref_fraction < 0.01:
-        raise StageError(
-            f"camera {camera}: no fringe modulation in the reference state "
-            f"({valid_ref_fraction:.2%} of pixels have B/A >= {config.min_modulation})",
-            out_path,
-        )
-    if valid_ref_fraction < 0.05:
-        warnings.append(f"only {valid_ref_fraction:.1%} of the reference pixels are valid (modulation, saturation)")
-        log.warning("camera %s: %s", camera, warnings[-1])
-    else:
-        log.info("camera %s: %.1f%% of the reference pixels are valid", camera, 100 * valid_ref_fraction)
+    # ---------------------------------------------------------------- set-up
+    def load_resume(self) -> dict | None:
+        """The checkpoint of an interrupted run with the same options, or None (and no partial files)."""
+        resume = None
+        if self.part.exists() and self.resume_file.exists():
+            try:
+                with np.load(self.resume_file) as z:
+                    if (str(z["config_json"]) == self.config.result_json()
+                            and tuple(z["shape"]) == (self.S, self.N, self.H, self.W)):
+                        resume = {k: z[k] for k in z.files}
+            except Exception:  # a torn checkpoint: start again
+                resume = None
+        if resume is not None and not _maps_contiguous(self.part):
+            resume = None  # begun by a version that chunked the maps: begin again
+        if resume is None:
+            for p in (self.part, self.resume_file):
+                p.unlink(missing_ok=True)
+        return resume
 
-    if resume is not None:
-        start = int(resume["maps_done"])
-        prev = resume["prev"].astype(np.float32)
-        accum = resume["accum"].astype(np.float32)
-        alive = resume["alive"].astype(np.uint8)
-        ref_index = int(resume["ref_index"])
-        refresh = [int(x) for x in resume["refresh"]]
-        warnings = [str(x) for x in resume["warnings"]]
-        if ref_index == 0:
-            ref = ref0
+    def check_reference(self, ref0: "_Reference") -> list[str]:
+        """Fail on a reference with no usable fringes; warn on one with few."""
+        camera, cfg = self.camera, self.config
+        valid = float(ref0.support.mean())
+        if ref0.saturated_fraction > 0.99:
+            raise StageError(f"camera {camera}: the reference state is saturated ({ref0.saturated_fraction:.0%} of "
+                             "pixels)", self.out_path)
+        if ref0.dark_fraction > 0.99:
+            raise StageError(f"camera {camera}: the reference state is dark ({ref0.dark_fraction:.0%} of pixels "
+                             "under-exposed)", self.out_path)
+        if valid < 0.01:
+            raise StageError(f"camera {camera}: no fringe modulation in the reference state ({valid:.2%} of pixels "
+                             f"have B/A >= {cfg.min_modulation})", self.out_path)
+        if valid < 0.05:
+            msg = f"only {valid:.1%} of the reference pixels are valid (modulation, saturation)"
+            log.warning("camera %s: %s", camera, msg)
+            return [msg]
+        log.info("camera %s: %.1f%% of the reference pixels are valid", camera, 100 * valid)
+        return []
+
+    def restore(self, resume: dict, ref0: "_Reference") -> None:
+        """The chain's state at the checkpoint, and the partial file reopened."""
+        import h5py
+
+        self.start = int(resume["maps_done"])
+        self.prev = resume["prev"].astype(np.float32)
+        self.accum = resume["accum"].astype(np.float32)
+        self.alive = resume["alive"].astype(np.uint8)
+        self.ref_index = int(resume["ref_index"])
+        self.refresh = [int(x) for x in resume["refresh"]]
+        self.warnings = [str(x) for x in resume["warnings"]]
+        if self.ref_index == 0:
+            self.ref = ref0
         else:
-            ref = _Reference(_map_frames(read_states, ref_index, N, sliding), *_weights_for(ref_index if sliding else 0, N, w_re, w_im, w_a), config, sat)
-        f = h5py.File(part, "r+")
-        log.info("camera %s: resuming at map %d of %d", camera, start, n_maps)
-    else:
-        start = 0
-        prev = np.zeros((H, W), np.float32)
-        accum = np.zeros((H, W), np.float32)
-        alive = ref0.support.copy()
-        ref_index = 0
-        ref = ref0
-        refresh = []
-        f = h5py.File(part, "w", **mapstore.file_access_kwargs())
-        mapstore.create_map_dataset(f, "phase_rad", (n_maps, H, W), np.float32)
-        mapstore.create_map_dataset(f, "mask", (n_maps, H, W), np.uint8)
+            frames = _map_frames(self.read_states, self.ref_index, self.N, self.sliding)
+            self.ref = _Reference(frames, *self.weights(self.ref_index, True), self.config, self.sat)
+        self.f = h5py.File(self.part, "r+")
+        self.g_first = float(resume["g_first"])
+        self.chain_var = float(resume["chain_var"])
+        # noise of the last map (its own, not chained): the window choice of the next map
+        self.last_sig = float(resume.get("last_sig", float("nan")))
+        log.info("camera %s: resuming at map %d of %d", self.camera, self.start, self.n_maps)
+
+    def begin(self, ref0: "_Reference", warnings: list[str]) -> None:
+        """A fresh chain and a new partial file with its datasets allocated."""
+        import h5py
+
+        H, W, cfg = self.H, self.W, self.config
+        self.start, self.ref_index, self.ref, self.refresh, self.warnings = 0, 0, ref0, [], warnings
+        self.prev = np.zeros((H, W), np.float32)
+        self.accum = np.zeros((H, W), np.float32)
+        self.alive = ref0.support.copy()
+        self.g_first, self.chain_var, self.last_sig = 1.0, 0.0, float("nan")
+        f = self.f = h5py.File(self.part, "w", **mapstore.file_access_kwargs())
+        mapstore.create_map_dataset(f, "phase_rad", (self.n_maps, H, W), np.float32)
+        mapstore.create_map_dataset(f, "mask", (self.n_maps, H, W), np.uint8)
         f["modulation"] = ref0.modulation
         f["mean_intensity"] = ref0.A
-        for name, dt in (("noise_rad", np.float32), ("correlation", np.float32), ("lost_fraction", np.float32),
-                         ("reference_state", np.int32)):
-            f.create_dataset(name, (n_maps,), dt, fillvalue=0)
-        f["time_s"] = t_maps
-        if sliding:
-            f["frame_index"] = np.arange(n_maps, dtype=np.int32)
+        for name, dt in _SERIES:
+            f.create_dataset(name, (self.n_maps,), dt, fillvalue=0)
+        f["time_s"] = self.t_maps
+        if self.sliding:
+            f["frame_index"] = np.arange(self.n_maps, dtype=np.int32)
         f.attrs.update(
-            camera=camera, wavelength_nm=float(wavelength_nm), phase_sign=int(phase_sign),
-            config_json=cfg_json, complete=0, mode=config.mode, phase_step_rad=float(phase_step_rad),
-            phase_steps=N, valid_reference_fraction=valid_ref_fraction,
+            camera=self.camera, wavelength_nm=float(self.wavelength_nm), phase_sign=int(self.phase_sign),
+            config_json=cfg.to_json(), complete=0, mode=cfg.mode, phase_step_rad=float(self.phase_step_rad),
+            phase_steps=self.N, valid_reference_fraction=float(ref0.support.mean()),
         )
 
-    n_ref_valid = max(int(ref0.support.sum()), 1)
-    # Filtered maps are valid by their window (see _Reference.support): a pixel's own bad
-    # frames only remove its weight. Unfiltered maps need the pixel itself.
-    no_bad = np.zeros((H, W), np.uint8)
-    alive_before = np.empty((H, W), np.uint8)
-    min_amp2 = (1e-6 * max(ref0.typical_amp, 1e-12)) ** 2
-    Cre = np.empty((H, W), np.float32)
-    Cim = np.empty((H, W), np.float32)
-    Wt = np.empty((H, W), np.float32)
-    use_coh = config.filter in ("box", "gauss") and config.min_coherence > 0 and config.window > 1
-    fast_box = config.filter == "box" and config.passes == 1 and config.window > 1
-    # One pass per map, no full-size intermediate planes (kernels.fused_box_map).
-    spin = config.spin and fast_box
-    fused = _fused and fast_box and config.unwrap == "temporal" and not spin
-    kbox = (int(config.window),) * 2
-    Fre_buf = np.empty((H, W), np.float32)
-    Fim_buf = np.empty((H, W), np.float32)
-    Fw_buf = np.empty((H, W), np.float32)
-    bad = np.empty((H, W), np.uint8)
+    def setup(self) -> None:
+        """Reference, output file and the chain's state: fresh, or from a checkpoint."""
+        resume = self.load_resume()
+        ref0 = _Reference(self.read_states(0, 1)[0], self.w_re, self.w_im, self.w_a, self.config, self.sat)
+        warnings = self.check_reference(ref0)
+        if resume is not None:
+            self.restore(resume, ref0)
+        else:
+            self.begin(ref0, warnings)
+        self.n_ref_valid = max(int(ref0.support.sum()), 1)
+        self.min_amp2 = (1e-6 * max(ref0.typical_amp, 1e-12)) ** 2
+        self.series = {name: np.zeros(self.n_maps, dt) for name, dt in _SERIES}
+        if resume is not None:
+            for name, arr in self.series.items():
+                arr[:self.start] = self.f[name][:self.start]
+        self.prev_frames = None
+        if resume is not None and self.start > 0 and not self.sliding:
+            self.prev_frames = self.read_states(self.start - 1, self.start)[0]
 
-    def write_block(m0, k):
-        """Maps m0 .. m0 + k - 1 from the first k of out_phase, out_mask; fresh buffers after."""
-        nonlocal out_phase, out_mask
-        writer.submit((out_phase, out_mask), m0, k)
-        out_phase, out_mask = writer.acquire()
-
-    noise = np.zeros(n_maps, np.float32)
-    corr = np.zeros(n_maps, np.float32)
-    lost = np.zeros(n_maps, np.float32)
-    refstate = np.zeros(n_maps, np.int32)
-    if resume is not None:
-        noise[:start] = f["noise_rad"][:start]
-        corr[:start] = f["correlation"][:start]
-        lost[:start] = f["lost_fraction"][:start]
-        refstate[:start] = f["reference_state"][:start]
-    prev_frames = None
-    g_first = 1.0 if resume is None else float(resume["g_first"])
-    chain_var = 0.0 if resume is None else float(resume["chain_var"])
-    if resume is not None and start > 0 and not sliding:
-        prev_frames = read_states(start - 1, start)[0]
-    spatial_prev = None
-    # noise of the last map (its own, not chained): the window choice of the next map
-    last_sig = float("nan") if resume is None else float(resume.get("last_sig", float("nan")))
-    last_ckpt = start
-
-    def one_map(m, frames, k):
+    # ---------------------------------------------------------------- one map
+    def one_map(self, m, frames, k):
         """Difference, filter, unwrap map m into out_phase[k], out_mask[k]; returns (corr, noise, n_valid)."""
-        nonlocal spatial_prev, last_sig
-        wr, wi = _weights_for(m if sliding else 0, N, w_re, w_im)
-        cosines = window_choice_cosines(config.window, last_sig, config.window_choice if fast_box else 0.0)
-        if fused:
+        cfg = self.config
+        wr, wi = self.weights(m)
+        cosines = window_choice_cosines(cfg.window, self.last_sig, cfg.window_choice if self.fast_box else 0.0)
+        if self.fused:
+            ref = self.ref
             _, sdot, scc, srr, n_valid, s2, n_noise = kernels.fused_box_map(
-                frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, config.weight_power,
-                (ref.sig, ref.sig_mask), config.window, alive, prev, accum, out_phase[k], out_mask[k], min_amp2,
-                config.min_coherence if use_coh else 0.0, config.noise_stride, cosines)
-            g = sdot / math.sqrt(scc * srr) if scc * srr > 0 else 0.0
-            sig = noise_from_sums(s2, n_noise, window=config.window, method=config.filter) if n_valid else float("nan")
-            if math.isfinite(sig) and sig > 0:
-                last_sig = sig
-            return float(g), sig, n_valid
-        _, sdot, scc, srr = kernels.phasor_difference(
-            frames, wr, wi, ref.X, ref.Y, ref.ok, sat, config.dark_level, Cre, Cim, bad, config.weight_power, Wt,
-            (ref.sig, ref.sig_mask))
-        if fast_box:
-            # preallocated outputs: no fresh 5 MB arrays (page faults) per map
-            cv2.boxFilter(Cre, -1, kbox, dst=Fre_buf, normalize=False, borderType=cv2.BORDER_CONSTANT)
-            cv2.boxFilter(Cim, -1, kbox, dst=Fim_buf, normalize=False, borderType=cv2.BORDER_CONSTANT)
-            Fre, Fim = Fre_buf, Fim_buf
-            if use_coh:
-                cv2.boxFilter(Wt, -1, kbox, dst=Fw_buf, normalize=False, borderType=cv2.BORDER_CONSTANT)
-            Fw = Fw_buf if use_coh else Wt
-            if spin:
-                vscale = np.empty_like(Fre)
-                corr, _ = spin_correction(Cre, Cim, Fre, Fim, alive, window=config.window, corr=np.empty_like(Fre),
-                                          var_scale=vscale)
-            elif cosines[0] > -1.5:
-                small = []
-                for dw in (2, 4):
-                    kb = (int(config.window) - dw,) * 2
-                    small += [cv2.boxFilter(Cre, -1, kb, normalize=False, borderType=cv2.BORDER_CONSTANT),
-                              cv2.boxFilter(Cim, -1, kb, normalize=False, borderType=cv2.BORDER_CONSTANT)]
-                vscale = np.empty_like(Fre)
-                corr = kernels.select_window(Fre, Fim, *small, *cosines, np.empty_like(Fre), vscale, config.window)
-            else:
-                corr = vscale = None
+                frames, wr, wi, ref.X, ref.Y, ref.ok, self.sat, cfg.dark_level, cfg.weight_power,
+                (ref.sig, ref.sig_mask), cfg.window, self.alive, self.prev, self.accum, self.out_phase[k],
+                self.out_mask[k], self.min_amp2, cfg.min_coherence if self.use_coh else 0.0, cfg.noise_stride, cosines)
+            sig = noise_from_sums(s2, n_noise, window=cfg.window, method=cfg.filter) if n_valid else float("nan")
         else:
-            Fre, Fim = _filter(Cre, Cim, config)
-            Fw = _filter_weights(Wt, config) if use_coh else Wt
-            corr = vscale = None
-        if config.unwrap == "temporal":
-            n_valid = kernels.unwrap_accumulate(
-                Fre, Fim, bad if config.filter == "none" else no_bad, alive, prev, accum, out_phase[k], out_mask[k],
-                min_amp2, Fw, config.min_coherence if use_coh else 0.0, corr)
-        else:
-            wrapped = kernels.atan2_map(Fim, Fre, np.empty((H, W), np.float32))
-            if corr is not None:
-                wrapped = np.angle(np.exp(1j * (wrapped + corr))).astype(np.float32)
-            ok = (alive != 0) & ((bad == 0) | (config.filter != "none")) & (Fre * Fre + Fim * Fim > min_amp2)
-            u = unwrap_spatial(np.where(ok, wrapped, np.nan), weights=ref.modulation, mask=ok, method=config.unwrap)
-            ok &= np.isfinite(u)
-            if spatial_prev is not None:
-                both = ok & np.isfinite(spatial_prev)
-                if both.any():
-                    u -= 2 * np.pi * np.round(np.median(u[both] - spatial_prev[both]) / (2 * np.pi))
-            spatial_prev = np.where(ok, u, np.nan)
-            out_phase[k] = spatial_prev
-            out_mask[k] = ok
-            n_valid = int(ok.sum())
+            sdot, scc, srr, Fre, Fim, Fw, corr, vscale = self.filtered_difference(frames, wr, wi, cosines)
+            n_valid = self.unwrap(Fre, Fim, Fw, corr, k)
+            b = self.buf
+            sig = estimate_noise(b["Cre"], b["Cim"], Fre, Fim, self.out_mask[k], window=cfg.window, method=cfg.filter,
+                                 stride=cfg.noise_stride, var_scale=vscale) if n_valid else float("nan")
         g = sdot / math.sqrt(scc * srr) if scc * srr > 0 else 0.0
-        sig = estimate_noise(Cre, Cim, Fre, Fim, out_mask[k], window=config.window, method=config.filter,
-                             stride=config.noise_stride, var_scale=vscale) if n_valid else float("nan")
         if math.isfinite(sig) and sig > 0:
-            last_sig = sig
+            self.last_sig = sig
         return float(g), sig, n_valid
 
-    def write_series(maps_done):
+    def filtered_difference(self, frames, wr, wi, cosines):
+        """Phasor difference against the reference, filtered; the spin or window-choice correction."""
+        cfg, ref, b = self.config, self.ref, self.buf
+        Cre, Cim, Wt = b["Cre"], b["Cim"], b["Wt"]
+        _, sdot, scc, srr = kernels.phasor_difference(
+            frames, wr, wi, ref.X, ref.Y, ref.ok, self.sat, cfg.dark_level, Cre, Cim, self.bad, cfg.weight_power, Wt,
+            (ref.sig, ref.sig_mask))
+        corr = vscale = None
+        if not self.fast_box:
+            Fre, Fim = _filter(Cre, Cim, cfg)
+            Fw = _filter_weights(Wt, cfg) if self.use_coh else Wt
+            return sdot, scc, srr, Fre, Fim, Fw, corr, vscale
+        # preallocated outputs: no fresh 5 MB arrays (page faults) per map
+        Fre, Fim = b["Fre"], b["Fim"]
+        cv2.boxFilter(Cre, -1, self.kbox, dst=Fre, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        cv2.boxFilter(Cim, -1, self.kbox, dst=Fim, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        if self.use_coh:
+            cv2.boxFilter(Wt, -1, self.kbox, dst=b["Fw"], normalize=False, borderType=cv2.BORDER_CONSTANT)
+        Fw = b["Fw"] if self.use_coh else Wt
+        if self.spin:
+            vscale = np.empty_like(Fre)
+            corr, _ = spin_correction(Cre, Cim, Fre, Fim, self.alive, window=cfg.window, corr=np.empty_like(Fre),
+                                      var_scale=vscale)
+        elif cosines[0] > -1.5:
+            small = []
+            for dw in (2, 4):
+                kb = (int(cfg.window) - dw,) * 2
+                small += [cv2.boxFilter(Cre, -1, kb, normalize=False, borderType=cv2.BORDER_CONSTANT),
+                          cv2.boxFilter(Cim, -1, kb, normalize=False, borderType=cv2.BORDER_CONSTANT)]
+            vscale = np.empty_like(Fre)
+            corr = kernels.select_window(Fre, Fim, *small, *cosines, np.empty_like(Fre), vscale, cfg.window)
+        return sdot, scc, srr, Fre, Fim, Fw, corr, vscale
+
+    def unwrap(self, Fre, Fim, Fw, corr, k) -> int:
+        """Temporal (accumulated along the states) or spatial unwrapping of map k; its valid pixels."""
+        cfg = self.config
+        if cfg.unwrap == "temporal":
+            return kernels.unwrap_accumulate(
+                Fre, Fim, self.bad if cfg.filter == "none" else self.no_bad, self.alive, self.prev, self.accum,
+                self.out_phase[k], self.out_mask[k], self.min_amp2, Fw, cfg.min_coherence if self.use_coh else 0.0,
+                corr)
+        wrapped = kernels.atan2_map(Fim, Fre, np.empty((self.H, self.W), np.float32))
+        if corr is not None:
+            wrapped = np.angle(np.exp(1j * (wrapped + corr))).astype(np.float32)
+        ok = (self.alive != 0) & ((self.bad == 0) | (cfg.filter != "none")) & (Fre * Fre + Fim * Fim > self.min_amp2)
+        u = unwrap_spatial(np.where(ok, wrapped, np.nan), weights=self.ref.modulation, mask=ok, method=cfg.unwrap)
+        ok &= np.isfinite(u)
+        if self.spatial_prev is not None:
+            both = ok & np.isfinite(self.spatial_prev)
+            if both.any():
+                u -= 2 * np.pi * np.round(np.median(u[both] - self.spatial_prev[both]) / (2 * np.pi))
+        self.spatial_prev = np.where(ok, u, np.nan)
+        self.out_phase[k] = self.spatial_prev
+        self.out_mask[k] = ok
+        return int(ok.sum())
+
+    def refresh_reference(self, mm: int, k: int) -> None:
+        """Chain from the previous map: it becomes the reference (its phase change against itself is
+        zero); the unwrapped phase continues from its value there, and pixels invalid there are dropped."""
+        if k > 0:
+            last_phase, last_mask = self.out_phase[k - 1], self.out_mask[k - 1]
+        else:
+            self.writer.wait()
+            last_phase, last_mask = self.f["phase_rad"][mm - 1], self.f["mask"][mm - 1]
+        new_index = mm - 1
+        np.copyto(self.alive, self.alive_before)  # undo the drops made against the old reference
+        new_ref = _Reference(self.prev_frames, *self.weights(new_index, True), self.config, self.sat)
+        self.alive &= new_ref.support & last_mask
+        np.copyto(self.accum, np.where(self.alive != 0, last_phase, 0).astype(np.float32))
+        self.prev[:] = 0
+        self.ref, self.ref_index = new_ref, new_index
+        self.refresh.append(new_index)
+        # The error of the new base map stays in every later map.
+        self.chain_var = float(self.series["noise_rad"][new_index]) ** 2  # already the total at that map
+
+    def process_map(self, mm: int, frames, k: int) -> None:
+        """Map mm into slot k of the current buffers, refreshing the reference when the speckle has decorrelated."""
+        cfg = self.config
+        if mm == 0:
+            self.out_phase[k] = np.where(self.alive != 0, 0, np.nan)
+            self.out_mask[k] = self.alive
+            g, sig, n_valid = 1.0, 0.0, int(self.alive.sum())
+        else:
+            np.copyto(self.alive_before, self.alive)
+            g, sig, n_valid = self.one_map(mm, frames, k)
+            if self.ref_index == mm - 1:
+                self.g_first = g  # the correlation of a fresh reference's first map
+            if (cfg.unwrap == "temporal" and cfg.refresh_correlation > 0
+                    and g < cfg.refresh_correlation * self.g_first
+                    and self.ref_index != mm - 1 and self.prev_frames is not None):
+                self.refresh_reference(mm, k)
+                log.info("camera %s: reference refreshed at map %d (correlation %.2f)", self.camera, mm - 1, g)
+                g, sig, n_valid = self.one_map(mm, frames, k)
+                self.g_first = g
+        s = self.series
+        s["correlation"][mm] = g
+        s["noise_rad"][mm] = math.sqrt(self.chain_var + sig * sig) if math.isfinite(sig) else sig
+        s["lost_fraction"][mm] = 1.0 - n_valid / self.n_ref_valid
+        s["reference_state"][mm] = self.ref_index
+        self.prev_frames = frames  # a view: the block it belongs to stays alive
+
+    # ---------------------------------------------------------------- writing
+    def write_block(self, m0, k):
+        """Maps m0 .. m0 + k - 1 from the first k of out_phase, out_mask; fresh buffers after."""
+        self.writer.submit((self.out_phase, self.out_mask), m0, k)
+        self.out_phase, self.out_mask = self.writer.acquire()
+
+    def write_series(self, maps_done):
         """The per-map series of maps 0 .. maps_done - 1 into the file. Only at checkpoints and at
-        the end: a write through h5py waits for the file's lock while the writer thread's
-        direct I/O holds it, and h5py holds the GIL meanwhile (8.5-11.5 against 13.4-14 ms per
-        map measured, single process, when it ran after every chunk)."""
-        for name, arr in (("noise_rad", noise), ("correlation", corr), ("lost_fraction", lost),
-                          ("reference_state", refstate)):
-            f[name][:maps_done] = arr[:maps_done]
+        the end: a write through h5py waits for the file's lock while the writer thread's direct
+        I/O holds it, and h5py holds the GIL meanwhile."""
+        for name, arr in self.series.items():
+            self.f[name][:maps_done] = arr[:maps_done]
 
-    def checkpoint(maps_done):
-        writer.wait()
-        write_series(maps_done)
-        f.flush()
-        tmp = resume_file.with_name(resume_file.name + ".tmp.npz")
-        np.savez(tmp, config_json=np.array(config.result_json()), shape=np.array((S, N, H, W)), maps_done=maps_done,
-                 prev=prev, accum=accum, alive=alive, ref_index=ref_index, refresh=np.array(refresh, np.int32),
-                 warnings=np.array(warnings, dtype=str), g_first=g_first, chain_var=chain_var,
-                 last_sig=last_sig)
-        os.replace(tmp, resume_file)
+    def checkpoint(self, maps_done):
+        self.writer.wait()
+        self.write_series(maps_done)
+        self.f.flush()
+        tmp = self.resume_file.with_name(self.resume_file.name + ".tmp.npz")
+        np.savez(tmp, config_json=np.array(self.config.result_json()), shape=np.array((self.S, self.N, self.H, self.W)),
+                 maps_done=maps_done, prev=self.prev, accum=self.accum, alive=self.alive, ref_index=self.ref_index,
+                 refresh=np.array(self.refresh, np.int32), warnings=np.array(self.warnings, dtype=str),
+                 g_first=self.g_first, chain_var=self.chain_var, last_sig=self.last_sig)
+        os.replace(tmp, self.resume_file)
 
-    # The maps are written behind the computation, by direct I/O where the file system allows
-    # (mapstore.MapWriter): one map per block, four buffers (one filled, three in flight; 26 MB
-    # at 1280x1024). Direct writes of one map run as fast as of several here (1.3 GB/s).
-    writer = mapstore.MapWriter(part, [f["phase_rad"], f["mask"]], block=1, buffers=4)
-    out_phase, out_mask = writer.acquire()
+    def finish(self) -> None:
+        """The series, the refresh states and the warnings; the file marked complete."""
+        self.writer.wait()
+        self.write_series(self.n_maps)
+        lost = self.series["lost_fraction"]
+        bad_states = np.flatnonzero(lost > 0.5)
+        if bad_states.size:
+            self.warnings.append(
+                f"{bad_states.size} maps lost more than half of the valid pixels (first: map {int(bad_states[0])}, "
+                f"{lost[bad_states[0]]:.0%} lost): dark, saturated or decorrelated frames")
+            log.warning("camera %s: %s", self.camera, self.warnings[-1])
+        f = self.f
+        if "refresh_states" in f:
+            del f["refresh_states"]
+        f["refresh_states"] = np.array(self.refresh, np.int32)
+        f.attrs["warnings"] = json.dumps(self.warnings)
+        f.attrs["complete"] = 1
+        self.writer.close()
+        log.info("camera %s: maps written by %s I/O, %.2f s spent waiting for the writer", self.camera,
+                 "direct" if self.writer.direct else "buffered", self.writer.wait_s)
+        f.close()
 
-    try:
-        m = start
-        cs = config.chunk_states
+    # ---------------------------------------------------------------- the loop
+    def chunk_timeline(self, m: int, s0: int, s1: int, tail):
+        """(maps of this chunk, their frames as one timeline, its first frame, the sliding tail)."""
+        S, N, H, W = self.S, self.N, self.H, self.W
+        if self.sliding and self.mm_frames is not None:
+            # zero-copy: the windows of this chunk's maps straight from the mapped stack
+            maps = range(m, min(self.n_maps, s1 * N - N + 1))
+            return maps, self.mm_frames.frames(m, maps.stop + N - 1), m, tail
+        block = self.read_states(s0, s1)
+        if not self.sliding:
+            return range(m, s1), block, s0, tail
+        timeline = block.reshape(-1, H, W)
+        t0 = s0 * N
+        if tail is not None and tail[0] + len(tail[1]) == t0:
+            timeline = np.concatenate([tail[1], timeline])
+            t0 = tail[0]
+        maps = range(m, min(self.n_maps, s1 * N - N + 1))
+        tail = (s1 * N - (N - 1), timeline[-(N - 1):].copy()) if N > 1 else None
+        return maps, timeline, t0, tail
+
+    def loop(self, progress) -> None:
+        m = self.start
+        cs = self.config.chunk_states
         tail = None  # sliding: last N-1 frames of the previous chunk
         s_next = m  # sliding runs are not resumed (no checkpoints), so they start at 0
-        while m < n_maps:
-            s0 = s_next
-            s1 = min(S, s0 + cs)
-            block = None if (sliding and mm_frames is not None) else read_states(s0, s1)
-            if mm_frames is not None:
-                mm_frames.prefetch(s1, s1 + cs)  # the next chunk, read while this one is computed
+        last_ckpt = self.start
+        while m < self.n_maps:
+            s0, s1 = s_next, min(self.S, s_next + cs)
+            maps, timeline, t0, tail = self.chunk_timeline(m, s0, s1, tail)
+            if self.mm_frames is not None:
+                self.mm_frames.prefetch(s1, s1 + cs)  # the next chunk, read while this one is computed
             s_next = s1
-            if sliding and mm_frames is not None:
-                # zero-copy: the windows of this chunk's maps straight from the mapped stack
-                maps = range(m, min(n_maps, s1 * N - N + 1))
-                timeline = mm_frames.frames(m, maps.stop + N - 1)
-                t0 = m
-            elif sliding:
-                timeline = block.reshape(-1, H, W)
-                t0 = s0 * N
-                if tail is not None and tail[0] + len(tail[1]) == t0:
-                    timeline = np.concatenate([tail[1], timeline])
-                    t0 = tail[0]
-                last = min(n_maps, s1 * N - N + 1)
-                maps = range(m, last)
-                tail = (s1 * N - (N - 1), timeline[-(N - 1):].copy()) if N > 1 else None
-            else:
-                timeline = block
-                t0 = s0
-                maps = range(m, s1)
             k0 = m
             for mm in maps:
                 k = mm - k0
-                if k >= out_phase.shape[0]:
+                if k >= self.out_phase.shape[0]:
                     # sliding chunks hold up to chunk_states * N maps: flush as we go
-                    write_block(k0, k)
-                    k0 = mm
-                    k = 0
-                frames = frames_of_map(mm, timeline, t0)
-                if mm == 0:
-                    out_phase[k] = np.where(alive != 0, 0, np.nan)
-                    out_mask[k] = alive
-                    g, sig, n_valid = 1.0, 0.0, int(alive.sum())
-                else:
-                    np.copyto(alive_before, alive)
-                    g, sig, n_valid = one_map(mm, frames, k)
-                    if ref_index == mm - 1:
-                        g_first = g  # the correlation of a fresh reference's first map
-                    if (config.unwrap == "temporal" and config.refresh_correlation > 0
-                            and g < config.refresh_correlation * g_first
-                            and ref_index != mm - 1 and prev_frames is not None):
-                        # Chain from the previous map: it becomes the reference (its phase
-                        # change against itself is zero); the unwrapped phase continues from
-                        # its value there, and pixels invalid there are dropped.
-                        if k > 0:
-                            last_phase, last_mask = out_phase[k - 1], out_mask[k - 1]
-                        else:
-                            writer.wait()
-                            last_phase, last_mask = f["phase_rad"][mm - 1], f["mask"][mm - 1]
-                        new_index = mm - 1
-                        np.copyto(alive, alive_before)  # undo the drops made against the old reference
-                        new_ref = _Reference(prev_frames, *_weights_for(new_index if sliding else 0, N, w_re, w_im, w_a),
-                                             config, sat)
-                        alive &= new_ref.support & last_mask
-                        np.copyto(accum, np.where(alive != 0, last_phase, 0).astype(np.float32))
-                        prev[:] = 0
-                        ref = new_ref
-                        ref_index = new_index
-                        refresh.append(new_index)
-                        # The error of the new base map stays in every later map.
-                        chain_var = float(noise[new_index]) ** 2  # already the total at that map
-                        log.info("camera %s: reference refreshed at map %d (correlation %.2f)", camera, new_index, g)
-                        g, sig, n_valid = one_map(mm, frames, k)
-                        g_first = g
-                corr[mm] = g
-                noise[mm] = math.sqrt(chain_var + sig * sig) if math.isfinite(sig) else sig
-                lost[mm] = 1.0 - n_valid / n_ref_valid
-                refstate[mm] = ref_index
-                prev_frames = frames  # a view: the block it belongs to stays alive
-            n_done = maps.stop - k0
-            if n_done > 0:
-                write_block(k0, n_done)
+                    self.write_block(k0, k)
+                    k0, k = mm, 0
+                self.process_map(mm, self.frames_of_map(mm, timeline, t0), k)
+            if maps.stop - k0 > 0:
+                self.write_block(k0, maps.stop - k0)
             m = maps.stop
             if progress is not None:
-                progress(m / n_maps, f"{camera}: map {m}/{n_maps}")
-            if m - last_ckpt >= config.checkpoint_states and m < n_maps and not sliding:
-                checkpoint(m)
+                progress(m / self.n_maps, f"{self.camera}: map {m}/{self.n_maps}")
+            if m - last_ckpt >= self.config.checkpoint_states and m < self.n_maps and not self.sliding:
+                self.checkpoint(m)
                 last_ckpt = m
-        writer.wait()
-        write_series(n_maps)
-        bad_states = np.flatnonzero(lost > 0.5)
-        if bad_states.size:
-            warnings.append(
-                f"{bad_states.size} maps lost more than half of the valid pixels (first: map {int(bad_states[0])}, "
-                f"{lost[bad_states[0]]:.0%} lost): dark, saturated or decorrelated frames"
-            )
-            log.warning("camera %s: %s", camera, warnings[-1])
-        if "refresh_states" in f:
-            del f["refresh_states"]
-        f["refresh_states"] = np.array(refresh, np.int32)
-        f.attrs["warnings"] = json.dumps(warnings)
-        f.attrs["complete"] = 1
-        writer.close()
-        log.info("camera %s: maps written by %s I/O, %.2f s spent waiting for the writer", camera,
-                 "direct" if writer.direct else "buffered", writer.wait_s)
-        f.close()
-    except BaseException as exc:
+
+    def run(self, progress=None) -> Path:
+        """Process every map (resuming from a checkpoint) and publish the file."""
+        self.setup()
+        # The maps are written behind the computation, by direct I/O where the file system allows
+        # (mapstore.MapWriter): one map per block, four buffers (one filled, three in flight).
+        self.writer = mapstore.MapWriter(self.part, [self.f["phase_rad"], self.f["mask"]], block=1, buffers=4)
+        self.out_phase, self.out_mask = self.writer.acquire()
         try:
-            writer.close()
-        except OSError:
-            pass  # the first error is the one to report
-        f.close()
-        if isinstance(exc, mapstore.MapWriteError):  # e.g. a full disk: an expected fault
-            raise StageError(f"camera {camera}: {exc.reason}", part) from exc
-        raise
-    os.replace(part, out_path)
-    resume_file.unlink(missing_ok=True)
-    return out_path
+            self.loop(progress)
+            self.finish()
+        except BaseException as exc:
+            try:
+                self.writer.close()
+            except OSError:
+                pass  # the first error is the one to report
+            self.f.close()
+            if isinstance(exc, mapstore.MapWriteError):  # e.g. a full disk: an expected fault
+                raise StageError(f"camera {self.camera}: {exc.reason}", self.part) from exc
+            raise
+        os.replace(self.part, self.out_path)
+        self.resume_file.unlink(missing_ok=True)
+        return self.out_path
+
+
+_SERIES = (("noise_rad", np.float32), ("correlation", np.float32), ("lost_fraction", np.float32),
+           ("reference_state", np.int32))
 
 
 def _maps_contiguous(path: Path) -> bool:
