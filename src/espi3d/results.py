@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import Espi3dError
 
-__all__ = ["load_results", "Results", "StateResult", "split_normal", "STRAIN_STATE_FIELDS", "UNITS"]
+__all__ = ["load_results", "resolve_results_dir", "Results", "StateResult", "split_normal", "STRAIN_STATE_FIELDS", "UNITS"]
 
 #: Datasets ``displacement.h5`` must have for the API to work, with their rank.
 _REQUIRED = {"points_mm": 2, "faces": 2, "normals": 2, "u_nm": 3, "sigma_nm": 3, "tuple_size": 1, "time_s": 1, "iop_mmhg": 1}
@@ -223,7 +223,15 @@ def _open_h5(path: Path, what: str):
     return f
 
 
-def _resolve_results_dir(path: Path) -> Path:
+def resolve_results_dir(path: str | Path) -> Path:
+    """The results folder meant by ``path``: a results folder, its ``displacement.h5``, or an experiment.
+
+    Raises
+    ------
+    Espi3dError
+        Nothing there, or no ``displacement.h5`` in it or in its ``results/``.
+    """
+    path = Path(path)
     if not path.exists():
         raise Espi3dError("not found (expected an experiment folder or its results folder)", path)
     if path.is_file():
@@ -676,4 +684,4 @@ def load_results(path: str | Path) -> Results:
         One line naming the file: missing, not HDF5, incomplete, or not in the documented layout
         (docs/results-format.md).
     """
-    return Results(_resolve_results_dir(Path(path)))
+    return Results(resolve_results_dir(Path(path)))

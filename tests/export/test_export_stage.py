@@ -3,6 +3,7 @@
 import argparse
 import json
 
+import h5py
 import pytest
 from results_synth import make_results
 
@@ -34,12 +35,32 @@ def test_skip_when_up_to_date_and_rewrite_on_change(tmp_path):
     assert set(read_manifest(out)["files"]) == {"csv", "ply"}
     assert (out / "ply" / "state_001.ply").is_file()
     assert not any(p.name.endswith(".part") for p in out.rglob("*"))
+    # The stage's record (espi3d.records) is what espi3d run checks: current now, stale when an
+    # input changes.
+    from espi3d import records
+    from espi3d.export.stage import export_inputs, export_outputs
+    from espi3d.options import to_mapping
+
+    cfg2 = ExportConfig(formats=("csv", "ply"), ply_state=1)
+
+    def chk():
+        return records.check(results, "export", to_mapping(cfg2), inputs=export_inputs(None, results),
+                             outputs=export_outputs(None, results))
+
+    assert chk().current
+    with h5py.File(results / "displacement.h5", "a") as f:
+        f.attrs["note"] = "edited"
+    assert not chk().current and "input changed: results/displacement.h5" in chk().reason
+    stamp = means.stat().st_mtime_ns
+    run_export(None, results, cfg2)
+    assert means.stat().st_mtime_ns != stamp and chk().current
 
 
 def test_bad_options(tmp_path):
     results = make_results(tmp_path / "results", n_side=5, strain=False)
     with pytest.raises(ValueError, match="allowed: paraview"):
         ExportConfig(formats=("vtk",))
+    assert ExportConfig(formats="paraview, CSV").formats == ("paraview", "csv")  # as a flag or TOML string gives it
     with pytest.raises(Espi3dError, match=r"state 9 out of range.*4 states"):
         run_export(None, results, ExportConfig(formats=("csv",), states="1,9"))
     (tmp_path / "empty").mkdir()

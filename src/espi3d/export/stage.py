@@ -11,13 +11,13 @@ fe         ``fe/shell.inp`` (Abaqus), ``fe/shell.msh`` (Gmsh), nodal tables and 
 ply        ``ply/state_NNN.ply``: the mesh with the scalars of one state
 ========== ==================================================================================
 
-Each file is written atomically; ``exports/manifest.json`` lists them (relative paths), with the
-configuration and the sources. docs/exports.md says how to open each one.
+Each file is written atomically; ``exports/manifest.json`` lists them (relative paths) with the
+options, and ``results/.stages/export.json`` is the stage's record (:mod:`espi3d.records`).
+docs/exports.md says how to open each one.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import time
@@ -28,7 +28,9 @@ from typing import Callable
 from .. import __version__
 from ..errors import Espi3dError
 from ..io import atomic_write_text
-from ..results import load_results
+from ..options import to_mapping
+from ..records import check, recorded
+from ..results import load_results, resolve_results_dir
 
 __all__ = ["ExportConfig", "run_export", "FORMATS", "parse_states", "read_manifest", "main_lines"]
 
@@ -56,6 +58,9 @@ class ExportConfig:
     """Per-state data up to this size (MB) goes in a MAT v5 file (built in memory); larger in MAT v7.3 (HDF5, streamed)."""
 
     def __post_init__(self):
+        if isinstance(self.formats, str):  # "paraview,csv" from a command line or a TOML string
+            object.__setattr__(self, "formats", tuple(f.strip().lower() for f in self.formats.split(",") if f.strip()))
+        object.__setattr__(self, "formats", tuple(self.formats))
         bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats:
             raise ValueError(f"unknown export format(s) {bad or list(self.formats)}; allowed: {', '.join(FORMATS)}")
@@ -117,74 +122,51 @@ def main_lines(exports_dir: str | Path) -> list[str]:
     return [f"{label}: {m['main'][key]}" for key, label in labels if key in m["main"]]
 
 
-def _sources_stamp(paths: dict[str, Path]) -> dict[str, list]:
-    return {k: [str(p), p.stat().st_mtime_ns, p.stat().st_size] for k, p in sorted(paths.items())}
+def export_inputs(exp, results_dir, **_files) -> list[Path]:
+    """The files the exports are made from (those of them that exist)."""
+    r = Path(results_dir)
+    return [p for p in (r / "displacement.h5", r / "strain.h5", r / "cameras.json", r / "shape" / "mesh.ply") if p.is_file()]
 
 
-def run_export(
-    experiment=None,
-    results_dir: str | Path | None = None,
-    config: ExportConfig = ExportConfig(),
-    *,
-    overwrite: bool = False,
-    progress: Callable[[float, str], None] | None = None,
-) -> Path:
-    """Write the exports of an experiment into ``results/exports/``.
+def export_outputs(exp, results_dir, **_files) -> list[Path]:
+    """The manifest and the files it lists (what the last export wrote)."""
+    out = Path(results_dir) / "exports"
+    manifest = out / "manifest.json"
+    try:
+        files = [out / p for v in json.loads(manifest.read_text())["files"].values() for p in v]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        files = []
+    return [manifest] + files
 
-    Parameters
-    ----------
-    experiment : Experiment, str or Path, optional
-        The experiment (:func:`espi3d.experiment.load_experiment`) or its folder; used for its
-        results folder and name. May be None when ``results_dir`` is given.
-    results_dir : str or Path, optional
-        The results folder (default the experiment's).
-    config : ExportConfig
-    overwrite : bool
-        Write again even when the manifest says the same exports of the same results exist.
-    progress : callable(fraction, message), optional
 
-    Returns
-    -------
-    Path
-        The exports folder; ``manifest.json`` in it lists what was written.
+@dataclass(frozen=True)
+class _Where:
+    """The experiment as the stage records need it: its folder (or None) and results folder."""
 
-    Raises
-    ------
-    Espi3dError
-        Missing or unreadable results (one line naming the file), a state out of range.
-    """
-    name = None
-    if experiment is not None and not isinstance(experiment, (str, Path)):
-        name = Path(experiment.root).name
-        results_dir = results_dir if results_dir is not None else experiment.results_dir
-    elif experiment is not None:
-        results_dir = results_dir if results_dir is not None else experiment
-    if results_dir is None:
-        raise ValueError("run_export needs an experiment or a results folder")
+    root: Path | None
+    results_dir: Path
+
+
+@recorded("export", inputs=export_inputs, outputs=export_outputs)
+def _export(where: _Where, results_dir: Path, config: ExportConfig, *, overwrite: bool = False, progress=None) -> Path:
     t0 = time.perf_counter()
     with load_results(results_dir) as r:
-        results_dir = r.results_dir
-        if name is None:
-            name = results_dir.resolve().parent.name if results_dir.name == "results" else results_dir.resolve().name
         out = results_dir / "exports"
-        manifest_path = out / "manifest.json"
         try:
             states = parse_states(config.states, r.n_states)
             ply_state = parse_states(str(config.ply_state), r.n_states)[0]
         except ValueError as exc:
             raise Espi3dError(str(exc), r.paths["displacement"]) from None
-        sources = _sources_stamp(r.paths)
-        cfg = dataclasses.asdict(config)
-        cfg["formats"] = list(config.formats)
-        if manifest_path.exists() and not overwrite:
-            try:
-                old = json.loads(manifest_path.read_text())
-            except json.JSONDecodeError:
-                old = {}
-            files_ok = all((out / p).exists() for v in old.get("files", {}).values() for p in v)
-            if old.get("config") == cfg and old.get("sources") == sources and files_ok:
-                log.info("exports of %s are up to date (%s), skipped", results_dir, manifest_path)
+        if not overwrite:
+            chk = check(results_dir, "export", to_mapping(config), inputs=export_inputs(where, results_dir),
+                        outputs=export_outputs(where, results_dir), experiment_root=where.root)
+            if chk.current:
+                log.info("exports of %s are current (%s), kept", results_dir, out / "manifest.json")
                 return out
+        if where.root is not None:
+            name = Path(where.root).name
+        else:
+            name = results_dir.resolve().parent.name if results_dir.name == "results" else results_dir.resolve().name
         files: dict[str, list[Path]] = {}
         main: dict[str, Path] = {}
         n_steps = len(config.formats)
@@ -225,14 +207,72 @@ def run_export(
         manifest = {
             "version": __version__,
             "results_dir": str(results_dir),
-            "config": cfg,
-            "sources": sources,
+            "config": to_mapping(config),
             "states": states,
             "files": {k: [str(p.relative_to(out)) for p in v] for k, v in files.items()},
             "main": {k: str(p.relative_to(out)) for k, p in main.items()},
             "seconds": round(time.perf_counter() - t0, 3),
         }
-        atomic_write_text(manifest_path, json.dumps(manifest, indent=2))
+        atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2))
     if progress is not None:
         progress(1.0, "exports written")
     return out
+
+
+def run_export(
+    experiment=None,
+    results_dir: str | Path | None = None,
+    config: ExportConfig | None = None,
+    *,
+    overwrite: bool = False,
+    progress: Callable[[float, str], None] | None = None,
+) -> Path:
+    """Write the exports of an experiment into ``results/exports/``.
+
+    Like every stage it records what it did in ``results/.stages/export.json``
+    (:mod:`espi3d.records`) and keeps exports that are current (same options, same input files,
+    outputs untouched).
+
+    Parameters
+    ----------
+    experiment : Experiment, str or Path, optional
+        The experiment (:func:`espi3d.experiment.load_experiment`), or a folder: an experiment's
+        or a results folder. Gives the results folder and the MATLAB file's name. May be None
+        when ``results_dir`` is given.
+    results_dir : str or Path, optional
+        The results folder (default the experiment's).
+    config : ExportConfig, optional
+        Default ``ExportConfig()``.
+    overwrite : bool
+        Write again even when the exports are current.
+    progress : callable(fraction, message), optional
+
+    Returns
+    -------
+    Path
+        The exports folder; ``manifest.json`` in it lists what was written.
+
+    Raises
+    ------
+    Espi3dError
+        Missing or unreadable results (one line naming the file), a state out of range.
+    """
+    config = ExportConfig() if config is None else config
+    root = None
+    if experiment is not None and not isinstance(experiment, (str, Path)):
+        root = Path(experiment.root)
+        results_dir = results_dir if results_dir is not None else experiment.results_dir
+    elif experiment is not None and results_dir is None:
+        results_dir = experiment
+    if results_dir is None:
+        raise ValueError("run_export needs an experiment or a results folder")
+    results_dir = resolve_results_dir(Path(results_dir))
+    if root is None and results_dir.name == "results" and (results_dir.parent / "experiment.toml").is_file():
+        root = results_dir.parent
+    where = _Where(root, results_dir)
+    return _export(where, results_dir, config, overwrite=overwrite, progress=progress)
+
+
+# espi3d run checks a stage's record against these before it calls the runner.
+run_export.stage_inputs = export_inputs
+run_export.stage_outputs = export_outputs
