@@ -33,7 +33,7 @@ def read_series(xdmf):
 
 def test_every_state_and_array_matches_the_files(exported):
     results, out = exported
-    series = read_series(out / "paraview" / "results.xdmf")
+    series = read_series(out / "paraview" / "displacement.xdmf")
     with h5py.File(results / "displacement.h5") as f, h5py.File(results / "strain.h5") as g:
         np.testing.assert_array_equal(sorted(series), f["time_s"][...])
         normals = f["normals"][...].astype(np.float64)
@@ -64,9 +64,9 @@ def test_references_are_relative(exported, tmp_path):
     results, _ = exported
     moved = tmp_path / "elsewhere" / "results"
     shutil.copytree(results, moved)
-    series = read_series(moved / "exports" / "paraview" / "results.xdmf")
+    series = read_series(moved / "exports" / "paraview" / "displacement.xdmf")
     with h5py.File(moved / "displacement.h5") as f:
         assert len(series) == f["u_nm"].shape[0]
         last = series[max(series)][2]["displacement_nm"]
         np.testing.assert_array_equal(last, f["u_nm"][-1])
-    assert str(results) not in (moved / "exports" / "paraview" / "results.xdmf").read_text()
+    assert str(results) not in (moved / "exports" / "paraview" / "displacement.xdmf").read_text()

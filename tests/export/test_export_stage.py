@@ -19,7 +19,7 @@ def test_manifest_lists_every_file(exported):
     assert m["states"] == [1, 3]
     for paths in m["files"].values():
         assert paths and all(p.is_file() and out in p.parents for p in paths)
-    assert m["main"]["paraview"].name == "results.xdmf" and m["main"]["means_csv"].name == "means.csv"
+    assert m["main"]["paraview"].name == "displacement.xdmf" and m["main"]["means_csv"].name == "means.csv"
 
 
 def test_skip_when_up_to_date_and_rewrite_on_change(tmp_path):
@@ -81,12 +81,12 @@ def test_cli_prints_what_it_wrote(tmp_path, capsys):
     (exp / "experiment.toml").write_text("")
     assert run_cli(["export", str(exp), "--format", "paraview,csv", "--states", "all"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert any(ln.startswith("paraview") and ln.endswith("results.xdmf") for ln in lines)
+    assert any(ln.startswith("paraview") and ln.endswith("displacement.xdmf") for ln in lines)
     assert sum(ln.startswith("csv") for ln in lines) == 5  # means + 4 states
     assert lines[-1] == f"per-state means: {exp / 'results' / 'exports' / 'csv' / 'means.csv'}"
     assert run_cli(["export", str(exp), "--format", "paraview,csv", "--states", "all", "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
-    assert m["main"]["paraview"].endswith("results.xdmf")
+    assert m["main"]["paraview"].endswith("displacement.xdmf")
     with pytest.raises(Espi3dError, match="unknown export format"):
         run_cli(["export", str(exp), "--format", "stl"])
 

@@ -207,7 +207,7 @@ def _has(results, name: str) -> bool:
 
 
 def write_paraview(results, out_dir: Path, *, progress=None) -> list[Path]:
-    """Write the ParaView time series into ``out_dir``: ``results.xdmf`` and ``derived.h5``.
+    """Write the ParaView time series into ``out_dir``: ``displacement.xdmf`` and ``derived.h5``.
 
     Parameters
     ----------
@@ -219,12 +219,12 @@ def write_paraview(results, out_dir: Path, *, progress=None) -> list[Path]:
     Returns
     -------
     list of Path
-        ``[results.xdmf, derived.h5]``: open the first in ParaView (XDMF Reader).
+        ``[displacement.xdmf, derived.h5]``: open the first in ParaView (XDMF Reader).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     derived = write_derived(results, out_dir / "derived.h5", progress=progress)
-    xdmf = out_dir / "results.xdmf"
+    xdmf = out_dir / "displacement.xdmf"
     tree = xdmf_tree(results, xdmf, derived)
     text = '<?xml version="1.0" ?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n' + ET.tostring(tree.getroot(), encoding="unicode") + "\n"
     atomic_write_text(xdmf, text)

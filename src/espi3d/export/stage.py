@@ -4,7 +4,7 @@
 and writes, for each format asked for (default all):
 
 ========== ==================================================================================
-paraview   ``paraview/results.xdmf`` (+ ``derived.h5``): time series over the HDF5 files
+paraview   ``paraview/displacement.xdmf`` (+ ``derived.h5``): time series over the HDF5 files
 matlab     ``matlab/<experiment>.mat`` (v5, or v7.3 when large): MATLAB's axis order, ``README``
 csv        ``csv/means.csv`` (per-state means, Fig. 9) and ``csv/state_NNN.csv`` per exported state
 fe         ``fe/shell.inp`` (Abaqus), ``fe/shell.msh`` (Gmsh), nodal tables and ``*BOUNDARY`` includes
