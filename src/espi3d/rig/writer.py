@@ -94,9 +94,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     cams = make_cameras(cfg, spec)
     angles = table_angles_deg(cfg)
     time_s, iop = schedule(cfg)
-    S = len(time_s)
-    P = len(angles)
-    total = len(cams) * (P + S) + 2
+    total = len(cams) * (len(angles) + len(time_s)) + 2
     done = 0
 
     def tick(msg):
@@ -105,7 +103,17 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
         if progress:
             progress(done / total, msg)
 
-    # Every marker must be in every camera's view at the measuring position (GCP detection).
+    _check_markers_in_view(cams, spec)
+    write_experiment(out, experiment_spec(cfg, spec, cams))
+    _write_multiview(out, cfg, spec, cams, angles, tick)
+    _write_espi(out, cfg, spec, cams, iop, tick)
+    _write_truth(out, cfg, spec, cams, angles, time_s, iop, tick)
+    log.info("simulated %s experiment in %s (%.1f s)", cfg.specimen, out, time.perf_counter() - t0)
+    return out
+
+
+def _check_markers_in_view(cams, spec) -> None:
+    """Every marker must be in every camera's view at the measuring position (GCP detection)."""
     for cam in cams:
         xy, z = cam.project(np.stack(list(spec.markers_mm.values())))
         r_px = spec.marker_radius_mm * cam.intrinsics["fx"] / np.median(z)
@@ -113,9 +121,9 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
             raise Espi3dError(f"{cam.name}: a marker falls outside the image at the measuring position; "
                               "increase distance_mm")
 
-    write_experiment(out, experiment_spec(cfg, spec, cams))
 
-    # --- multi-view images -----------------------------------------------------------------
+def _write_multiview(out: Path, cfg: RigConfig, spec, cams, angles, tick) -> None:
+    """The rotary-table sequence: ``multiview/<camera>/<position>.png``."""
     import cv2
 
     for k, cam in enumerate(cams):
@@ -134,12 +142,16 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
             with atomic_path(path, suffix=".png") as tmp:
                 if not cv2.imwrite(str(tmp), img):
                     raise Espi3dError("could not write image", path)
-            tick(f"multiview {cam.name} {j + 1}/{P}")
+            tick(f"multiview {cam.name} {j + 1}/{len(angles)}")
         del rays
 
-    # --- ESPI frames -----------------------------------------------------------------------
+
+def _write_espi(out: Path, cfg: RigConfig, spec, cams, iop, tick) -> None:
+    """The speckle frames: ``espi/<camera>.h5`` (S, N, H, W) uint8, or one PNG per frame."""
+    import cv2
     import h5py
 
+    S = len(iop)
     espi_dir = out / "espi"
     espi_dir.mkdir(exist_ok=True)
     for k, cam in enumerate(cams):
@@ -167,7 +179,11 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
                 tick(f"espi {cam.name} state {s + 1}/{S}")
         del gen
 
-    # --- ground truth ----------------------------------------------------------------------
+
+def _write_truth(out: Path, cfg: RigConfig, spec, cams, angles, time_s, iop, tick) -> None:
+    """``truth/``: cameras, surface mesh, the displacement field on the surface, rig.json."""
+    import h5py
+
     truth = out / "truth"
     truth.mkdir(exist_ok=True)
     save_cameras(truth / "cameras.json", cams, frame="world", pose="measuring position (table angle 0)")
@@ -175,6 +191,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     write_ply(truth / "shape.ply", v, f, normals=n)
     pts, nrm = sample_surface(spec, cfg.truth_spacing_mm)
     U = unit_field(spec, pts)
+    S = len(time_s)
     with atomic_path(truth / "displacement.h5", suffix=".h5") as tmp:
         with h5py.File(tmp, "w") as h:
             h.create_dataset("points_mm", data=pts, track_times=False)
@@ -189,7 +206,15 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
             h.attrs["config_json"] = json.dumps(cfg.to_dict())
     tick("truth displacement")
     u_end = displacement(cfg, pts, float(iop.max()), specimen=spec, unit=U)
-    rig = {
+    atomic_write_text(truth / "rig.json", json.dumps(_rig_record(cfg, spec, cams, angles, iop, u_end), indent=1))
+    tick("truth")
+
+
+def _rig_record(cfg: RigConfig, spec, cams, angles, iop, u_end) -> dict:
+    """``truth/rig.json``: everything needed to evaluate the rig's truth anywhere."""
+    aim_z = spec.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm
+    distance = float(np.linalg.norm(cams[0].center_mm - [0.0, 0.0, aim_z]))
+    return {
         "version": __version__,
         "simulator": "espi3d.rig",
         "config": cfg.to_dict(),
@@ -208,10 +233,10 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
         },
         "markers_mm": {k: v.tolist() for k, v in spec.markers_mm.items()},
         "cameras": {
-            "distance_mm": float(np.linalg.norm(cams[0].center_mm - [0.0, 0.0, spec.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm])),
-            "aim_z_mm": spec.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm,
+            "distance_mm": distance,
+            "aim_z_mm": aim_z,
             "focal_px": [c.params[0] for c in cams],
-            "mm_per_px_at_aim": float(np.linalg.norm(cams[0].center_mm - [0.0, 0.0, spec.aim_z_mm if cfg.aim_z_mm is None else cfg.aim_z_mm])) / cams[0].params[0],
+            "mm_per_px_at_aim": distance / cams[0].params[0],
         },
         "noise": {
             "image_read_noise_dn": cfg.image_read_noise_dn,
@@ -235,7 +260,3 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
             for cam in cams
         },
     }
-    atomic_write_text(truth / "rig.json", json.dumps(rig, indent=1))
-    tick("truth")
-    log.info("simulated %s experiment in %s (%.1f s)", cfg.specimen, out, time.perf_counter() - t0)
-    return out

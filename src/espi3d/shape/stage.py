@@ -249,8 +249,7 @@ def run_shape(
     timings: dict[str, float] = {}
     tmp = Path(tempfile.mkdtemp(prefix=".shape.", dir=out_dir))
     try:
-        summary = _run(exp, tmp, config, prog, timings)
-        cameras = summary.pop("_cameras")
+        summary, cameras = _run(exp, tmp, config, prog, timings)
         summary["seconds"] = {**timings, "total": time.perf_counter() - t_start}
         atomic_write_text(tmp / "summary.json", json.dumps(summary, indent=2))
         # Publish: the shape folder first, then the cameras that go with it.
@@ -275,55 +274,52 @@ def run_shape(
     return final
 
 
-def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> dict:
-    log_path = work / "colmap.log"
-    cams = exp.camera_names
+def _images(exp: Experiment) -> tuple[list[SfmImage], dict[str, Path]]:
+    """Every multi-view image as an :class:`SfmImage` named ``<camera>/<file>``, and its path."""
     images: list[SfmImage] = []
     paths: dict[str, Path] = {}
-    for cam in cams:
-        files = exp.multiview_images(cam)
-        for j, p in enumerate(files):
+    for cam in exp.camera_names:
+        for j, p in enumerate(exp.multiview_images(cam)):
             name = f"{cam}/{p.name}"
             images.append(SfmImage(name, cam, j))
             paths[name] = p
-    n_pos = {cam: sum(1 for im in images if im.camera == cam) for cam in cams}
+    n_pos = {cam: sum(1 for im in images if im.camera == cam) for cam in exp.camera_names}
     if min(n_pos.values()) < 3:
         raise StageError(f"each camera needs at least 3 multi-view images, got {n_pos}", exp.root / "multiview")
-    image_root = exp.root / "multiview"
-    closed = _closed_ring(exp.table_angles_deg)
+    return images, paths
 
-    # --- structure from motion ---
-    t0 = time.perf_counter()
-    rec, sfm_info = run_sfm(
-        image_root,
-        images,
-        work / "sfm",
-        config.sfm,
-        closed_ring=closed,
-        log_path=log_path,
-        progress=lambda f, m: prog(0.45 * f, m),
-    )
-    timings["sfm"] = time.perf_counter() - t0
-    for cam in cams:
-        if not any(im.camera == cam and rec.find_image_with_name(im.name) is not None for im in images):
-            raise StageError(f"no image of camera {cam} was registered", image_root / cam)
 
-    # --- ground control points ---
-    t0 = time.perf_counter()
-    prog(0.45, "markers")
+def _grey(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise StageError("unreadable image", path)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        img = (img / 257.0).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
+    return img
+
+
+def _rms(v) -> float | None:
+    return float(np.sqrt(np.mean(np.square(v)))) if len(v) else None
+
+
+@dataclass
+class _Gcp:
+    """The ground control points found and the similarity (Eq. 4) they give."""
+
+    markers: list[dict]
+    assignment: dict[str, int]
+    S: object
+    rms_mm: float
+    last: dict[str, str]
+
+
+def _find_gcps(exp: Experiment, rec, images, grey_images, config: ShapeConfig, image_root: Path) -> _Gcp:
+    """Detect the markers in every image, locate them in 3D and match them to experiment.toml's."""
+    cams = exp.camera_names
     rcams = colmap_to_cameras(rec)
-    detections = {}
-    grey_images: dict[str, np.ndarray] = {}
-    for im in images:
-        img = cv2.imread(str(paths[im.name]), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise StageError("unreadable image", paths[im.name])
-        if img.ndim == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        if img.dtype != np.uint8:
-            img = (img / 257.0).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
-        grey_images[im.name] = img
-        detections[im.name] = detect_markers(img, config.markers)
+    detections = {im.name: detect_markers(grey_images[im.name], config.markers) for im in images}
     markers = locate_markers(detections, rcams, min_views=config.min_marker_views, match_px=config.marker_match_px)
     if len(markers) < min(3, len(exp.gcp_mm)):
         n_det = sum(len(d) for d in detections.values())
@@ -344,38 +340,47 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> dic
         nearest_to_first_camera=config.marker_nearest_first_camera,
         camera_centers=np.array([c.center_mm for c in rcams.values()]),
     )
-    missing = sorted(set(exp.gcp_mm) - set(assignment))
-    rec.transform(_sim3d(S))
-    wcams = colmap_to_cameras(rec)
-    residuals = {}
-    for mid, k in assignment.items():
-        residuals[mid] = float(np.linalg.norm(S.apply(markers[k]["point"][None])[0] - exp.gcp_mm[mid]))
-    # Reprojection of the world GCPs (experiment.toml) in every image they were found in.
+    return _Gcp(markers, assignment, S, rms_mm, last)
+
+
+def _gcp_summary(exp: Experiment, gcp: _Gcp, wcams: dict[str, Camera], config: ShapeConfig) -> dict:
+    """Residuals (mm) and reprojection (px) of the world GCPs in every image they were found in."""
+    cams = exp.camera_names
+    residuals = {mid: float(np.linalg.norm(gcp.S.apply(gcp.markers[k]["point"][None])[0] - exp.gcp_mm[mid]))
+                 for mid, k in gcp.assignment.items()}
     per_cam: dict[str, list[float]] = {c: [] for c in cams}
     per_cam_meas: dict[str, list[float]] = {c: [] for c in cams}
-    for mid, k in assignment.items():
-        for name, xy in zip(markers[k]["images"], markers[k]["xy"]):
+    for mid, k in gcp.assignment.items():
+        for name, xy in zip(gcp.markers[k]["images"], gcp.markers[k]["xy"]):
             q, _ = wcams[name].project(exp.gcp_mm[mid][None])
             e = float(np.linalg.norm(q[0] - xy))
             cam = name.split("/")[0]
             per_cam[cam].append(e)
-            if name == last[cam]:
+            if name == gcp.last[cam]:
                 per_cam_meas[cam].append(e)
-    rms = lambda v: float(np.sqrt(np.mean(np.square(v)))) if len(v) else None  # noqa: E731
     all_err = [e for v in per_cam.values() for e in v]
-    timings["gcp"] = time.perf_counter() - t0
+    return {
+        "similarity_world_from_reconstruction": gcp.S.to_dict(),
+        "rms_residual_mm": gcp.rms_mm,
+        "residuals_mm": residuals,
+        "missing_markers": sorted(set(exp.gcp_mm) - set(gcp.assignment)),
+        "views": {mid: len(gcp.markers[k]["images"]) for mid, k in gcp.assignment.items()},
+        "reprojection_px": _rms(all_err),
+        "reprojection_px_per_camera": {c: _rms(v) for c, v in per_cam.items()},
+        "reprojection_px_measuring": _rms([e for v in per_cam_meas.values() for e in v]),
+        "reprojection_px_measuring_per_camera": {c: _rms(v) for c, v in per_cam_meas.items()},
+        "identity": "layout match" if config.marker_nearest_first_camera is None
+        else f"nearest to first camera = {config.marker_nearest_first_camera}",
+    }
 
-    # --- dense cloud ---
-    t0 = time.perf_counter()
-    prog(0.5, "dense stereo")
-    reg = [im.name for im in images if im.name in wcams]
-    views = [DenseView(n, wcams[n], grey_images[n]) for n in reg]
+
+def _sparse_tracks(rec, reg: list[str]):
+    """Per registered image the ids of its 3D points, the shared-point counts of image pairs, the points."""
     idx_of = {n: i for i, n in enumerate(reg)}
     tracks: dict[int, set] = {}
     pts3d = {}
     for pid, p in rec.points3D.items():
-        ims = {idx_of[rec.image(el.image_id).name] for el in p.track.elements}
-        tracks[pid] = ims
+        tracks[pid] = {idx_of[rec.image(el.image_id).name] for el in p.track.elements}
         pts3d[pid] = p.xyz
     shared = np.zeros((len(reg), len(reg)), np.int64)
     per_image: list[list[int]] = [[] for _ in reg]
@@ -387,6 +392,14 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> dic
             for b in li[ia + 1 :]:
                 shared[a, b] += 1
                 shared[b, a] += 1
+    return per_image, shared, pts3d
+
+
+def _dense(exp: Experiment, rec, images, wcams, grey_images, config: ShapeConfig, prog, image_root) -> tuple[dict, list]:
+    """Dense stereo over the selected pairs of registered images, fused into one cloud (world frame)."""
+    reg = [im.name for im in images if im.name in wcams]
+    views = [DenseView(n, wcams[n], grey_images[n]) for n in reg]
+    per_image, shared, pts3d = _sparse_tracks(rec, reg)
     plate_z = float(np.mean([v[2] for v in exp.gcp_mm.values()]))
     gcp_xy = np.array([v[:2] for v in exp.gcp_mm.values()])
     roi_r = config.roi_radius_mm or float(np.max(np.linalg.norm(gcp_xy, axis=1)))
@@ -394,7 +407,8 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> dic
     target = np.median(sparse_xyz[sparse_xyz[:, 2] > plate_z + config.plate_margin_mm], axis=0) if len(sparse_xyz) else None
     centers = np.array([v.camera.center_mm for v in views])
     axes = np.array([v.camera.optical_axis for v in views])
-    pairs = select_pairs(centers, axes, shared, config.dense.min_angle_deg, config.dense.max_angle_deg, config.dense.max_pairs, target)
+    pairs = select_pairs(centers, axes, shared, config.dense.min_angle_deg, config.dense.max_angle_deg,
+                         config.dense.max_pairs, target)
 
     def shared_points(i, j):
         s = set(per_image[i]) & set(per_image[j])
@@ -404,63 +418,71 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> dic
         return (p[:, 2] > plate_z + config.plate_margin_mm) & (np.hypot(p[:, 0], p[:, 1]) < roi_r)
 
     cloud = dense_cloud(views, pairs, shared_points, config.dense, keep=keep, progress=lambda f, m: prog(0.5 + 0.35 * f, m))
-    timings["dense"] = time.perf_counter() - t0
     if len(cloud["points"]) < 100:
-        raise StageError(
-            f"the dense stage gave {len(cloud['points'])} points from {len(pairs)} pairs: too little texture "
-            "or too wide a baseline between the table positions",
-            image_root,
-        )
+        raise StageError(f"the dense stage gave {len(cloud['points'])} points from {len(pairs)} pairs: too little "
+                         "texture or too wide a baseline between the table positions", image_root)
+    return cloud, pairs
+
+
+def _measuring_cameras(exp: Experiment, wcams: dict[str, Camera], last: dict[str, str], image_root) -> dict[str, Camera]:
+    """Each ESPI camera at its measuring position (its last multi-view image), named as the camera."""
+    meas = {}
+    for cam in exp.camera_names:
+        if last[cam] not in wcams:
+            raise StageError(f"the measuring image of camera {cam} ({last[cam]}) was not registered", image_root / cam)
+        meas[cam] = dataclasses.replace(wcams[last[cam]], name=cam)
+    return meas
+
+
+def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> tuple[dict, dict[str, Camera]]:
+    """SfM, GCPs (Eq. 4), dense cloud and Poisson mesh into ``work``; (summary, measuring cameras)."""
+    images, paths = _images(exp)
+    image_root = exp.root / "multiview"
+    t0 = time.perf_counter()
+    rec, sfm_info = run_sfm(image_root, images, work / "sfm", config.sfm, closed_ring=_closed_ring(exp.table_angles_deg),
+                            log_path=work / "colmap.log", progress=lambda f, m: prog(0.45 * f, m))
+    timings["sfm"] = time.perf_counter() - t0
+    for cam in exp.camera_names:
+        if not any(im.camera == cam and rec.find_image_with_name(im.name) is not None for im in images):
+            raise StageError(f"no image of camera {cam} was registered", image_root / cam)
+
+    t0 = time.perf_counter()
+    prog(0.45, "markers")
+    grey_images = {im.name: _grey(paths[im.name]) for im in images}
+    gcp = _find_gcps(exp, rec, images, grey_images, config, image_root)
+    rec.transform(_sim3d(gcp.S))
+    wcams = colmap_to_cameras(rec)
+    gcp_info = _gcp_summary(exp, gcp, wcams, config)
+    timings["gcp"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    prog(0.5, "dense stereo")
+    cloud, pairs = _dense(exp, rec, images, wcams, grey_images, config, prog, image_root)
+    timings["dense"] = time.perf_counter() - t0
     write_ply(work / "points.ply", cloud["points"], normals=cloud["normals"], grey=cloud["grey"])
 
-    # --- surface ---
     t0 = time.perf_counter()
     prog(0.85, "Poisson surface")
     mesh = poisson_mesh(cloud["points"], cloud["normals"], cloud["grey"], config.mesh, work_dir=work)
     write_ply(work / "mesh.ply", mesh["vertices"], mesh["faces"], normals=mesh["normals"], grey=mesh["grey"])
     timings["mesh"] = time.perf_counter() - t0
 
-    # --- COLMAP model (world frame) and the measuring cameras ---
-    model_dir = work / "colmap"
-    model_dir.mkdir()
-    rec.write(str(model_dir))
+    (work / "colmap").mkdir()
+    rec.write(str(work / "colmap"))
     shutil.rmtree(work / "sfm", ignore_errors=True)
-    meas = {}
-    for cam in cams:
-        if last[cam] not in wcams:
-            raise StageError(f"the measuring image of camera {cam} ({last[cam]}) was not registered", image_root / cam)
-        c = wcams[last[cam]]
-        meas[cam] = Camera(cam, c.model, c.width, c.height, c.params, c.rotation, c.translation_mm)
-    intr = {}
-    for cam in cams:
-        c = meas[cam]
-        intr[cam] = {"model": c.model, "params": list(c.params)}
-    return {
-        "_cameras": meas,
+    meas = _measuring_cameras(exp, wcams, gcp.last, image_root)
+    summary = {
         "config": config.to_dict(),
         "sfm": sfm_info,
         "camera_model": config.sfm.camera_model,
-        "intrinsics": intr,
-        "gcp": {
-            "similarity_world_from_reconstruction": S.to_dict(),
-            "rms_residual_mm": rms_mm,
-            "residuals_mm": residuals,
-            "missing_markers": missing,
-            "views": {mid: len(markers[k]["images"]) for mid, k in assignment.items()},
-            "reprojection_px": rms(all_err),
-            "reprojection_px_per_camera": {c: rms(v) for c, v in per_cam.items()},
-            "reprojection_px_measuring": rms([e for v in per_cam_meas.values() for e in v]),
-            "reprojection_px_measuring_per_camera": {c: rms(v) for c, v in per_cam_meas.items()},
-            "identity": "layout match" if config.marker_nearest_first_camera is None else f"nearest to first camera = {config.marker_nearest_first_camera}",
-        },
-        "dense": {
-            "n_points": int(len(cloud["points"])),
-            "pairs": len(pairs),
-            "pairs_used": int(cloud["pairs_used"]),
-            "raw_points": int(cloud["raw_points"]),
-        },
-        "mesh": {"n_vertices": int(len(mesh["vertices"])), "n_faces": int(len(mesh["faces"])), "poisson_depth": int(mesh["depth"])},
+        "intrinsics": {cam: {"model": c.model, "params": list(c.params)} for cam, c in meas.items()},
+        "gcp": gcp_info,
+        "dense": {"n_points": int(len(cloud["points"])), "pairs": len(pairs), "pairs_used": int(cloud["pairs_used"]),
+                  "raw_points": int(cloud["raw_points"])},
+        "mesh": {"n_vertices": int(len(mesh["vertices"])), "n_faces": int(len(mesh["faces"])),
+                 "poisson_depth": int(mesh["depth"])},
         "registered_images": sfm_info["registered_images"],
         "total_images": sfm_info["total_images"],
-        "gcp_reprojection_px": rms(all_err),
+        "gcp_reprojection_px": gcp_info["reprojection_px"],
     }
+    return summary, meas
