@@ -81,20 +81,37 @@ log = logging.getLogger(__name__)
 class DisplacementConfig:
     """Options of the displacement stage, Eq. (2) (defaults fit the paper's rig; matching: :class:`MatchingConfig`)."""
 
-    jump_rad: float = math.pi  # neighbouring pixels differing by more are never interpolated across
-    max_condition: float = 50.0  # tuples whose sensitivity matrix has a larger condition number are rejected
-    max_chi2_per_dof: float = 25.0  # a 4-tuple whose cameras disagree more (chi2/dof vs the calibrated noise; 5 sigma for 1 dof) gets no displacement in that state
-    noise_model: str = "uniform"  # "uniform": noise_rad per camera and state; "modulation": also x median(m)/m
-    interp_noise: str = "correlated"  # "correlated" (filtered phase: bilinear keeps the noise) or "white"
-    noise_source: str = "auto"  # "auto": per-state noise scale measured by the 4-tuple residuals (else noise_rad); "phase": noise_rad only
-    min_redundant: int = 200  # "auto" calibrates a state's noise only with at least this many 4-tuples
-    local_noise_cell_mm: float = 2.0  # "auto" also inflates sigma in cells of this size whose 4-tuples disagree more (0: off)
-    coherence_cell_mm: float = 2.0  # cell size of the residual coherence test (several noise correlation lengths)
-    coherence_max: float = 0.65  # flag states whose 4-tuple residuals are spatially coherent beyond this (systematic); default sclera, 7 px phase window: correct cameras <= 0.52 (the filter's curvature bias differs between the cameras), two cameras swapped 0.87
-    residual_ratio_max: float = 3.0  # flag states whose robust RMS normalised 4-tuple residual exceeds this
-    expect_inflation: bool = True  # flag a normal displacement that falls as the pressure rises (sign error)
-    strict: bool = False  # raise instead of warning when a consistency check fails
-    chunk_bytes: int = 1 << 19  # target HDF5 chunk size of u_nm / sigma_nm (balances per-state and per-point reads)
+    jump_rad: float = math.pi
+    """Neighbouring pixels differing by more are never interpolated across."""
+    max_condition: float = 50.0
+    """Tuples whose sensitivity matrix has a larger condition number are rejected."""
+    max_chi2_per_dof: float = 25.0
+    """A 4-tuple whose cameras disagree more (chi2/dof vs the calibrated noise; 5 sigma for 1 dof) gets no
+    displacement in that state."""
+    noise_model: str = "uniform"
+    """"uniform": noise_rad per camera and state; "modulation": also x median(m)/m."""
+    interp_noise: str = "correlated"
+    """"correlated" (filtered phase: bilinear keeps the noise) or "white"."""
+    noise_source: str = "auto"
+    """"auto": per-state noise scale measured by the 4-tuple residuals (else noise_rad); "phase": noise_rad
+    only."""
+    min_redundant: int = 200
+    """"auto" calibrates a state's noise only with at least this many 4-tuples."""
+    local_noise_cell_mm: float = 2.0
+    """"auto" also inflates sigma in cells of this size whose 4-tuples disagree more (0: off)."""
+    coherence_cell_mm: float = 2.0
+    """Cell size of the residual coherence test (several noise correlation lengths)."""
+    coherence_max: float = 0.65
+    """Flag states whose 4-tuple residuals are spatially coherent beyond this (a systematic
+    inconsistency between the cameras, not noise; docs/measurements.md)."""
+    residual_ratio_max: float = 3.0
+    """Flag states whose robust RMS normalised 4-tuple residual exceeds this."""
+    expect_inflation: bool = True
+    """Flag a normal displacement that falls as the pressure rises (sign error)."""
+    strict: bool = False
+    """Raise instead of warning when a consistency check fails."""
+    chunk_bytes: int = 1 << 19
+    """Target HDF5 chunk size of u_nm / sigma_nm (balances per-state and per-point reads)."""
 
     def __post_init__(self):
         if self.noise_model not in ("uniform", "modulation"):

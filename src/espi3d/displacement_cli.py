@@ -6,19 +6,10 @@ import json
 import logging
 from pathlib import Path
 
-from .errors import StageError
+from .matching import shape_source
 from .options import add_arguments, from_args
 
 log = logging.getLogger(__name__)
-
-
-def shape_inputs(exp, results_dir: Path, shape_from: str) -> dict[str, Path]:
-    """The cameras and mesh the displacement stage reads: from the shape stage or from ``truth/``."""
-    if shape_from == "truth":
-        if exp.truth_dir is None:
-            raise StageError("--shape-from truth needs a simulated experiment with truth/", exp.root)
-        return {"cameras_json": Path(exp.truth_dir) / "cameras.json", "mesh_ply": Path(exp.truth_dir) / "shape.ply"}
-    return {}
 
 
 def _print_summary(path: Path) -> None:
@@ -49,7 +40,7 @@ def _displacement_cli(args) -> int:
 
     cfg = from_args(DisplacementConfig, args)
     exp = load_experiment(args.experiment, results_dir=args.out)
-    files = shape_inputs(exp, exp.results_dir, args.shape_from)
+    files = shape_source(exp, args.shape_from)
     with Progress(quiet=args.quiet) as prog:
         path = run_displacement(exp, exp.results_dir, cfg, overwrite=args.overwrite,
                                 progress=prog.stage("displacement"), **files)
@@ -71,7 +62,7 @@ def _match_cli(args) -> int:
 
     cfg = from_args(MatchingConfig, args)
     exp = load_experiment(args.experiment, results_dir=args.out)
-    files = shape_inputs(exp, exp.results_dir, args.shape_from)
+    files = shape_source(exp, args.shape_from)
     with Progress(quiet=args.quiet) as prog:
         path = run_matching(exp, exp.results_dir, cfg, overwrite=args.overwrite, progress=prog.stage("matching"),
                             **files)

@@ -388,6 +388,17 @@ def shape_files(results_dir: Path, cameras_json=None, mesh_ply=None, phase_dir=N
             Path(phase_dir) if phase_dir else results_dir / "phase")
 
 
+def shape_source(exp, shape_from: str = "results") -> dict[str, Path]:
+    """The cameras and mesh to match against: the shape stage's (``{}``: the defaults) or ``truth/``'s."""
+    if shape_from not in ("results", "truth"):
+        raise ValueError(f"shape_from must be 'results' or 'truth', got {shape_from!r}")
+    if shape_from == "results":
+        return {}
+    if exp.truth_dir is None:
+        raise StageError("--shape-from truth needs a simulated experiment with truth/", exp.root)
+    return {"cameras_json": Path(exp.truth_dir) / "cameras.json", "mesh_ply": Path(exp.truth_dir) / "shape.ply"}
+
+
 def matching_inputs(exp, results_dir: Path, *, cameras_json=None, mesh_ply=None, phase_dir=None) -> list[Path]:
     """experiment.toml, the cameras, the mesh and the phase files (their modulation maps)."""
     cams, mesh, phase = shape_files(results_dir, cameras_json, mesh_ply, phase_dir)

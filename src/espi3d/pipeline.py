@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from . import records
-from .errors import StageError
 from .options import ConfigError, from_mapping, to_mapping
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -209,13 +208,13 @@ class StageOutcome:
         return f"{self.stage:<13} {self.action}: {self.reason}"
 
 
-def _stage_files(spec: StageSpec, exp, results: Path, config: RunConfig) -> dict[str, Path]:
-    """Extra file arguments of a runner (the shape taken from ``truth/``)."""
-    if spec.name not in ("matching", "displacement") or config.shape_from != "truth":
+def _stage_files(spec: StageSpec, exp, config: RunConfig) -> dict[str, Path]:
+    """Extra file arguments of a runner: the shape taken from ``truth/`` for matching and displacement."""
+    if spec.name not in ("matching", "displacement"):
         return {}
-    if exp.truth_dir is None:
-        raise StageError("--shape-from truth needs a simulated experiment with truth/", exp.root)
-    return {"cameras_json": Path(exp.truth_dir) / "cameras.json", "mesh_ply": Path(exp.truth_dir) / "shape.ply"}
+    from .matching import shape_source
+
+    return shape_source(exp, config.shape_from)
 
 
 def _decide(spec: StageSpec, chk: records.Check, explicit: set[str], overwrite: bool) -> tuple[str, str]:
@@ -300,7 +299,7 @@ def _run_stage(spec, exp, results, config, explicit, overwrite, progress) -> Sta
         return StageOutcome("shape", "from truth", "cameras and mesh of truth/ (--shape-from truth)")
     runner, _ = spec.load()
     cfg = getattr(config, spec.name)
-    files = _stage_files(spec, exp, results, config)
+    files = _stage_files(spec, exp, config)
     ins = runner.stage_inputs(exp, results, **files)
     outs = runner.stage_outputs(exp, results, **files)
     chk = records.check(results, spec.name, to_mapping(cfg), inputs=ins, outputs=outs, experiment_root=exp.root)

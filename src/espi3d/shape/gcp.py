@@ -47,17 +47,28 @@ __all__ = [
 class MarkerOptions:
     """Options of the marker detector (defaults work on the paper's rig)."""
 
-    min_radius_px: float = 6.0  # smallest disk radius (px) accepted as a marker
-    max_radius_px: float = 400.0  # largest disk radius (px)
-    uniform_window_px: int = 3  # window of the local standard deviation
-    uniform_std_dn: float = 4.0  # local std (DN) below which a patch is uniform
-    min_level_dn: float = 18.0  # the disk is brighter than this (dark room, black cross)
-    max_level_dn: float = 200.0  # and darker than this (a red disk on a monochrome sensor)
-    fill_ratio: float = 0.5  # uniform quadrants cover at least this fraction of the disk
-    inner_fraction: float = 0.8  # fit the cross inside this fraction of the disk radius
-    max_line_rms_ratio: float = 0.1  # arm pixels' scatter about their lines, relative to the disk radius (thin arms)
-    search_size_px: int = 480  # longest image side of the coarse search
-    close_radii_px: tuple[int, ...] = (2, 3, 5, 8, 12, 18)  # closings tried to bridge the cross (its width varies with scale)
+    min_radius_px: float = 6.0
+    """Smallest disk radius (px) accepted as a marker."""
+    max_radius_px: float = 400.0
+    """Largest disk radius (px)."""
+    uniform_window_px: int = 3
+    """Window of the local standard deviation."""
+    uniform_std_dn: float = 4.0
+    """Local std (DN) below which a patch is uniform."""
+    min_level_dn: float = 18.0
+    """The disk is brighter than this (dark room, black cross)."""
+    max_level_dn: float = 200.0
+    """And darker than this (a red disk on a monochrome sensor)."""
+    fill_ratio: float = 0.5
+    """Uniform quadrants cover at least this fraction of the disk."""
+    inner_fraction: float = 0.8
+    """Fit the cross inside this fraction of the disk radius."""
+    max_line_rms_ratio: float = 0.1
+    """Arm pixels' scatter about their lines, relative to the disk radius (thin arms)."""
+    search_size_px: int = 480
+    """Longest image side of the coarse search."""
+    close_radii_px: tuple[int, ...] = (2, 3, 5, 8, 12, 18)
+    """Closings tried to bridge the cross (its width varies with scale)."""
 
 
 @dataclass(frozen=True)

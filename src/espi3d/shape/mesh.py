@@ -35,14 +35,22 @@ __all__ = ["MeshOptions", "poisson_mesh", "subdivide", "trim_mesh"]
 class MeshOptions:
     """Options of the surface step."""
 
-    depth: int | None = None  # octree depth of the Poisson solver (None: cells about the cloud's point spacing)
-    max_depth: int = 10  # upper bound of the automatic depth (11 took > 5 min on 3.7 M points, one core)
-    max_points: int = 800_000  # the Poisson input is thinned to this many points (the cloud keeps all)
-    trim: float | None = None  # Poisson density trim (None: depth - 3, i.e. 7 at depth 10; COLMAP's default 10 gave an empty mesh)
-    point_weight: float = 1.0  # screening weight of the points
-    trim_distance_factor: float = 3.0  # drop vertices farther than this times the cloud spacing from any point
-    subdivisions: int = 0  # midpoint subdivisions after trimming (each about quadruples the vertices)
-    num_threads: int = 1  # threads of the Poisson solver (all cores: 17x slower on a shared 2-core machine, measured)
+    depth: int | None = None
+    """Octree depth of the Poisson solver (None: cells about the cloud's point spacing)."""
+    max_depth: int = 10
+    """Upper bound of the automatic depth (11 took > 5 min on 3.7 M points, one core)."""
+    max_points: int = 800_000
+    """The Poisson input is thinned to this many points (the cloud keeps all)."""
+    trim: float | None = None
+    """Poisson density trim (None: depth - 3, i.e. 7 at depth 10; COLMAP's default 10 gave an empty mesh)."""
+    point_weight: float = 1.0
+    """Screening weight of the points."""
+    trim_distance_factor: float = 3.0
+    """Drop vertices farther than this times the cloud spacing from any point."""
+    subdivisions: int = 0
+    """Midpoint subdivisions after trimming (each about quadruples the vertices)."""
+    num_threads: int = 1
+    """Threads of the Poisson solver (all cores: 17x slower on a shared 2-core machine, measured)."""
 
 
 def trim_mesh(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

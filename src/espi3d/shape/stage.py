@@ -42,15 +42,24 @@ __all__ = ["ShapeConfig", "run_shape", "colmap_to_cameras", "locate_markers"]
 class ShapeConfig:
     """Options of the shape stage (defaults work on the paper's rig)."""
 
-    sfm: SfmOptions = field(default_factory=SfmOptions)  # structure from motion
-    markers: MarkerOptions = field(default_factory=MarkerOptions)  # marker detection
-    dense: DenseOptions = field(default_factory=DenseOptions)  # dense stereo and fusion
-    mesh: MeshOptions = field(default_factory=MeshOptions)  # Poisson surface
-    min_marker_views: int = 3  # images a marker must be detected in to count
-    marker_match_px: float = 2.0  # reprojection distance (px) that ties a detection to a marker
-    marker_nearest_first_camera: str | None = None  # symmetric layouts only: id of the marker nearest the first camera
-    plate_margin_mm: float = 0.5  # dense points closer than this to the marker plane (the plate) are dropped
-    roi_radius_mm: float | None = None  # keep dense points within this distance of the table axis (None: the markers' radius)
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    """Structure from motion."""
+    markers: MarkerOptions = field(default_factory=MarkerOptions)
+    """Marker detection."""
+    dense: DenseOptions = field(default_factory=DenseOptions)
+    """Dense stereo and fusion."""
+    mesh: MeshOptions = field(default_factory=MeshOptions)
+    """Poisson surface."""
+    min_marker_views: int = 3
+    """Images a marker must be detected in to count."""
+    marker_match_px: float = 2.0
+    """Reprojection distance (px) that ties a detection to a marker."""
+    marker_nearest_first_camera: str | None = None
+    """Symmetric layouts only: id of the marker nearest the first camera."""
+    plate_margin_mm: float = 0.5
+    """Dense points closer than this to the marker plane (the plate) are dropped."""
+    roi_radius_mm: float | None = None
+    """Keep dense points within this distance of the table axis (None: the markers' radius)."""
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -129,37 +138,7 @@ def locate_markers(
     markers = []
     rng = np.random.default_rng(0)
     while True:
-        free = np.nonzero(~used)[0]
-        a, b = np.meshgrid(free, free, indexing="ij")
-        sel = (a < b) & (img_id[a] != img_id[b])
-        a, b = a[sel], b[sel]
-        cosang = np.abs(np.sum(D[a] * D[b], axis=1))
-        ok = cosang < np.cos(np.radians(2.0))  # enough parallax to triangulate
-        a, b = a[ok], b[ok]
-        if len(a) == 0:
-            break
-        if len(a) > 4000:
-            k = rng.choice(len(a), 4000, replace=False)
-            a, b = a[k], b[k]
-        # Midpoints of the two rays.
-        w0 = C[a] - C[b]
-        bb = np.sum(D[a] * D[b], axis=1)
-        dd = np.sum(D[a] * w0, axis=1)
-        ee = np.sum(D[b] * w0, axis=1)
-        den = 1 - bb * bb
-        sa = (bb * ee - dd) / den
-        sb = (ee - bb * dd) / den
-        X = 0.5 * (C[a] + sa[:, None] * D[a] + C[b] + sb[:, None] * D[b])
-        best = None
-        for k0 in range(0, len(X), 500):
-            err = reproj(X[k0 : k0 + 500])
-            err[:, used] = np.inf
-            inl = err < match_px
-            # support = number of distinct images with an inlier
-            sup = np.array([len(np.unique(img_id[row])) for row in inl])
-            kbest = int(np.argmax(sup))
-            if best is None or sup[kbest] > best[0]:
-                best = (int(sup[kbest]), X[k0 + kbest])
+        best = _best_candidate(C, D, img_id, used, reproj, match_px, rng)
         if best is None or best[0] < min_views:
             break
         err = reproj(best[1][None])[0]
@@ -178,6 +157,46 @@ def locate_markers(
             {"point": Xr, "images": [names[k] for k in idx], "xy": xy[idx], "rms_px": float(np.sqrt(np.mean(res**2)))}
         )
     return markers
+
+
+def _best_candidate(C, D, img_id, used, reproj, match_px: float, rng) -> tuple[int, np.ndarray] | None:
+    """(support, point) of the ray-pair midpoint that the most other images' detections reproject onto.
+
+    ``C``, ``D``: per detection its camera centre and unit ray; pairs of free detections of two
+    images with at least 2 deg of parallax are triangulated (4000 pairs at most, drawn by ``rng``).
+    """
+    free = np.nonzero(~used)[0]
+    a, b = np.meshgrid(free, free, indexing="ij")
+    sel = (a < b) & (img_id[a] != img_id[b])
+    a, b = a[sel], b[sel]
+    cosang = np.abs(np.sum(D[a] * D[b], axis=1))
+    ok = cosang < np.cos(np.radians(2.0))  # enough parallax to triangulate
+    a, b = a[ok], b[ok]
+    if len(a) == 0:
+        return None
+    if len(a) > 4000:
+        k = rng.choice(len(a), 4000, replace=False)
+        a, b = a[k], b[k]
+    # Midpoints of the two rays.
+    w0 = C[a] - C[b]
+    bb = np.sum(D[a] * D[b], axis=1)
+    dd = np.sum(D[a] * w0, axis=1)
+    ee = np.sum(D[b] * w0, axis=1)
+    den = 1 - bb * bb
+    sa = (bb * ee - dd) / den
+    sb = (ee - bb * dd) / den
+    X = 0.5 * (C[a] + sa[:, None] * D[a] + C[b] + sb[:, None] * D[b])
+    best = None
+    for k0 in range(0, len(X), 500):
+        err = reproj(X[k0 : k0 + 500])
+        err[:, used] = np.inf
+        inl = err < match_px
+        # support = number of distinct images with an inlier
+        sup = np.array([len(np.unique(img_id[row])) for row in inl])
+        kbest = int(np.argmax(sup))
+        if best is None or sup[kbest] > best[0]:
+            best = (int(sup[kbest]), X[k0 + kbest])
+    return best
 
 
 def _closed_ring(angles: np.ndarray | None) -> bool:
