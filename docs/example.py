@@ -61,8 +61,10 @@ def main(experiment: str) -> dict:
             e_max = last.strain["principal"][:, 0]
             print(f"median max principal strain at the last state: {np.nanmedian(e_max):.2e}")
 
-    # 6. Files for other programs: results/exports/ (docs/exports.md).
-    out = run_export(experiment, config=ExportConfig(formats=("paraview", "csv")))
+    # 6. Files for other programs: results/exports/ (docs/exports.md). espi3d demo has already
+    #    written them with these (default) options, so this finds them current and keeps them;
+    #    ExportConfig(formats=("paraview", "csv"), states="all") would choose others.
+    out = run_export(experiment, config=ExportConfig())
     manifest = read_manifest(out)
     print(f"open in ParaView: {manifest['main']['paraview']}")
     print(f"per-state means:  {manifest['main']['means_csv']}")
