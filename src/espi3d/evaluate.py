@@ -40,6 +40,7 @@ where a mesh happens to be denser (a truth mesh sampled finer at the pole made a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from pathlib import Path
@@ -143,14 +144,47 @@ def _over_surface(truth_points: np.ndarray, truth_normals: np.ndarray, points: n
     return ~(rim[nearest] & ((past > edge_tol * spacing) | (dist > spacing)))
 
 
-def _truth_at(exp, points: np.ndarray, n_states: int, edge_tol: float = 0.5):
+@contextlib.contextmanager
+def _open_h5(path: Path, datasets: tuple[str, ...], *, complete: bool = False):
+    """An HDF5 input, open for reading; a truncated, damaged or incomplete file is a one-line StageError."""
     import h5py
 
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise StageError(f"unreadable or truncated HDF5 file ({' '.join(str(exc).split())})", path) from None
+    try:
+        missing = [d for d in datasets if not isinstance(f.get(d), h5py.Dataset)]
+        if missing:
+            raise StageError(f"incomplete: no dataset {', '.join(missing)}", path)
+        if complete and f.attrs.get("complete") != 1:
+            raise StageError("incomplete (not marked complete: the stage writing it did not finish; rerun it)", path)
+        yield f
+    except (OSError, RuntimeError, KeyError) as exc:  # h5py's errors on damaged metadata or data
+        raise StageError(f"damaged HDF5 file ({' '.join(str(exc).split())})", path) from None
+    finally:
+        f.close()
+
+
+def _check_rig_json(rig_json: Path) -> None:
+    """A rig.json that is there must be usable: falling back to the sampled truth would change the figures."""
+    from .rig.loading import _as_config
+
+    try:
+        _as_config(rig_json)
+    except Exception as exc:  # JSON syntax, encoding, missing or ill-typed keys
+        raise StageError(
+            f"cannot rebuild the rig from it ({' '.join(str(exc).split())}); damaged or from another "
+            "espi3d: remove it to evaluate against truth/displacement.h5 alone", rig_json
+        ) from None
+
+
+def _truth_at(exp, points: np.ndarray, n_states: int, edge_tol: float = 0.5):
     tdir = exp.truth_dir
     if tdir is None or not (Path(tdir) / "displacement.h5").is_file():
         raise StageError("no truth/displacement.h5: evaluate needs a simulated experiment", exp.root)
     tpath = Path(tdir) / "displacement.h5"
-    with h5py.File(tpath, "r") as f:
+    with _open_h5(tpath, ("points_mm", "normals", "u_nm")) as f:
         tp = f["points_mm"][...]
         tn = f["normals"][...]
         if f["u_nm"].shape[0] != n_states:
@@ -163,14 +197,11 @@ def _truth_at(exp, points: np.ndarray, n_states: int, edge_tol: float = 0.5):
         method = None
         u = None
         if rig_json.is_file():
-            try:
-                from .rig import true_displacement
+            _check_rig_json(rig_json)
+            from .rig import true_displacement
 
-                u = np.asarray(true_displacement(rig_json, points, np.arange(n_states)), dtype=np.float64)
-                method = "espi3d.rig.true_displacement"
-            except Exception as exc:  # an older rig.json: fall back to the sampled truth
-                log.warning("rig.true_displacement failed (%s); interpolating truth/displacement.h5", exc)
-                u = None
+            u = np.asarray(true_displacement(rig_json, points, np.arange(n_states)), dtype=np.float64)
+            method = "espi3d.rig.true_displacement"
         if u is None:
             u, normals, dist = interpolate_truth(tp, tn, f["u_nm"][...].astype(np.float64), points)
             method = "local linear fit on truth/displacement.h5"
@@ -208,13 +239,11 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
     dict
         The figures defined in the module docstring (JSON-serialisable).
     """
-    import h5py
-
     results_dir = Path(results_dir) if results_dir else Path(exp.results_dir)
     path = results_dir / "displacement.h5"
     if not path.is_file():
         raise StageError("no displacement.h5 (run espi3d displacement first)", path)
-    with h5py.File(path, "r") as f:
+    with _open_h5(path, ("points_mm", "u_nm", "sigma_nm", "tuple_size"), complete=True) as f:
         pts = f["points_mm"][...]
         u = f["u_nm"][...].astype(np.float64)
         sg = f["sigma_nm"][...].astype(np.float64)
