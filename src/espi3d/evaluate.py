@@ -156,7 +156,7 @@ def _open_h5(path: Path, datasets: tuple[str, ...], *, complete: bool = False):
     try:
         missing = [d for d in datasets if not isinstance(f.get(d), h5py.Dataset)]
         if missing:
-            raise StageError(f"incomplete: no dataset {', '.join(missing)}", path)
+            raise StageError(f"incomplete or damaged: no readable dataset {', '.join(missing)}", path)
         if complete and f.attrs.get("complete") != 1:
             raise StageError("incomplete (not marked complete: the stage writing it did not finish; rerun it)", path)
         yield f
