@@ -19,12 +19,13 @@ import cv2  # noqa: F401, I001
 
 from . import __version__, experiment_cli, displacement_cli, pipeline_cli
 from .errors import Espi3dError
+from .export import cli as export_cli
 from .phase import cli as phase_cli
 from .rig import cli as rig_cli
 from .shape import cli as shape_cli
 
 # In the order of the pipeline.
-COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, displacement_cli, pipeline_cli)
+COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, displacement_cli, export_cli, pipeline_cli)
 
 
 def _common() -> argparse.ArgumentParser:

@@ -112,7 +112,12 @@ def _parse_scalar(tp, optional: bool):
             except ValueError:
                 raise argparse.ArgumentTypeError(f"expected {tp.__name__}, got {text!r}") from None
         if typing.get_origin(tp) is tuple:
-            return tuple(float(x) for x in text.split(","))
+            args = typing.get_args(tp)
+            conv = args[0] if args and args[0] is not Ellipsis else float
+            try:
+                return tuple(conv(x.strip()) for x in text.split(",") if x.strip())
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"expected {conv.__name__} values separated by commas, got {text!r}") from None
         return text
 
     parse.__name__ = getattr(tp, "__name__", "value")
@@ -127,12 +132,15 @@ def _dest(prefix: str, name: str) -> str:
     return "cfg:" + (prefix + "." if prefix else "") + name
 
 
-def add_arguments(parser: argparse.ArgumentParser, cls, *, prefix: str = "", exclude=(), title=None) -> None:
+def add_arguments(parser: argparse.ArgumentParser, cls, *, prefix: str = "", exclude=(), title=None,
+                  aliases: Mapping[str, tuple[str, ...]] | None = None) -> None:
     """Add one flag per field of the dataclass ``cls`` (recursing into nested option dataclasses).
 
     Flags default to "not given" (``argparse.SUPPRESS``), so that :func:`from_args` changes only
-    what was typed; the help text shows the field's default.
+    what was typed; the help text shows the field's default. ``aliases`` maps a field name to
+    further flags for it (a shorter name a command has always had, e.g. ``--format``).
     """
+    aliases = aliases or {}
     defaults = cls()
     hints = _hints(cls)
     docs = field_docs(cls)
@@ -149,13 +157,14 @@ def add_arguments(parser: argparse.ArgumentParser, cls, *, prefix: str = "", exc
         text = docs.get(f.name, "") or f.name
         text = text.replace("%", "%%")
         kw: dict[str, Any] = dict(dest=_dest(prefix, f.name), default=argparse.SUPPRESS)
+        flags = [_flag(prefix, f.name), *aliases.get(f.name, ())]
         if tp is bool and not optional:
-            group.add_argument(_flag(prefix, f.name), action=argparse.BooleanOptionalAction,
+            group.add_argument(*flags, action=argparse.BooleanOptionalAction,
                                help=f"{text} (default: {'yes' if value else 'no'})", **kw)
             continue
-        metavar = {int: "N", float: "X", str: "TEXT"}.get(tp, "VALUE")
-        shown = "none" if value is None else value
-        group.add_argument(_flag(prefix, f.name), type=_parse_scalar(tp, optional), metavar=metavar,
+        metavar = {int: "N", float: "X", str: "TEXT"}.get(tp, "A,B,..." if typing.get_origin(tp) is tuple else "VALUE")
+        shown = "none" if value is None else ",".join(map(str, value)) if isinstance(value, tuple) else value
+        group.add_argument(*flags, type=_parse_scalar(tp, optional), metavar=metavar,
                            help=f"{text} (default: {shown})", **kw)
 
 

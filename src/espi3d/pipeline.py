@@ -87,12 +87,12 @@ def stage_specs() -> tuple[StageSpec, ...]:
     return tuple(out)
 
 
-def _default(stage: str):
+def _default(stage: str, **changes):
     def make():
         for s in _SPECS:
             if s.name == stage:
                 try:
-                    return s.load()[1]()
+                    return s.load()[1](**changes)
                 except ImportError:
                     return None
         raise KeyError(stage)
@@ -114,8 +114,9 @@ class RunConfig:
     """Displacement, Eq. (2) (:class:`espi3d.displacement.DisplacementConfig`)."""
     strain: StrainConfig | None = field(default_factory=_default("strain"))
     """Strain stage (:class:`espi3d.strain.stage.StrainConfig`)."""
-    export: ExportConfig | None = field(default_factory=_default("export"))
-    """Exports (:class:`espi3d.export.stage.ExportConfig`)."""
+    export: ExportConfig | None = field(default_factory=_default("export", formats=("paraview", "csv")))
+    """Exports (:class:`espi3d.export.stage.ExportConfig`). ``run`` writes what a lab opens first, the
+    ParaView series and the CSV tables; ``espi3d export`` (or ``[export] formats``) adds the rest."""
     report: ReportConfig | None = field(default_factory=_default("report"))
     """Report (:class:`espi3d.report.stage.ReportConfig`)."""
     shape_from: str = "results"
@@ -140,10 +141,11 @@ def _flat_keys(d: Mapping[str, Any], prefix: str = "") -> set[str]:
     return keys
 
 
-def _non_default_keys(cfg) -> set[str]:
-    if cfg is None:
+def _non_default_keys(cfg, default) -> set[str]:
+    """The options of ``cfg`` that differ from run's default for the stage."""
+    if cfg is None or default is None:
         return set()
-    return {k for k, *_ in records._diff(to_mapping(type(cfg)()), to_mapping(cfg))}
+    return {k for k, *_ in records._diff(to_mapping(default), to_mapping(cfg))}
 
 
 def load_run_config(tables: Mapping[str, Any] | None = None, *, source: str = "run.toml",
@@ -303,7 +305,7 @@ def _run_stage(spec, exp, results, config, explicit, overwrite, progress) -> Sta
     ins = runner.stage_inputs(exp, results, **files)
     outs = runner.stage_outputs(exp, results, **files)
     chk = records.check(results, spec.name, to_mapping(cfg), inputs=ins, outputs=outs, experiment_root=exp.root)
-    asked = set(explicit[spec.name]) if explicit is not None and spec.name in explicit else _non_default_keys(cfg)
+    asked = set(explicit[spec.name]) if explicit is not None and spec.name in explicit else _non_default_keys(cfg, getattr(RunConfig(), spec.name))
     action, reason = _decide(spec, chk, asked, overwrite)
     if action == "keep":
         if progress:

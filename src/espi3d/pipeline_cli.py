@@ -52,28 +52,18 @@ def _print_outcomes(res: dict, quiet: bool) -> None:
 
 
 def _final_paths(res: dict) -> list[tuple[Path, str]]:
-    """The files a user opens next: ParaView series, the means table, the report."""
+    """The files a user opens next: the results, the ParaView series, the means table, the report."""
     r = Path(res["results"])
-    out = [(r / "displacement.h5", "displacement")]
-    cands = [(r / "strain.h5", "strain"),
-             (r / "exports" / "paraview" / "displacement.xdmf", "ParaView"),
-             (r / "exports" / "paraview" / "displacement.pvd", "ParaView"),
-             (r / "exports" / "csv" / "means.csv", "means (CSV, Fig. 9)"),
-             (r / "report" / "index.html", "report")]
-    manifest = r / "exports" / "manifest.json"
-    if manifest.is_file():
-        try:
-            m = json.loads(manifest.read_text())
-            for key, label in (("paraview", "ParaView"), ("csv_means", "means (CSV, Fig. 9)")):
-                if m.get(key):
-                    cands.append((r / "exports" / m[key] if not Path(m[key]).is_absolute() else Path(m[key]), label))
-        except (OSError, ValueError):
-            pass
-    seen = set()
-    for p, label in cands:
-        if p.is_file() and label not in seen:
-            out.append((p, label))
-            seen.add(label)
+    out = [(p, label) for p, label in ((r / "displacement.h5", "displacement"), (r / "strain.h5", "strain"))
+           if p.is_file()]
+    if (r / "exports" / "manifest.json").is_file():
+        from .export.stage import read_manifest
+
+        main = read_manifest(r / "exports")["main"]
+        out += [(main[k], label) for k, label in (("paraview", "open in ParaView"), ("means_csv", "per-state means"))
+                if k in main]
+    if (r / "report" / "index.html").is_file():
+        out.append((r / "report" / "index.html", "report"))
     return out
 
 

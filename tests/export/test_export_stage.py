@@ -1,6 +1,5 @@
 """run_export and `espi3d export`: manifest, up-to-date skip, format and state choice, errors, output lines."""
 
-import argparse
 import json
 
 import h5py
@@ -9,7 +8,7 @@ from results_synth import make_results
 
 from espi3d.errors import Espi3dError
 from espi3d.export import ExportConfig, read_manifest, run_export
-from espi3d.export.cli import register
+from espi3d.cli import build_parser
 
 
 def test_manifest_lists_every_file(exported):
@@ -69,9 +68,7 @@ def test_bad_options(tmp_path):
 
 
 def run_cli(argv):
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers())
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     return args.func(args)
 
 
