@@ -36,6 +36,8 @@ def register(subparsers, common=None) -> None:
     p.add_argument("--dpi", type=int, default=300, help="PNG resolution (default 300)")
     p.add_argument("--camera", default=None, help="camera of Fig. 7a and of the field over an image (default the first)")
     p.add_argument("--dir", type=Path, default=None, help="folder for the figures (default RESULTS/figures)")
+    p.add_argument("--display-vertices", type=int, default=30000,
+                   help="vertices of the simplified mesh the maps are drawn on (default 30000)")
     p.add_argument("--json", action="store_true", help="print the written files as JSON")
     p.set_defaults(func=_figures_cli)
 
@@ -81,7 +83,10 @@ def _figures_cli(args) -> int:
     from .payload import collect
     from .stage import ReportConfig
 
-    cfg = ReportConfig(formats=args.formats) if args.formats else ReportConfig()
+    try:
+        cfg = ReportConfig(formats=args.formats, display_vertices=args.display_vertices)
+    except ValueError as exc:
+        raise StageError(str(exc), args.experiment) from None
     exp = load_experiment(args.experiment, results_dir=args.out)
     out_dir = args.dir or Path(exp.results_dir) / "figures"
     written = []

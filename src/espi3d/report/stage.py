@@ -77,6 +77,26 @@ def _json_file(p: Path):
         return None
 
 
+def _cameras(results) -> dict:
+    """The measuring cameras: results/cameras.json, else those the matching stage used (``matching.h5``)."""
+    if results.cameras:
+        return results.cameras
+    src = results.attrs.get("sources_json")
+    path = Path(src["matching"]) if isinstance(src, dict) and src.get("matching") else None
+    if path is None or not path.is_file():
+        return {}
+    import h5py
+
+    from ..camera import Camera
+
+    with h5py.File(path, "r") as f:
+        text = f.attrs.get("cameras_json")
+    try:
+        return {k: Camera.from_dict(k, v) for k, v in json.loads(text).items()} if text else {}
+    except (ValueError, KeyError, TypeError):
+        return {}
+
+
 def _sections(exp, results, evaluation) -> list:
     from .page import table
 
@@ -113,9 +133,10 @@ def _sections(exp, results, evaluation) -> list:
         body += table([(k, v) for k, v in sorted(g.get("reprojection_px_measuring_per_camera", {}).items())],
                       ("camera", "GCP reprojection, measuring position (px)"))
         out.append(("Ground control points", body))
-    if results.cameras:
+    cams = _cameras(results)
+    if cams:
         rows = []
-        for name, c in results.cameras.items():
+        for name, c in cams.items():
             d = c.to_dict()
             rows.append((name, d.get("model", ""), d.get("width", ""), d.get("height", ""),
                          ", ".join(f"{p:.6g}" for p in d.get("params", []))))
@@ -131,6 +152,10 @@ def _sections(exp, results, evaluation) -> list:
                              "limit (nm)", "within"))
         out.append(("Accuracy against the simulation's truth (espi3d evaluate)", body))
     return out
+
+
+_PAGE_DPI = 110
+"""Resolution of the figures embedded in the page (readable on screen, small)."""
 
 
 def _png(fig, dpi) -> bytes:
@@ -230,12 +255,15 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
             evaluation = evaluate(exp, results_dir)
         say(0.7, "figures")
         figs = make_figures(r, data, state=state, camera=camera, view=config.view_deg, truth_dir=truth)
+        from ..figures import save_figure
+
         embedded = {}
         for name, (fig, caption) in figs.items():
-            from ..figures import save_figure
-
-            save_figure(fig, out.parent / name, config.format_list, dpi=config.figure_dpi)
-            embedded[name] = (_png(fig, 110), caption)
+            written = save_figure(fig, out.parent / name, config.format_list, dpi=config.figure_dpi)
+            # the page shows the figures at screen resolution; a file at or below it is reused
+            png = next((p for p in written if p.suffix == ".png"), None)
+            small = png is not None and config.figure_dpi <= _PAGE_DPI
+            embedded[name] = (png.read_bytes() if small else _png(fig, _PAGE_DPI), caption)
         say(0.9, "page")
         from .data import grey01
 

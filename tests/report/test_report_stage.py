@@ -1,0 +1,119 @@
+"""The report stage on a --small run: a self-contained page whose data are those of results/."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+
+import numpy as np
+import pytest
+
+from espi3d.errors import Espi3dError
+from espi3d.report.payload import NO_VALUE, dequantise, quantise
+
+
+def _page_json(path) -> dict:
+    text = path.read_text()
+    m = re.search(r'<script id="espi3d-data" type="application/json">(.*?)</script>', text, re.S)
+    return json.loads(m.group(1).replace("<\\/", "</"))
+
+
+def test_page_is_one_self_contained_file(small_report):
+    text = small_report.read_text()
+    # nothing fetched: no external scripts, styles or images (plotly's bundle is inlined)
+    assert not re.search(r'<script[^>]+src=', text)
+    assert not re.search(r'<link[^>]+href=', text)
+    assert not re.search(r'<img[^>]+src="(?!data:)', text)
+    assert "plotly.js v" in text  # the bundle's own header
+    size_mb = small_report.stat().st_size / 1e6
+    assert 4.0 < size_mb < 50.0  # the plotly bundle alone is ~4.8 MB; the budget of the default run is 50
+    for name in ("fig8_maps", "fig9_curves", "fig7b_coverage", "quality_cameras", "consistency"):
+        assert f'id="fig-{name}"' in text
+        assert (small_report.parent / f"{name}.png").is_file()
+    # the tables: coverage, flags, intrinsics and, for this simulated run, the accuracy table
+    for heading in ("Coverage", "Consistency flags", "Camera intrinsics", "Accuracy against the simulation"):
+        assert heading in text
+
+
+def test_page_data_are_the_results(small_report, small_run):
+    from espi3d.results import load_results
+
+    d = _page_json(small_report)
+    n = d["mesh"]["n_vertices"]
+    S = len(d["states"]["time_s"])
+    with load_results(small_run.results_dir) as r:
+        assert S == r.n_states
+        np.testing.assert_allclose(d["states"]["iop_mmhg"], r.iop_mmhg, rtol=1e-5)  # 6 significant digits
+        assert abs(n - 12000) < 1200  # the display mesh of the fixture's ReportConfig
+        pts = np.frombuffer(__import__("base64").b64decode(d["mesh"]["points"]), "<f4").reshape(n, 3)
+        from espi3d.figures import decimate
+
+        mesh = decimate(r.points_mm, r.faces, r.normals, 12000)  # the simplification is deterministic
+        np.testing.assert_array_equal(pts, mesh.points_mm.astype("<f4"))
+        idx = mesh.index  # each display vertex samples its nearest vertex of the full mesh
+        state = S - 1
+        u = dequantise(d["arrays"]["u_z"], (S, n))[state]
+        want = r.state(state).u_nm[idx, 2]
+        step = d["arrays"]["u_z"]["scale"]
+        np.testing.assert_array_equal(np.isnan(u), np.isnan(want))
+        assert np.nanmax(np.abs(u - want)) <= 0.51 * step + 1e-3  # uint16 quantisation (+ float32 positions)
+        whole = d["curves"]["whole surface"]
+        mc = r.mean_curve()
+        np.testing.assert_allclose(whole["mean_normal_nm"], mc["mean_normal_nm"], rtol=1e-5)
+        np.testing.assert_allclose(whole["std_abs_nm"], mc["std_abs_nm"], rtol=1e-5)
+        assert [k for k in d["curves"]][:2] == ["whole surface", "apex / ONH"]
+    assert d["fields"]["normal"]["cmin"] == -d["fields"]["normal"]["cmax"]
+    assert d["fields"]["abs"]["cmin"] == 0
+    assert "strain_max" in d["fields"] or not (small_run.results_dir / "strain.h5").exists()
+
+
+def test_quantise_round_trip():
+    rng = np.random.default_rng(0)
+    v = rng.normal(0, 300, (3, 50)).astype(np.float32)
+    v[0, :5] = np.nan
+    q = quantise(v)
+    back = dequantise(q, v.shape)
+    step = (np.nanmax(v) - np.nanmin(v)) / (NO_VALUE - 1)
+    assert np.isnan(back[0, :5]).all() and np.isfinite(back[:, 5:]).all()
+    assert np.nanmax(np.abs(back - v)) <= 0.5 * step * (1 + 1e-6)
+
+
+def _parser():
+    from espi3d.report.cli import register
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    register(sub)
+    return parser
+
+
+def test_report_cli_is_current_then_overwrites(small_report, small_run, capsys):
+    args = _parser().parse_args(["report", str(small_run.root), "--json"])
+    before = small_report.stat().st_mtime_ns
+    assert args.func(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["path"] == str(small_report) and out["bytes"] == small_report.stat().st_size
+    assert small_report.stat().st_mtime_ns == before  # newer than its inputs: kept
+
+
+def test_figures_cli_writes_the_formats(small_run, tmp_path, capsys):
+    args = _parser().parse_args(["figures", str(small_run.root), "--state", "-1", "--format", "png,svg",
+                                 "--dpi", "50", "--display-vertices", "3000", "--dir", str(tmp_path), "--json"])
+    assert args.func(args) == 0
+    files = json.loads(capsys.readouterr().out)
+    names = {p.rsplit("/", 1)[1] for p in files}
+    assert {"fig8_maps.png", "fig8_maps.svg", "fig9_curves.png", "fig7a_vertices_on_phase.svg"} <= names
+    bad = _parser().parse_args(["figures", str(small_run.root), "--state", "99", "--dir", str(tmp_path)])
+    with pytest.raises(Espi3dError, match="state 99 out of range"):
+        bad.func(bad)
+    bad = _parser().parse_args(["figures", str(small_run.root), "--format", "gif", "--dir", str(tmp_path)])
+    with pytest.raises(Espi3dError, match="png, svg, pdf"):
+        bad.func(bad)
+
+
+def test_report_of_a_folder_without_results_is_one_line(tmp_path):
+    args = _parser().parse_args(["report", str(tmp_path / "missing")])
+    with pytest.raises(Espi3dError) as e:
+        args.func(args)
+    assert "\n" not in str(e.value)
