@@ -36,6 +36,27 @@ where a mesh happens to be denser (a truth mesh sampled finer at the pole made a
   ``max(2 % of mean |u_true|, 3 nm)``;
 * ``sigma_coverage_pct``: share of error components (x, y, z) within the reported 1 sigma
   (68.3 % for an honest Gaussian sigma); ``sigma2_coverage_pct`` the same for 2 sigma (95.4 %).
+
+Strain (:func:`evaluate_strain`, under ``"strain"`` when ``results/strain.h5`` exists), over the
+vertices of the specimen's surface (as above) that have a strain, area-weighted, against the
+rig's true strain (:func:`espi3d.rig.true_strain`, the field's surface gradient on the true
+surface, projected on each vertex's stored basis):
+
+* ``rms_max_err_ue`` / ``rms_min_err_ue``: RMS error of the max / min principal Green-Lagrange
+  strain, microstrain; ``rms_true_max_ue``: RMS of the true max principal strain;
+  ``max_err_pct_of_rms_true``: the first in per cent of the last;
+* ``rms_direction_err_deg``: RMS angle between the measured and true max principal directions
+  where the *true* principal strains differ by more than the measured sigma of their difference
+  (``sqrt(sigma1^2 + sigma2^2)``; elsewhere the direction is not defined by the data);
+  ``*_3sigma``: the same where they differ by more than 3 sigma, with ``direction_p95_3sigma_deg``
+  and ``direction_within_10deg_3sigma_pct``;
+* ``principal_sigma_coverage_pct``: share of principal-strain errors within the stored 1 sigma;
+* ``last_state`` repeats the figures of the last state with ``pass``: max-principal error at
+  most 10 % of the RMS true max principal strain and RMS direction error (3 sigma) at most 10 deg;
+  ``last_state_away_from_creases``: the same without the vertices within ``crease_band_mm`` (the
+  gauge radius) of a crease of the true surface (:func:`crease_band`: the optic-nerve stump's
+  base and rim, the limbus), where the true strain jumps and the displacement is measured at
+  grazing views next to an occluding wall.
 """
 
 from __future__ import annotations
@@ -49,7 +70,7 @@ import numpy as np
 
 from .errors import StageError
 
-__all__ = ["evaluate", "interpolate_truth"]
+__all__ = ["evaluate", "evaluate_strain", "interpolate_truth"]
 
 log = logging.getLogger(__name__)
 
@@ -346,4 +367,179 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         "consistency_ok": bool(consistency.get("ok", True)),
         "consistency_flags": consistency.get("flags", []),
     }
+    if (results_dir / "strain.h5").is_file():
+        res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
     return res
+
+
+def crease_band(truth_points: np.ndarray, truth_normals: np.ndarray, points: np.ndarray, band_mm: float,
+                max_angle_deg: float = 20.0) -> np.ndarray:
+    """(N,) bool: the point is within ``band_mm`` of a crease of the sampled truth surface.
+
+    A truth point is on a crease when a truth point within ``band_mm`` has a normal more than
+    ``max_angle_deg`` away from its own (the optic-nerve stump's base and rim, the limbus):
+    there the true strain jumps and a gauge of that radius straddles two surfaces.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(truth_points)
+    nb = tree.query_ball_point(truth_points, band_mm)
+    cos_max = np.cos(np.radians(max_angle_deg))
+    crease = np.array([np.min(truth_normals[ix] @ truth_normals[i]) < cos_max for i, ix in enumerate(nb)])
+    if not crease.any():
+        return np.zeros(len(points), dtype=bool)
+    return cKDTree(truth_points[crease]).query(points, distance_upper_bound=band_mm)[0] <= band_mm
+
+
+def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5,
+                    max_err_pct: float = 10.0, max_direction_deg: float = 10.0) -> dict:
+    """Compare ``results/strain.h5`` with the true strain of a simulated experiment.
+
+    Reads the strain state by state (``u_nm`` is never read); the truth's surface gradient is
+    computed once and scaled per state.
+
+    Parameters
+    ----------
+    exp : Experiment
+        A simulated experiment with ``truth/rig.json``.
+    results_dir : Path, optional
+        Folder with ``strain.h5`` and ``displacement.h5`` (default ``exp.results_dir``).
+    max_dist_mm, edge_tol : float, optional
+        As for :func:`evaluate`: vertices off or past the edge of the truth surface are left out.
+    max_err_pct, max_direction_deg : float, optional
+        The last state's pass limits (module docstring).
+
+    Returns
+    -------
+    dict
+        The strain figures of the module docstring, per state (``states``), over all deformed
+        states, and for the last state (JSON-serialisable).
+    """
+    import h5py
+    from scipy.spatial import cKDTree
+
+    from .rig.loading import _as_config, load_factor, schedule
+    from .rig.strain_truth import true_gradient
+    from .strain.core import _from_tensor, _tensor_from_basis, _tensor_to_basis, strain_from_gradient
+
+    results_dir = Path(results_dir) if results_dir else Path(exp.results_dir)
+    spath = results_dir / "strain.h5"
+    dpath = results_dir / "displacement.h5"
+    if not spath.is_file():
+        raise StageError("no strain.h5 (run espi3d strain first)", spath)
+    tdir = exp.truth_dir
+    rig_json = Path(tdir) / "rig.json" if tdir is not None else None
+    if rig_json is None or not rig_json.is_file() or not (Path(tdir) / "displacement.h5").is_file():
+        raise StageError("no truth/rig.json: strain accuracy needs a simulated experiment", exp.root)
+    with h5py.File(dpath, "r") as f:
+        pts = f["points_mm"][...]
+        areas = f["vertex_area_mm2"][...] if "vertex_area_mm2" in f else np.ones(len(pts))
+    with h5py.File(Path(tdir) / "displacement.h5", "r") as f:
+        tp, tn = f["points_mm"][...], f["normals"][...]
+    near = (cKDTree(tp).query(pts)[0] <= max_dist_mm) & _over_surface(tp, tn, pts, edge_tol)
+    cfg = _as_config(rig_json)
+    Gu, bt, _, _ = true_gradient(cfg, pts)
+    wv = np.where(np.isfinite(areas) & (areas > 0), areas, 0.0)
+
+    def rms(x, m):
+        return _rms(x[m], wv[m]) if m.any() else float("nan")
+
+    def angle_deg(a, b):
+        return np.degrees(np.arccos(np.clip(np.abs(np.sum(a * b, axis=1)), 0.0, 1.0)))
+
+    def figures(s, m, err, ps, dsig, diff_t, ang, within, t):
+        m1 = m & (diff_t > dsig)
+        m3 = m & (diff_t > 3 * dsig)
+        a3 = ang[m3]
+        row = {
+            "state": s,
+            "vertices": int(m.sum()),
+            "rms_max_err_ue": 1e6 * rms(err[:, 0], m),
+            "rms_min_err_ue": 1e6 * rms(err[:, 1], m),
+            "rms_true_max_ue": 1e6 * rms(t["principal"][:, 0], m),
+            "rms_true_min_ue": 1e6 * rms(t["principal"][:, 1], m),
+            "median_principal_sigma_ue": [1e6 * float(np.median(ps[m, k])) if m.any() else float("nan")
+                                          for k in range(2)],
+            "rms_direction_err_deg": rms(ang, m1),
+            "direction_area_pct": float(100 * wv[m1].sum() / wv[m].sum()) if m.any() else float("nan"),
+            "rms_direction_err_3sigma_deg": rms(ang, m3),
+            "direction_p95_3sigma_deg": float(np.percentile(a3, 95)) if a3.size else float("nan"),
+            "direction_within_10deg_3sigma_pct": (float(100 * np.average(a3 <= 10.0, weights=wv[m3]))
+                                                 if a3.size else float("nan")),
+            "direction_area_3sigma_pct": float(100 * wv[m3].sum() / wv[m].sum()) if m.any() else float("nan"),
+            "principal_sigma_coverage_pct": (float(100 * np.average(within[m].mean(axis=1), weights=wv[m]))
+                                             if m.any() else float("nan")),
+        }
+        row["max_err_pct_of_rms_true"] = (100 * row["rms_max_err_ue"] / row["rms_true_max_ue"]
+                                          if row["rms_true_max_ue"] > 0 else float("nan"))
+        return row, m1, m3
+
+    # running weighted sums over the deformed states (the pooled arrays would be S x N)
+    acc = dict.fromkeys(("emax", "emin", "tmax", "w", "ang1", "w1", "ang3", "w3", "cov"), 0.0)
+    states, away = [], {}
+    with h5py.File(spath, "r") as f:
+        basis = f["basis"][...].astype(np.float64)
+        n_s = f["principal"].shape[0]
+        gauge = float(f.attrs.get("gauge_mm", float("nan")))
+        band = max(gauge, 0.25) if np.isfinite(gauge) else 0.5
+        creased = crease_band(tp, tn, pts, band)
+        _, iop = schedule(cfg)
+        if len(iop) != n_s:
+            raise StageError(f"truth has {len(iop)} states, strain.h5 {n_s}", spath)
+        g = load_factor(cfg, iop)
+        for s in range(1, n_s):
+            res_t = strain_from_gradient(g[s] * Gu, bt)
+            tE = _tensor_to_basis(_tensor_from_basis(res_t["E"], bt), basis)
+            t = _from_tensor(tE, basis)
+            pm = f["principal"][s].astype(np.float64)
+            ps = f["principal_sigma"][s].astype(np.float64)
+            dm = f["direction_max"][s].astype(np.float64)
+            m = near & np.isfinite(pm).all(axis=1) & (wv > 0)
+            err = pm - t["principal"]
+            dsig = np.hypot(ps[:, 0], ps[:, 1])
+            diff_t = t["principal"][:, 0] - t["principal"][:, 1]
+            ang = angle_deg(dm, t["direction_max"])
+            within = (np.abs(err) <= ps).astype(np.float64)
+            row, m1, m3 = figures(s, m, err, ps, dsig, diff_t, ang, within, t)
+            if s == n_s - 1:
+                away = figures(s, m & ~creased, err, ps, dsig, diff_t, ang, within, t)[0]
+            states.append(row)
+            acc["w"] += wv[m].sum()
+            acc["emax"] += np.sum(wv[m] * err[m, 0] ** 2)
+            acc["emin"] += np.sum(wv[m] * err[m, 1] ** 2)
+            acc["tmax"] += np.sum(wv[m] * t["principal"][m, 0] ** 2)
+            acc["cov"] += np.sum(wv[m] * within[m].mean(axis=1))
+            acc["w1"] += wv[m1].sum()
+            acc["ang1"] += np.sum(wv[m1] * ang[m1] ** 2)
+            acc["w3"] += wv[m3].sum()
+            acc["ang3"] += np.sum(wv[m3] * ang[m3] ** 2)
+
+    def pooled(key, wkey, scale=1.0):
+        return float(scale * np.sqrt(acc[key] / acc[wkey])) if acc[wkey] > 0 else float("nan")
+
+    overall = {
+        "rms_max_err_ue": pooled("emax", "w", 1e6),
+        "rms_min_err_ue": pooled("emin", "w", 1e6),
+        "rms_true_max_ue": pooled("tmax", "w", 1e6),
+        "rms_direction_err_deg": pooled("ang1", "w1"),
+        "rms_direction_err_3sigma_deg": pooled("ang3", "w3"),
+        "principal_sigma_coverage_pct": float(100 * acc["cov"] / acc["w"]) if acc["w"] > 0 else float("nan"),
+    }
+    overall["max_err_pct_of_rms_true"] = (100 * overall["rms_max_err_ue"] / overall["rms_true_max_ue"]
+                                          if overall["rms_true_max_ue"] > 0 else float("nan"))
+    last = dict(states[-1]) if states else {}
+    if last:
+        last["pass"] = bool(last["max_err_pct_of_rms_true"] <= max_err_pct
+                            and not last["rms_direction_err_3sigma_deg"] > max_direction_deg)
+    return {
+        "strain": str(spath),
+        "gauge_mm": gauge,
+        "truth_method": "espi3d.rig.true_strain (surface gradient of the rig's field)",
+        "weighting": "area",
+        "states": states,
+        "overall": overall,
+        "last_state": last,
+        "crease_band_mm": band,
+        "crease_area_pct": float(100 * wv[near & creased].sum() / wv[near].sum()) if wv[near].sum() > 0 else None,
+        "last_state_away_from_creases": away,
+    }

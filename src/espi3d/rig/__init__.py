@@ -6,12 +6,14 @@
 ``true_displacement(rig, points_mm, state)`` evaluates the true displacement (nm) at any
 surface points, where ``rig`` is the experiment folder, ``truth/rig.json`` (path or parsed) or
 the :class:`RigConfig`; ``true_phase(rig, camera, state)`` gives the (H, W) truth phase change of
-a camera's pixels (what Eq. (1) minus state 0 should give; NaN off the specimen).
+a camera's pixels (what Eq. (1) minus state 0 should give; NaN off the specimen);
+``true_strain(rig, points_mm, state)`` the true surface strain of the field (Green-Lagrange).
 """
 
 from .config import SPECIMENS, RigConfig
 from .espi import true_phase
 from .loading import schedule, true_displacement
+from .strain_truth import true_strain
 from .writer import simulate
 
-__all__ = ["RigConfig", "SPECIMENS", "simulate", "true_displacement", "true_phase", "schedule"]
+__all__ = ["RigConfig", "SPECIMENS", "simulate", "true_displacement", "true_phase", "schedule", "true_strain"]

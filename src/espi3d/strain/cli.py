@@ -1,0 +1,82 @@
+"""Command of the strain stage: ``espi3d strain EXPERIMENT``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _strain_cli(args) -> int:
+    import h5py
+
+    from ..experiment import load_experiment
+    from .stage import StrainConfig, run_strain
+
+    exp = load_experiment(args.experiment, results_dir=args.out)
+    cfg = StrainConfig()
+    changes = {}
+    if args.gauge_mm is not None:
+        changes["gauge_mm"] = args.gauge_mm
+    if args.remove_rigid_body:
+        changes["remove_rigid_body"] = True
+    try:
+        cfg = dataclasses.replace(cfg, **changes)
+    except ValueError as exc:
+        from ..errors import Espi3dError
+
+        raise Espi3dError(f"strain options: {exc}") from None
+    path = run_strain(exp, Path(exp.results_dir), cfg, overwrite=args.overwrite)
+    with h5py.File(path, "r") as f:
+        n_gauge = f["n_gauge"][...]
+        last = f["principal"][-1]
+        summary = {
+            "strain": str(path),
+            "gauge_mm": float(f.attrs["gauge_mm"]),
+            "n_vertices": int(len(n_gauge)),
+            "n_vertices_with_strain": int(np.sum(n_gauge > 0)),
+            "mean_gauge_points": float(n_gauge[n_gauge > 0].mean()) if np.any(n_gauge > 0) else 0.0,
+            "rigid_body_removed": bool(f.attrs["rigid_body_removed"]),
+            "last_state_median_principal_microstrain": [
+                float(np.nanmedian(last[:, k]) * 1e6) if np.isfinite(last[:, k]).any() else None for k in range(2)
+            ],
+            "last_state_median_principal_sigma_microstrain": [
+                float(np.nanmedian(f["principal_sigma"][-1][:, k]) * 1e6)
+                if np.isfinite(last[:, k]).any() else None for k in range(2)
+            ],
+        }
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return 0
+    print(f"{path}: strain at {summary['n_vertices_with_strain']} of {summary['n_vertices']} vertices "
+          f"(gauge {summary['gauge_mm']:g} mm, {summary['mean_gauge_points']:.0f} points per gauge)")
+    med, sig = summary["last_state_median_principal_microstrain"], summary["last_state_median_principal_sigma_microstrain"]
+    if med[0] is not None:
+        print(f"last state: median principal strains {med[0]:.1f} / {med[1]:.1f} microstrain "
+              f"(median sigma {sig[0]:.1f} / {sig[1]:.1f})")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``espi3d strain`` to an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "strain", help="surface strain over a gauge (Green-Lagrange, principal, J, von Mises) -> results/strain.h5",
+    )
+    p.add_argument("experiment", type=Path, help="the experiment folder")
+    p.add_argument("--out", type=Path, default=None,
+                   help="results folder holding displacement.h5 (default EXPERIMENT/results)")
+    p.add_argument("--gauge-mm", type=float, default=None,
+                   help="gauge radius in the tangent plane, mm (default %g)" % _default_gauge())
+    p.add_argument("--remove-rigid-body", action="store_true",
+                   help="remove each state's rigid-body motion first (strain does not change)")
+    p.add_argument("--overwrite", action="store_true", help="recompute even if a complete strain.h5 exists")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.set_defaults(func=_strain_cli)
+
+
+def _default_gauge() -> float:
+    from .stage import StrainConfig
+
+    return StrainConfig().gauge_mm

@@ -1,0 +1,652 @@
+"""Surface strain of a triangulated shell under a displacement field (pure; arrays in, arrays out).
+
+Two routes to the in-plane deformation of a surface, both ending in the same kinematics
+(:func:`strain_from_gradient`):
+
+* **per triangle** (:func:`triangle_deformation`, after MultiDIC's ``triSurfaceDeformation``):
+  the deformation gradient of each flat triangle from its edge vectors and normal. Exact for a
+  piecewise-linear field, but on a mesh of 0.02 mm edges and nanometre displacements a single
+  triangle's strain is dominated by the phase noise (3 nm over 0.02 mm is 1.5e-4, as large as
+  the strain itself);
+* **over a gauge** (:func:`build_gauge_operator`, :func:`gauge_strain`): a weighted
+  least-squares fit of the displacement gradient over the points within ``gauge_mm`` of each
+  vertex in its tangent plane. The fit depends only on the geometry, so it is one sparse linear
+  operator, built once and applied to every state; the per-point sigma is propagated through
+  the same operator.
+
+The gauge fit (per vertex ``i``, tangent basis ``e1, e2``, normal ``n``): for each neighbour
+``j`` with offset ``d = x_j - x_i``, tangent coordinates ``a = (d.e1, d.e2)`` and height
+``h = d.n``, the displacement is modelled as ``u_j = u0 + G a + g h`` (three components each), by
+least squares with the biweight kernel ``w = (1 - rho^2 / r^2)^2`` (``rho = |a|``). ``G = [du/da1,
+du/da2]`` (3x2) is the surface displacement gradient. The height term makes the fit exact for
+any affine field of 3D space on a curved surface (rigid rotations in particular give exactly
+zero strain); on a symmetric gauge it is orthogonal to ``a`` and costs ``G`` no precision.
+
+Kinematics, with ``B = [e1 e2]`` (3x2) the reference tangent basis and ``F = B + G`` the in-plane
+deformation gradient (3x2, tangent plane -> 3D):
+
+* right Cauchy-Green ``C = F^T F`` (2x2), Green-Lagrange ``E = (C - I)/2 = (B^T G + G^T B +
+  G^T G)/2`` (computed in that form: no cancellation at strains of 1e-5);
+* Euler-Almansi ``e = F^-T E F^-1``, expressed in the deformed tangent basis ``Q`` of
+  ``F = Q R`` (QR decomposition);
+* principal values ``E1 >= E2`` of ``E`` and the 3D unit direction of ``E1`` in the tangent
+  plane (the direction of ``E2`` is ``n x d1``); area change ``J = sqrt(det C)``; maximum
+  shear ``(E1 - E2)/2``; von Mises equivalent strain of a membrane of incompressible material
+  (``E3 = -(E1 + E2)``): ``(2/sqrt 3) sqrt(E1^2 + E1 E2 + E2^2)``.
+
+Units: positions mm, displacements nm, strains dimensionless (nm/mm = 1e-6).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "tangent_basis",
+    "strain_from_gradient",
+    "principal_2x2",
+    "triangle_deformation",
+    "GaugeOperator",
+    "build_gauge_operator",
+    "gauge_gradient",
+    "gauge_strain",
+    "remove_rigid_body",
+    "NM_PER_MM",
+]
+
+NM_PER_MM = 1e6
+"""Nanometres per millimetre: a gradient in nm/mm divided by this is dimensionless."""
+
+
+def tangent_basis(normals: np.ndarray) -> np.ndarray:
+    """Orthonormal tangent basis ``e1, e2`` of each normal, with ``e1 x e2 = n``.
+
+    ``e1`` is the world X axis projected on the tangent plane (the Y axis where the normal is
+    within 45 deg of X), so that neighbouring vertices get nearly the same basis.
+
+    Parameters
+    ----------
+    normals : (N, 3) ndarray
+        Surface normals (need not be unit length).
+
+    Returns
+    -------
+    basis : (N, 2, 3) ndarray
+        ``basis[:, 0]`` = e1, ``basis[:, 1]`` = e2, unit vectors in the world frame.
+    """
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    ref = np.where(np.abs(n[:, :1]) < math.sqrt(0.5), np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    e1 = ref - np.sum(ref * n, axis=1, keepdims=True) * n
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(n, e1)
+    return np.stack([e1, e2], axis=1)
+
+
+def principal_2x2(E11, E22, E12):
+    """Principal values and angle of symmetric 2x2 tensors.
+
+    Returns
+    -------
+    E1, E2 : ndarray
+        Largest and smallest eigenvalue (``E1 >= E2``).
+    theta : ndarray
+        Angle (rad) of the ``E1`` eigenvector from ``e1`` towards ``e2``, in (-pi/2, pi/2].
+    """
+    m = 0.5 * (E11 + E22)
+    d = 0.5 * (E11 - E22)
+    R = np.hypot(d, E12)
+    return m + R, m - R, 0.5 * np.arctan2(E12, d)
+
+
+def _equivalent(E1, E2):
+    """Von Mises equivalent strain of an incompressible membrane (E3 = -(E1 + E2))."""
+    return (2.0 / math.sqrt(3.0)) * np.sqrt(np.maximum(E1 * E1 + E1 * E2 + E2 * E2, 0.0))
+
+
+def strain_from_gradient(G: np.ndarray, basis: np.ndarray, *, almansi: bool = False) -> dict:
+    """Kinematics of the in-plane displacement gradient (see the module docstring).
+
+    Parameters
+    ----------
+    G : (..., 3, 2) ndarray
+        Dimensionless displacement gradient ``[du/da1, du/da2]`` in the tangent basis.
+    basis : (..., 2, 3) ndarray
+        Reference tangent basis ``e1, e2`` (broadcast against ``G``'s leading axes).
+    almansi : bool, optional
+        Also return the Euler-Almansi tensor, the deformed basis and ``F``/``C``.
+
+    Returns
+    -------
+    dict
+        ``E`` (..., 3): E11, E22, E12; ``principal`` (..., 2): E1 >= E2; ``direction_max`` (..., 3):
+        unit 3D direction of E1; ``theta`` (...): its angle from e1 (rad); ``J`` (...): area ratio;
+        ``area_change`` = J - 1; ``max_shear`` = (E1 - E2)/2; ``equivalent``. With ``almansi``:
+        ``F`` (..., 3, 2), ``C`` (..., 2, 2), ``e`` (..., 3): e11, e22, e12 in ``basis_deformed``
+        (..., 2, 3), and ``principal_almansi`` (..., 2).
+    """
+    G = np.asarray(G, dtype=np.float64)
+    B = np.swapaxes(np.asarray(basis, dtype=np.float64), -1, -2)  # (..., 3, 2)
+    BtG = np.einsum("...ck,...cl->...kl", B, G)
+    GtG = np.einsum("...ck,...cl->...kl", G, G)
+    Em = 0.5 * (BtG + np.swapaxes(BtG, -1, -2) + GtG)
+    E11, E22, E12 = Em[..., 0, 0], Em[..., 1, 1], Em[..., 0, 1]
+    E1, E2, theta = principal_2x2(E11, E22, E12)
+    c, s = np.cos(theta), np.sin(theta)
+    dmax = c[..., None] * B[..., :, 0] + s[..., None] * B[..., :, 1]
+    # det C = (1 + 2 E11)(1 + 2 E22) - 4 E12^2, expanded so that small strains keep their digits
+    detC_m1 = 2.0 * (E11 + E22) + 4.0 * (E11 * E22 - E12 * E12)
+    J = np.sqrt(np.maximum(1.0 + detC_m1, 0.0))
+    out = {
+        "E": np.stack([E11, E22, E12], axis=-1),
+        "principal": np.stack([E1, E2], axis=-1),
+        "direction_max": dmax,
+        "theta": theta,
+        "J": J,
+        "area_change": detC_m1 / (1.0 + J),  # J - 1 without cancellation
+        "max_shear": 0.5 * (E1 - E2),
+        "equivalent": _equivalent(E1, E2),
+    }
+    if almansi:
+        F = B + G
+        C = np.einsum("...ck,...cl->...kl", F, F)
+        Q, R = np.linalg.qr(F)
+        Rinv = np.linalg.inv(R)
+        e = np.einsum("...ki,...kl,...lj->...ij", Rinv, Em, Rinv)
+        out.update(
+            F=F, C=C,
+            e=np.stack([e[..., 0, 0], e[..., 1, 1], e[..., 0, 1]], axis=-1),
+            basis_deformed=np.swapaxes(Q, -1, -2),
+            # principal stretches squared are 1 + 2 E_i: e_i = E_i / (1 + 2 E_i)
+            principal_almansi=np.stack([E1 / (1.0 + 2.0 * E1), E2 / (1.0 + 2.0 * E2)], axis=-1),
+        )
+    return out
+
+
+def _tensor_to_basis(T3: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Components (11, 22, 12) of 3D tangent tensors (..., 3, 3) in a 2D basis (..., 2, 3)."""
+    M = np.einsum("...ki,...ij,...lj->...kl", basis, T3, basis)
+    return np.stack([M[..., 0, 0], M[..., 1, 1], 0.5 * (M[..., 0, 1] + M[..., 1, 0])], axis=-1)
+
+
+def _tensor_from_basis(E: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """3D tensors (..., 3, 3) ``B E B^T`` of 2D components (..., 3) in a basis (..., 2, 3)."""
+    M = np.stack([np.stack([E[..., 0], E[..., 2]], -1), np.stack([E[..., 2], E[..., 1]], -1)], -2)
+    return np.einsum("...ki,...kl,...lj->...ij", basis, M, basis)
+
+
+def _from_tensor(E: np.ndarray, basis: np.ndarray) -> dict:
+    """Principal values, direction and derived scalars of strain components E (..., 3) in basis."""
+    E11, E22, E12 = E[..., 0], E[..., 1], E[..., 2]
+    E1, E2, theta = principal_2x2(E11, E22, E12)
+    dmax = np.cos(theta)[..., None] * basis[..., 0, :] + np.sin(theta)[..., None] * basis[..., 1, :]
+    detC_m1 = 2.0 * (E11 + E22) + 4.0 * (E11 * E22 - E12 * E12)
+    J = np.sqrt(np.maximum(1.0 + detC_m1, 0.0))
+    return {
+        "E": E, "principal": np.stack([E1, E2], -1), "direction_max": dmax, "theta": theta,
+        "J": J, "area_change": detC_m1 / (1.0 + J), "max_shear": 0.5 * (E1 - E2),
+        "equivalent": _equivalent(E1, E2),
+    }
+
+
+def triangle_deformation(points_mm: np.ndarray, faces: np.ndarray, u_nm: np.ndarray,
+                         *, normals: np.ndarray | None = None) -> dict:
+    """Per-triangle deformation of a surface mesh (MultiDIC's ``triSurfaceDeformation``).
+
+    Each triangle's basis is ``e1`` along its first edge and ``e2 = n x e1``; its displacement
+    gradient is ``G = [u1 - u0, u2 - u0] D^-1`` with ``D`` the reference edges in that basis.
+    Vertex values average the triangles' 3D tangent tensors ``B E B^T`` weighted by area and
+    take their components in the vertex basis (:func:`tangent_basis` of ``normals``, or of the
+    area-weighted triangle normals).
+
+    Parameters
+    ----------
+    points_mm : (N, 3) ndarray
+        Reference vertex positions, mm.
+    faces : (M, 3) int ndarray
+        Triangles.
+    u_nm : (N, 3) or (S, N, 3) ndarray
+        Displacement per vertex (and state), nm.
+    normals : (N, 3) ndarray, optional
+        Vertex normals for the vertex basis.
+
+    Returns
+    -------
+    dict
+        ``triangle``: :func:`strain_from_gradient` per triangle with ``almansi=True`` (arrays
+        (M, ...) or (S, M, ...)) plus ``basis`` (M, 2, 3) and ``area_mm2`` (M,); ``vertex``:
+        ``E``, ``principal``, ``direction_max``, ``J``, ``area_change``, ``max_shear``,
+        ``equivalent`` per vertex (area-weighted) plus ``basis`` (N, 2, 3). NaN where a
+        displacement is NaN.
+    """
+    P = np.asarray(points_mm, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    u = np.asarray(u_nm, dtype=np.float64) / NM_PER_MM
+    d1 = P[f[:, 1]] - P[f[:, 0]]
+    d2 = P[f[:, 2]] - P[f[:, 0]]
+    cr = np.cross(d1, d2)
+    dbl = np.linalg.norm(cr, axis=1)
+    area = 0.5 * dbl
+    nt = cr / np.maximum(dbl, 1e-300)[:, None]
+    e1 = d1 / np.maximum(np.linalg.norm(d1, axis=1), 1e-300)[:, None]
+    e2 = np.cross(nt, e1)
+    bt = np.stack([e1, e2], axis=1)  # (M, 2, 3)
+    D = np.empty((len(f), 2, 2))
+    D[:, 0, 0] = np.sum(d1 * e1, axis=1)
+    D[:, 1, 0] = 0.0
+    D[:, 0, 1] = np.sum(d2 * e1, axis=1)
+    D[:, 1, 1] = np.sum(d2 * e2, axis=1)
+    Dinv = np.linalg.inv(D)
+    du = np.stack([u[..., f[:, 1], :] - u[..., f[:, 0], :], u[..., f[:, 2], :] - u[..., f[:, 0], :]], axis=-1)
+    G = du @ Dinv  # (..., M, 3, 2)
+    tri = strain_from_gradient(G, bt, almansi=True)
+    tri["basis"] = bt
+    tri["area_mm2"] = area
+
+    if normals is None:
+        vn = np.zeros_like(P)
+        for j in range(3):
+            np.add.at(vn, f[:, j], cr)
+    else:
+        vn = np.asarray(normals, dtype=np.float64)
+    bv = tangent_basis(vn)
+    from scipy.sparse import csr_matrix
+
+    T = _tensor_from_basis(tri["E"], bt)  # (..., M, 3, 3)
+    lead = T.shape[:-3]
+    Tm = np.moveaxis(T, -3, 0).reshape(len(f), -1)
+    # vertex <- adjacent triangles, weighted by area; a NaN triangle makes its vertices NaN
+    A = csr_matrix((np.repeat(area, 3), (f.ravel(), np.repeat(np.arange(len(f)), 3))), shape=(len(P), len(f)))
+    wsum = np.asarray(A.sum(axis=1)).ravel()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Tv = (A @ Tm) / wsum[:, None]
+    Tv = np.moveaxis(Tv.reshape((len(P),) + lead + (3, 3)), 0, -3)
+    vert = _from_tensor(_tensor_to_basis(Tv, bv), bv)
+    vert["basis"] = bv
+    return {"triangle": tri, "vertex": vert}
+
+
+@dataclass(frozen=True)
+class GaugeOperator:
+    """The gauge least-squares fit of every vertex as a sparse linear operator (geometry only).
+
+    Row ``i`` of ``L1`` (``L2``) gives ``du/da1`` (``du/da2``) at vertex ``i`` in nm/mm as a
+    weighted sum of the displacements of the support points ``support`` (indices into the
+    vertices): ``G[:, :, k] = L_k @ u[support]``. Rows of vertices without a valid fit are empty.
+    """
+
+    L1: object
+    """(N, P) scipy.sparse CSR matrix, 1/mm: d/da1 of the fit at each vertex."""
+    L2: object
+    """(N, P) scipy.sparse CSR matrix, 1/mm: d/da2 of the fit at each vertex."""
+    P11: object
+    """(N, P) CSR, ``L1 * L1`` elementwise (variance propagation), 1/mm^2."""
+    P22: object
+    """(N, P) CSR, ``L2 * L2`` elementwise, 1/mm^2."""
+    P12: object
+    """(N, P) CSR, ``L1 * L2`` elementwise, 1/mm^2."""
+    support: np.ndarray
+    """(P,) int: the vertices whose displacements the fits use."""
+    basis: np.ndarray
+    """(N, 2, 3) float: tangent basis e1, e2 of every vertex; e1 x e2 = the normal of the gauge's
+    fitted plane (``fit_normal``; the vertex normal where there is no fit)."""
+    valid: np.ndarray
+    """(N,) bool: the vertex has a gauge fit."""
+    n_gauge: np.ndarray
+    """(N,) int: support points in the vertex's gauge (0 without a fit)."""
+    gauge_mm: float
+    """Gauge radius in the tangent plane, mm."""
+    support_spacing_mm: float
+    """Voxel size of the support subsample, mm (0: every vertex is a support point)."""
+    truncated: int
+    """Vertices whose gauge held more support points than the query kept (their gauge is the nearest ones)."""
+
+
+def _subsample(points: np.ndarray, idx: np.ndarray, spacing: float) -> np.ndarray:
+    """One index per occupied voxel of size ``spacing`` (the first in ``idx`` order)."""
+    if spacing <= 0:
+        return idx
+    key = np.floor(points[idx] / spacing).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return idx[np.sort(first)]
+
+
+def build_gauge_operator(
+    points_mm: np.ndarray,
+    normals: np.ndarray,
+    gauge_mm: float,
+    *,
+    support_mask: np.ndarray | None = None,
+    centre_mask: np.ndarray | None = None,
+    target_points: int = 64,
+    min_points: int = 10,
+    max_normal_angle_deg: float = 45.0,
+    min_isotropy: float = 0.1,
+    height_term: bool = True,
+    fit_normal: bool = True,
+    point_weights: np.ndarray | None = None,
+    block: int = 8192,
+    workers: int = 1,
+) -> GaugeOperator:
+    """Build the gauge least-squares operator of a surface (see the module docstring).
+
+    Parameters
+    ----------
+    points_mm : (N, 3) ndarray
+        Vertex positions, mm.
+    normals : (N, 3) ndarray
+        Vertex normals (outward; need not be unit).
+    gauge_mm : float
+        Gauge radius in the tangent plane, mm.
+    support_mask : (N,) bool ndarray, optional
+        Vertices whose displacement may enter a fit (measured in every state). Default all.
+    centre_mask : (N,) bool ndarray, optional
+        Vertices that get a fit. Default: all.
+    target_points : int, optional
+        About this many support points per gauge: a mesh denser than that is subsampled (one
+        vertex per voxel) before fitting. The phase noise of neighbouring vertices is
+        correlated over the phase filter's window anyway, so the dropped vertices add little
+        information, and the operator stays ``N x target_points`` at any mesh density.
+    min_points : int, optional
+        Fewer support points in the gauge: no fit (NaN).
+    max_normal_angle_deg : float, optional
+        Neighbours whose normal differs more from the centre's are left out (the other side of
+        a crease, the wall of the optic-nerve stump seen from the sclera).
+    min_isotropy : float, optional
+        Smallest allowed ratio of the two principal second moments of the gauge's tangent
+        coordinates: a gauge that is a strip (a thin covered band) does not fix both derivatives.
+    height_term : bool, optional
+        Fit the height term ``g h`` (exact for affine fields on curved surfaces).
+    fit_normal : bool, optional
+        Take each gauge's tangent plane from a weighted plane fit of its points (the basis
+        returned in the operator) instead of the given vertex normal.
+    point_weights : (N,) ndarray, optional
+        Weight of each vertex in the fits, multiplying the kernel: ``1 / sigma^2`` of its
+        displacement makes the fit the best linear unbiased one for independent errors (the
+        noise grows where fewer cameras or a grazing view measure a vertex). Default equal.
+    block : int, optional
+        Vertices per vectorised block (memory ~ block * 4 * target_points * 100 bytes).
+    workers : int, optional
+        Threads of the KD-tree queries.
+
+    Returns
+    -------
+    GaugeOperator
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.spatial import cKDTree
+
+    if not gauge_mm > 0:
+        raise ValueError(f"gauge_mm must be > 0, got {gauge_mm}")
+    P = np.asarray(points_mm, dtype=np.float64)
+    N = len(P)
+    basis = tangent_basis(normals)
+    nrm = np.cross(basis[:, 0], basis[:, 1])
+    sup_all = np.flatnonzero(np.ones(N, bool) if support_mask is None else np.asarray(support_mask, bool))
+    cen = np.flatnonzero(np.ones(N, bool) if centre_mask is None else np.asarray(centre_mask, bool))
+    r = float(gauge_mm)
+    # support subsample: start from the voxel size whose density gives target_points per gauge
+    # disc and correct it once by the measured count
+    spacing = 0.0
+    support = sup_all
+    if len(sup_all) and len(cen):
+        rng = np.random.default_rng(0)
+        probe = P[cen[rng.choice(len(cen), min(len(cen), 500), replace=False)]]
+
+        def mean_count(idx):
+            return float(np.mean([len(x) for x in cKDTree(P[idx]).query_ball_point(probe, r, workers=workers)]))
+
+        if mean_count(sup_all) > 1.5 * target_points:
+            spacing = r * math.sqrt(math.pi / target_points)
+            for _ in range(2):
+                support = _subsample(P, sup_all, spacing)
+                spacing *= math.sqrt(max(mean_count(support), 1.0) / target_points)
+            support = _subsample(P, sup_all, spacing)
+    kq = int(min(max(3 * target_points, 2 * min_points), max(len(support), 1)))
+    cos_max = math.cos(math.radians(max_normal_angle_deg))
+    rows, cols, v1, v2 = [], [], [], []
+    n_gauge = np.zeros(N, dtype=np.int32)
+    valid = np.zeros(N, dtype=bool)
+    truncated = 0
+    if len(support) >= min_points:
+        tree = cKDTree(P[support])
+        Ps, Ns = P[support], nrm[support]
+        pw = np.ones(len(support)) if point_weights is None else np.asarray(point_weights, np.float64)[support]
+        if not np.all(np.isfinite(pw) & (pw >= 0)):
+            raise ValueError("point_weights must be finite and >= 0")
+        for b0 in range(0, len(cen), block):
+            ci = cen[b0:b0 + block]
+            dist, nb = tree.query(P[ci], k=kq, distance_upper_bound=r * 1.01, workers=workers)
+            if kq == 1:
+                dist, nb = dist[:, None], nb[:, None]
+            found = np.isfinite(dist)
+            truncated += int(np.sum(found[:, -1]))
+            nbc = np.where(found, nb, 0)
+            off = Ps[nbc] - P[ci][:, None, :]
+            n_mesh = nrm[ci]
+            side = found & (np.einsum("bkc,bc->bk", Ns[nbc], n_mesh) >= cos_max)
+            wp = pw[nbc]
+            if fit_normal:
+                # the tangent plane at the gauge's scale: the weighted least-squares plane of the
+                # neighbours (a mesh's vertex normal is off by degrees, which would tilt the
+                # tangent coordinates and correlate the height term with them)
+                d2 = np.sum(off * off, axis=2) / (r * r)
+                w0 = np.where(side & (d2 < 1.0), (1.0 - d2) ** 2 * wp, 0.0)
+                sw0 = np.maximum(w0.sum(axis=1), 1e-300)
+                c0 = np.einsum("bk,bkc->bc", w0, off) / sw0[:, None]
+                oc = off - c0[:, None, :]
+                cov3 = np.einsum("bk,bki,bkj->bij", w0, oc, oc)
+                _, vec = np.linalg.eigh(cov3)
+                n0 = vec[:, :, 0]
+                n0 *= np.where(np.sum(n0 * n_mesh, axis=1) < 0, -1.0, 1.0)[:, None]
+                n0 = np.where((side.sum(axis=1) >= 3)[:, None], n0, n_mesh)
+                bb = tangent_basis(n0)
+                basis[ci] = bb
+                e1, e2 = bb[:, 0], bb[:, 1]
+            else:
+                e1, e2, n0 = basis[ci, 0], basis[ci, 1], n_mesh
+            a1 = np.einsum("bkc,bc->bk", off, e1) / r
+            a2 = np.einsum("bkc,bc->bk", off, e2) / r
+            hh = np.einsum("bkc,bc->bk", off, n0) / r
+            rho2 = a1 * a1 + a2 * a2
+            ok = side & (rho2 < 1.0) & (np.abs(hh) < 1.0) & (wp > 0)
+            w = np.where(ok, (1.0 - rho2) ** 2 * wp, 0.0)
+            X = np.stack([np.ones_like(a1), a1, a2, hh if height_term else np.zeros_like(a1)], axis=2)
+            XtW = np.swapaxes(X * w[:, :, None], 1, 2)  # (b, 4, k)
+            M = XtW @ X
+            cnt = ok.sum(axis=1)
+            # tangent second moments about the weighted centroid: a strip gauge is rejected
+            sw = np.maximum(M[:, 0, 0], 1e-300)
+            mu = M[:, 0, 1:3] / sw[:, None]
+            S = M[:, 1:3, 1:3] / sw[:, None, None] - np.einsum("bi,bj->bij", mu, mu)
+            ev = np.linalg.eigvalsh(S)
+            good = (cnt >= min_points) & (ev[:, 1] > 0) & (ev[:, 0] >= min_isotropy * np.maximum(ev[:, 1], 1e-300))
+            # a vanishing height column (a plane) must not make M singular; the ridge is far
+            # below the column's weight on any curved surface (h/r ~ r/2R ~ 1e-2)
+            M[:, 3, 3] += 1e-14 * sw + (0.0 if height_term else 1.0)
+            M[~good] = np.eye(4)
+            Minv = np.linalg.inv(M)
+            # d/da_k rows of (X^T W X)^-1 X^T W, back to 1/mm (the columns were scaled by 1/r)
+            Lk = (Minv[:, 1:3, :] @ XtW) / r
+            good_rows = np.flatnonzero(good)
+            okg = ok[good_rows]
+            rr, kk = np.nonzero(okg)
+            rows.append(ci[good_rows][rr])
+            cols.append(nb[good_rows][rr, kk])
+            v1.append(Lk[good_rows, 0][rr, kk])
+            v2.append(Lk[good_rows, 1][rr, kk])
+            n_gauge[ci[good_rows]] = cnt[good_rows]
+            valid[ci[good_rows]] = True
+    if rows:
+        rows_a = np.concatenate(rows)
+        cols_a = np.concatenate(cols).astype(np.int32)
+        order = np.argsort(rows_a, kind="stable")
+        rows_a, cols_a = rows_a[order], cols_a[order]
+        indptr = np.zeros(N + 1, dtype=np.int64)
+        np.add.at(indptr, rows_a + 1, 1)
+        indptr = np.cumsum(indptr)
+        d1, d2 = np.concatenate(v1)[order], np.concatenate(v2)[order]
+    else:
+        cols_a, indptr = np.zeros(0, np.int32), np.zeros(N + 1, np.int64)
+        d1 = d2 = np.zeros(0)
+    # the five matrices share one sparsity pattern (same index arrays, no copies)
+    shape = (N, max(len(support), 1))
+    L1, L2, P11, P22, P12 = (csr_matrix((d, cols_a, indptr), shape=shape, copy=False)
+                             for d in (d1, d2, d1 * d1, d2 * d2, d1 * d2))
+    return GaugeOperator(L1=L1, L2=L2, P11=P11, P22=P22, P12=P12, support=support, basis=basis, valid=valid, n_gauge=n_gauge,
+                         gauge_mm=r, support_spacing_mm=float(spacing), truncated=truncated)
+
+
+def gauge_gradient(op: GaugeOperator, u_nm: np.ndarray) -> np.ndarray:
+    """Displacement gradient of every vertex by the gauge fit.
+
+    Parameters
+    ----------
+    op : GaugeOperator
+    u_nm : (N, 3) or (S, N, 3) ndarray
+        Displacement of every vertex, nm (only the support points are read).
+
+    Returns
+    -------
+    G : (N, 3, 2) or (S, N, 3, 2) ndarray
+        Dimensionless gradient ``[du/da1, du/da2]``; NaN where the vertex has no fit.
+    """
+    u = np.asarray(u_nm, dtype=np.float64)
+    single = u.ndim == 2
+    u = u[None] if single else u
+    out = np.empty(u.shape[:2] + (3, 2))
+    for s in range(len(u)):
+        us = u[s][op.support]
+        out[s, :, :, 0] = op.L1 @ us
+        out[s, :, :, 1] = op.L2 @ us
+    out /= NM_PER_MM
+    out[:, ~op.valid] = np.nan
+    return out[0] if single else out
+
+
+def gauge_strain(op: GaugeOperator, u_nm: np.ndarray, sigma_nm: np.ndarray | None = None) -> dict:
+    """Strain of every vertex over its gauge, with propagated standard uncertainties.
+
+    Parameters
+    ----------
+    op : GaugeOperator
+    u_nm : (N, 3) or (S, N, 3) ndarray
+        Displacement, nm.
+    sigma_nm : same shape as ``u_nm``, optional
+        Standard uncertainty of each displacement component, nm, taken as independent between
+        points and components (the phase filter correlates neighbouring vertices, so the
+        propagated sigma is a lower bound where the support is denser than the filter window).
+
+    Returns
+    -------
+    dict
+        :func:`strain_from_gradient`'s keys (leading axes (S, N) or (N,)) plus ``G`` (..., 3, 2);
+        with ``sigma_nm`` also ``E_sigma`` (..., 3), ``E_cov`` (..., 3, 3) (covariance of E11,
+        E22, E12), ``principal_sigma`` (..., 2) and ``direction_sigma_rad`` (...), all to first
+        order in the gradient.
+    """
+    u = np.asarray(u_nm, dtype=np.float64)
+    single = u.ndim == 2
+    G = gauge_gradient(op, u[None] if single else u)
+    basis = op.basis
+    out = strain_from_gradient(G, basis[None])
+    out["G"] = G
+    if sigma_nm is not None:
+        sg = np.asarray(sigma_nm, dtype=np.float64)
+        sg = sg[None] if single else sg
+        cov = _strain_covariance(op, sg)
+        out.update(_principal_sigma(out["E"], cov))
+        out["E_cov"] = cov
+        out["E_sigma"] = np.sqrt(np.maximum(np.stack([cov[..., 0, 0], cov[..., 1, 1], cov[..., 2, 2]], -1), 0.0))
+    if single:
+        out = {k: v[0] for k, v in out.items()}
+    return out
+
+
+def _strain_covariance(op: GaugeOperator, sigma_nm: np.ndarray) -> np.ndarray:
+    """(S, N, 3, 3) covariance of the linearised E11, E22, E12 (dimensionless^2)."""
+    P11, P22, P12 = op.P11, op.P22, op.P12
+    e1, e2 = op.basis[:, 0], op.basis[:, 1]
+    cov = np.empty(sigma_nm.shape[:2] + (3, 3))
+    for s in range(len(sigma_nm)):
+        v = sigma_nm[s][op.support] ** 2
+        S11, S22, S12 = P11 @ v, P22 @ v, P12 @ v  # (N, 3) per world component
+        # E11 = sum_j L1j e1.u_j, E22 = sum_j L2j e2.u_j, E12 = 1/2 sum_j (L2j e1 + L1j e2).u_j
+        c00 = np.sum(e1 * e1 * S11, 1)
+        c11 = np.sum(e2 * e2 * S22, 1)
+        c01 = np.sum(e1 * e2 * S12, 1)
+        c22 = 0.25 * np.sum(e1 * e1 * S22 + 2 * e1 * e2 * S12 + e2 * e2 * S11, 1)
+        c02 = 0.5 * np.sum(e1 * (e1 * S12 + e2 * S11), 1)
+        c12 = 0.5 * np.sum(e2 * (e1 * S22 + e2 * S12), 1)
+        cov[s] = np.stack([np.stack([c00, c01, c02], -1), np.stack([c01, c11, c12], -1),
+                           np.stack([c02, c12, c22], -1)], -2)
+    cov /= NM_PER_MM**2
+    cov[:, ~op.valid] = np.nan
+    return cov
+
+
+def _principal_sigma(E: np.ndarray, cov: np.ndarray) -> dict:
+    """First-order sigma of E1, E2 and of the principal angle from the covariance of E."""
+    d = 0.5 * (E[..., 0] - E[..., 1])
+    R = np.maximum(np.hypot(d, E[..., 2]), 1e-300)
+    c2, s2 = d / R, E[..., 2] / R
+    g1 = np.stack([0.5 + 0.5 * c2, 0.5 - 0.5 * c2, s2], -1)
+    g2 = np.stack([0.5 - 0.5 * c2, 0.5 + 0.5 * c2, -s2], -1)
+    # theta = atan2(E12, d) / 2
+    gt = np.stack([-0.25 * s2 / R, 0.25 * s2 / R, 0.5 * c2 / R], -1)
+    q = lambda g: np.sqrt(np.maximum(np.einsum("...i,...ij,...j->...", g, cov, g), 0.0))  # noqa: E731
+    return {"principal_sigma": np.stack([q(g1), q(g2)], -1), "direction_sigma_rad": q(gt)}
+
+
+def remove_rigid_body(points_mm: np.ndarray, u_nm: np.ndarray, weights: np.ndarray | None = None):
+    """Remove the least-squares rigid-body motion (finite rotation + translation) of a state.
+
+    Finds ``R, t`` minimising ``sum_i w_i |R x_i + t - (x_i + u_i)|^2`` (Kabsch) over the points
+    with a finite displacement and returns the displacement left once the deformed shape is
+    moved back, ``u' = R^T (x + u - t) - x``. Strain is invariant under it.
+
+    Parameters
+    ----------
+    points_mm : (N, 3) ndarray
+        Reference positions, mm.
+    u_nm : (N, 3) ndarray
+        Displacement, nm (NaN where unknown: left NaN, not used).
+    weights : (N,) ndarray, optional
+        Point weights (vertex areas); default equal.
+
+    Returns
+    -------
+    u_deformation_nm : (N, 3) ndarray
+        The displacement without its rigid-body part, nm.
+    rotation : (3, 3) ndarray
+        ``R``.
+    translation_nm : (3,) ndarray
+        ``t``, nm.
+    """
+    x = np.asarray(points_mm, dtype=np.float64)
+    u = np.asarray(u_nm, dtype=np.float64)
+    ok = np.isfinite(u).all(axis=1)
+    w = np.ones(len(x)) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok &= np.isfinite(w) & (w > 0)
+    if ok.sum() < 3:
+        return u.copy(), np.eye(3), np.zeros(3)
+    wk = w[ok] / w[ok].sum()
+    xc = x[ok] - wk @ x[ok]
+    um = wk @ u[ok]
+    uc = (u[ok] - um) / NM_PER_MM
+    # H = sum w (x - xbar)(y - ybar)^T with y = x + u, kept apart so that nanometres keep their digits
+    H = np.einsum("i,ij,ik->jk", wk, xc, xc + uc)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    xbar = wk @ x[ok]
+    # t = ybar - R xbar, in nm relative to the rotation about xbar: t = xbar + um - R xbar
+    t_nm = um + (xbar - R @ xbar) * NM_PER_MM
+    # u' = R^T (x + u - t) - x = R^T u + (R^T - I)(x - xbar) - R^T um, all in nm
+    Rt = R.T
+    out = u @ Rt.T + ((x - xbar) @ (Rt - np.eye(3)).T) * NM_PER_MM - Rt @ um
+    out[~np.isfinite(u).all(axis=1)] = np.nan
+    return out, R, t_nm

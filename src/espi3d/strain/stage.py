@@ -1,0 +1,250 @@
+"""The strain stage: ``results/displacement.h5`` -> ``results/strain.h5`` (``espi3d strain``).
+
+Reads the displacement by chunks of states (never whole), builds the gauge operator of the
+mesh once (:func:`espi3d.strain.core.build_gauge_operator`) and applies it to every state.
+The support of the fits is the set of vertices with a displacement in *every* state, so one
+operator serves all states; a vertex measured in some states only (a 4-tuple rejected in one
+state) still gets a strain from its neighbours but does not enter their fits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import __version__
+from ..errors import StageError
+from ..io import atomic_path
+from .core import build_gauge_operator, gauge_strain, remove_rigid_body
+
+__all__ = ["StrainConfig", "run_strain", "strain_inputs", "strain_outputs", "STRAIN_UNITS"]
+
+log = logging.getLogger(__name__)
+
+STRAIN_UNITS = {
+    "basis": "unit vectors e1, e2, world frame (e1 x e2 = vertex normal)",
+    "E": "1 (Green-Lagrange E11, E22, E12 in basis)",
+    "E_sigma": "1",
+    "principal": "1 (max, min principal Green-Lagrange strain)",
+    "principal_sigma": "1",
+    "direction_max": "unit vector, world frame",
+    "area_change": "1 (J - 1)",
+    "equivalent": "1 (von Mises, incompressible membrane)",
+    "max_shear": "1 ((E1 - E2) / 2)",
+    "n_gauge": "count",
+    "gauge_mm": "mm",
+    "time_s": "s",
+    "iop_mmhg": "mmHg",
+}
+
+
+@dataclass(frozen=True)
+class StrainConfig:
+    """Options of the strain stage."""
+
+    gauge_mm: float = 0.5
+    """Gauge radius in the tangent plane, mm (the least-squares fit's neighbourhood)."""
+    target_points: int = 64
+    """Support points per gauge: denser meshes are subsampled to about this many."""
+    min_points: int = 10
+    """Fewer support points in a gauge: no strain there (NaN)."""
+    max_normal_angle_deg: float = 45.0
+    """Neighbours whose normal is farther from the centre's are left out of its gauge."""
+    min_isotropy: float = 0.1
+    """Smallest ratio of the gauge's two principal second moments (rejects strip gauges)."""
+    height_term: bool = True
+    """Fit the normal-offset term too (exact for affine fields on curved surfaces)."""
+    remove_rigid_body: bool = False
+    """Remove each state's least-squares rigid-body motion before the fit (strain is invariant)."""
+    chunk_mb: float = 256.0
+    """Displacement read per chunk of states, MB (float32 u and sigma)."""
+    workers: int = 1
+    """Threads of the KD-tree queries."""
+
+    def __post_init__(self):
+        if not self.gauge_mm > 0:
+            raise ValueError(f"gauge_mm must be > 0, got {self.gauge_mm}")
+        if self.min_points < 4:
+            raise ValueError(f"min_points must be >= 4 (four unknowns per fit), got {self.min_points}")
+        if self.target_points < self.min_points:
+            raise ValueError(f"target_points must be >= min_points, got {self.target_points}")
+
+
+# options that do not change the written numbers
+_RUN_ONLY = ("chunk_mb", "workers")
+
+
+def _result_config(config: StrainConfig) -> dict:
+    return {k: v for k, v in dataclasses.asdict(config).items() if k not in _RUN_ONLY}
+
+
+def strain_inputs(exp, results_dir: Path, **_files) -> list[Path]:
+    """``results/displacement.h5``."""
+    return [Path(results_dir) / "displacement.h5"]
+
+
+def strain_outputs(exp, results_dir: Path, **_files) -> list[Path]:
+    """``results/strain.h5``."""
+    return [Path(results_dir) / "strain.h5"]
+
+
+def _is_complete(path: Path, config: StrainConfig, n_vertices: int | None = None) -> bool:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            same = json.loads(f.attrs.get("config_json", "null")) == _result_config(config)
+            n_ok = n_vertices is None or f["basis"].shape[0] == n_vertices
+            return int(f.attrs.get("complete", 0)) == 1 and same and n_ok
+    except (OSError, ValueError, KeyError):
+        return False
+
+
+def run_strain(
+    experiment,
+    results_dir: Path | None = None,
+    config: StrainConfig = StrainConfig(),
+    *,
+    overwrite: bool = False,
+    progress: Callable[[float, str], None] | None = None,
+) -> Path:
+    """Surface strain of every vertex and state over a gauge -> ``results/strain.h5``.
+
+    Parameters
+    ----------
+    experiment : Experiment or None
+        The experiment (only its ``results_dir`` is used when ``results_dir`` is None).
+    results_dir : Path, optional
+        Folder with ``displacement.h5``; ``strain.h5`` is written beside it.
+    config : StrainConfig, optional
+    overwrite : bool, optional
+        Recompute even if a complete ``strain.h5`` made with the same options exists (one made
+        with other options is always recomputed).
+    progress : callable, optional
+        ``progress(fraction, message)``.
+
+    Returns
+    -------
+    Path
+        ``strain.h5``: ``basis`` (N, 2, 3) f4, ``E``/``E_sigma`` (S, N, 3) f4, ``principal``/
+        ``principal_sigma`` (S, N, 2) f4, ``direction_max`` (S, N, 3) f4, ``area_change``,
+        ``equivalent``, ``max_shear`` (S, N) f4, ``n_gauge`` (N,) i4, ``time_s``, ``iop_mmhg``
+        (S,) f8; attributes ``gauge_mm``, ``rigid_body_removed``, ``units_json``, ``config_json``,
+        ``version``, ``complete`` = 1 (see docs/strain.md).
+
+    Raises
+    ------
+    StageError
+        No or an incomplete ``displacement.h5``, or one without the datasets needed.
+    """
+    import h5py
+
+    if results_dir is None:
+        if experiment is None:
+            raise ValueError("give an experiment or a results_dir")
+        results_dir = experiment.results_dir
+    results_dir = Path(results_dir)
+    src = results_dir / "displacement.h5"
+    out_path = results_dir / "strain.h5"
+    report = progress or (lambda frac, msg: None)
+    if not src.is_file():
+        raise StageError("no displacement.h5 (run espi3d displacement first)", src)
+    try:
+        fin = h5py.File(src, "r")
+    except OSError as exc:
+        raise StageError(f"cannot read ({exc})", src) from None
+    with fin:
+        missing = [k for k in ("points_mm", "normals", "u_nm", "sigma_nm", "time_s", "iop_mmhg") if k not in fin]
+        if missing:
+            raise StageError(f"missing dataset(s) {', '.join(missing)}", src)
+        if int(fin.attrs.get("complete", 0)) != 1:
+            raise StageError("displacement.h5 is incomplete (attribute complete != 1); rerun the displacement stage",
+                             src)
+        pts = fin["points_mm"][...].astype(np.float64)
+        n_p = len(pts)
+        if out_path.exists() and not overwrite and _is_complete(out_path, config, n_p):
+            log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
+            return out_path
+        normals = fin["normals"][...].astype(np.float64)
+        du, dsg = fin["u_nm"], fin["sigma_nm"]
+        n_s = du.shape[0]
+        if du.shape != (n_s, n_p, 3) or dsg.shape != du.shape:
+            raise StageError(f"u_nm {du.shape} / sigma_nm {dsg.shape} do not match {n_p} vertices", src)
+        areas = fin["vertex_area_mm2"][...] if "vertex_area_mm2" in fin else None
+        tsize = fin["tuple_size"][...] if "tuple_size" in fin else None
+        cs = int(max(1, min(n_s, config.chunk_mb * 1e6 // (n_p * 3 * 4 * 2))))
+
+        report(0.0, "strain: coverage of the states")
+        finite_all = np.ones(n_p, dtype=bool)
+        finite_any = np.zeros(n_p, dtype=bool)
+        for s0 in range(0, n_s, cs):
+            fu = np.isfinite(du[s0:s0 + cs]).all(axis=2)
+            finite_all &= fu.all(axis=0)
+            finite_any |= fu.any(axis=0)
+        if tsize is not None:
+            finite_all &= tsize >= 3
+            finite_any &= tsize >= 3
+        intermittent = int(finite_any.sum() - finite_all.sum())
+        if finite_any.any() and intermittent > 0.2 * finite_any.sum():
+            log.warning("%d of %d measured vertices lack a displacement in some state and are left out of every "
+                        "gauge", intermittent, int(finite_any.sum()))
+        report(0.05, "strain: gauge operator")
+        op = build_gauge_operator(
+            pts, normals, config.gauge_mm, support_mask=finite_all, centre_mask=finite_any,
+            target_points=config.target_points, min_points=config.min_points,
+            max_normal_angle_deg=config.max_normal_angle_deg, min_isotropy=config.min_isotropy,
+            height_term=config.height_term, workers=config.workers,
+        )
+        if op.truncated:
+            log.info("%d gauges held more than the queried support points (their nearest ones were used)",
+                     op.truncated)
+        log.info("strain: %d of %d vertices with a gauge fit (gauge %.3g mm, %d support points, %.1f per gauge)",
+                 int(op.valid.sum()), n_p, config.gauge_mm, len(op.support),
+                 float(op.n_gauge[op.valid].mean()) if op.valid.any() else 0.0)
+        chunks_n = int(min(n_p, 65536))
+        with atomic_path(out_path, suffix=".h5") as tmp:
+            with h5py.File(tmp, "w") as out:
+                comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+                out.create_dataset("basis", data=op.basis.astype(np.float32), **comp)
+                out.create_dataset("n_gauge", data=op.n_gauge.astype(np.int32), **comp)
+                out["time_s"] = fin["time_s"][...].astype(np.float64)
+                out["iop_mmhg"] = fin["iop_mmhg"][...].astype(np.float64)
+                dsets = {}
+                for name, tail in (("E", (3,)), ("E_sigma", (3,)), ("principal", (2,)), ("principal_sigma", (2,)),
+                                   ("direction_max", (3,)), ("area_change", ()), ("equivalent", ()),
+                                   ("max_shear", ())):
+                    dsets[name] = out.create_dataset(name, (n_s, n_p) + tail, np.float32,
+                                                     chunks=(1, chunks_n) + tail, fillvalue=np.nan, **comp)
+                rigid = []
+                for s0 in range(0, n_s, cs):
+                    s1 = min(s0 + cs, n_s)
+                    u = du[s0:s1].astype(np.float64)
+                    sg = dsg[s0:s1].astype(np.float64)
+                    for b in range(s1 - s0):
+                        ub = u[b]
+                        if config.remove_rigid_body:
+                            ub, R, t = remove_rigid_body(pts, ub, None if areas is None else np.where(finite_all, areas, 0))
+                            rigid.append({"state": s0 + b, "rotation": R.tolist(), "translation_nm": t.tolist()})
+                        res = gauge_strain(op, ub, sg[b])
+                        for name, ds in dsets.items():
+                            ds[s0 + b] = res[name].astype(np.float32)
+                    report(0.1 + 0.9 * s1 / n_s, f"strain: state {s1}/{n_s}")
+                out.attrs["gauge_mm"] = float(config.gauge_mm)
+                out.attrs["rigid_body_removed"] = int(config.remove_rigid_body)
+                if rigid:
+                    out.attrs["rigid_body_json"] = json.dumps(rigid)
+                out.attrs["units_json"] = json.dumps(STRAIN_UNITS)
+                out.attrs["config_json"] = json.dumps(_result_config(config))
+                out.attrs["support_spacing_mm"] = float(op.support_spacing_mm)
+                out.attrs["n_support"] = int(len(op.support))
+                out.attrs["source"] = str(src)
+                out.attrs["version"] = __version__
+                out.attrs["complete"] = 1
+    report(1.0, "strain done")
+    return out_path

@@ -1,0 +1,154 @@
+"""The strain stage on a synthetic displacement.h5: schema, accuracy, resume, rigid-body invariance, errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from espi3d.errors import StageError
+from espi3d.rig.specimens import Primitive, _grid_surface
+from espi3d.strain import StrainConfig, run_strain
+from espi3d.visibility import vertex_areas
+
+R = 12.0  # mm, cap radius
+N_STATES = 4
+SIGMA_NM = np.array([3.0, 3.0, 1.0])
+
+
+def _write_displacement(path, *, rigid=False, seed=0):
+    prim = Primitive("sphere", (0.0, 0.0, -R, R, -R + R * math.cos(math.radians(20.0)), 1.0), 0, True)
+    v, n, f = _grid_surface(prim, 0.15)
+    rng = np.random.default_rng(seed)
+    eps = np.linspace(0.0, 2e-4, N_STATES)  # inflation dR/R per state
+    u = np.empty((N_STATES, len(v), 3))
+    for s in range(N_STATES):
+        u[s] = eps[s] * (v - [0.0, 0.0, -R]) * 1e6
+        if rigid:  # a rigid drift growing with the state: 50 nm and 1e-5 rad per state
+            ang = 1e-5 * s
+            Q = np.array([[1, -ang, 0], [ang, 1, 0], [0, 0, 1.0]])
+            u[s] = ((v + u[s] / 1e6) @ Q.T - v) * 1e6 + 50.0 * s
+        u[s] += rng.normal(0, 1, v.shape) * SIGMA_NM
+    u[:, :40] = np.nan  # never measured
+    u[2, 100:110] = np.nan  # lost in one state
+    with h5py.File(path, "w") as h:
+        h["points_mm"] = v
+        h["normals"] = n.astype(np.float32)
+        h["faces"] = f.astype(np.int32)
+        h["u_nm"] = u.astype(np.float32)
+        h["sigma_nm"] = np.where(np.isfinite(u), np.broadcast_to(SIGMA_NM, u.shape), np.nan).astype(np.float32)
+        h["tuple_size"] = np.full(len(v), 4, np.uint8)
+        h["vertex_area_mm2"] = vertex_areas(v, f)
+        h["time_s"] = np.arange(N_STATES, dtype=float)
+        h["iop_mmhg"] = 5.0 + 5.0 * np.arange(N_STATES)
+        h.attrs["complete"] = 1
+    return v, eps
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    d = tmp_path_factory.mktemp("res")
+    v, eps = _write_displacement(d / "displacement.h5")
+    cfg = StrainConfig(gauge_mm=0.8, chunk_mb=0.5)  # small chunks: several chunks of states
+    path = run_strain(None, d, cfg)
+    return d, v, eps, cfg, path
+
+
+def test_schema(results):
+    d, v, eps, cfg, path = results
+    n = len(v)
+    with h5py.File(path, "r") as f:
+        shapes = {k: (f[k].shape, f[k].dtype) for k in f}
+        assert shapes["basis"] == ((n, 2, 3), np.float32)
+        for k, tail in (("E", (3,)), ("E_sigma", (3,)), ("principal", (2,)), ("principal_sigma", (2,)),
+                        ("direction_max", (3,)), ("area_change", ()), ("equivalent", ()), ("max_shear", ())):
+            assert shapes[k] == ((N_STATES, n) + tail, np.float32), k
+        assert shapes["n_gauge"] == ((n,), np.int32)
+        assert shapes["time_s"][0] == (N_STATES,) and shapes["iop_mmhg"][1] == np.float64
+        for a in ("gauge_mm", "rigid_body_removed", "units_json", "config_json", "version"):
+            assert a in f.attrs, a
+        assert int(f.attrs["complete"]) == 1 and float(f.attrs["gauge_mm"]) == 0.8
+        assert "E" in json.loads(f.attrs["units_json"])
+        b = f["basis"][...].astype(float)
+        np.testing.assert_allclose(np.linalg.norm(np.cross(b[:, 0], b[:, 1]), axis=1), 1.0, atol=1e-6)
+        # never-measured vertices get no strain; one lost in a single state keeps its gauge fit
+        assert (f["n_gauge"][:40] == 0).all() and np.isnan(f["E"][-1][:40]).all()
+        assert (f["n_gauge"][100:110] > 0).all() and np.isfinite(f["E"][2][100:110]).all()
+        d_max = f["direction_max"][-1].astype(float)
+        ok = np.isfinite(d_max).all(axis=1)
+        np.testing.assert_allclose(np.einsum("ni,ni->n", d_max[ok], np.cross(b[ok, 0], b[ok, 1])), 0.0, atol=1e-5)
+
+
+def test_inflation_accuracy_and_sigma(results):
+    d, v, eps, cfg, path = results
+    with h5py.File(path, "r") as f:
+        p = f["principal"][...].astype(float)
+        ps = f["principal_sigma"][...].astype(float)
+        dA = f["area_change"][...].astype(float)
+    inner = np.hypot(v[:, 0], v[:, 1]) < R * math.sin(math.radians(20.0)) - 1.0
+    for s in range(1, N_STATES):
+        e = eps[s] + eps[s] ** 2 / 2
+        err = p[s][inner] - e
+        # noise-only error: RMS within 1.5 x the propagated sigma (independent noise here)
+        assert np.sqrt(np.nanmean(err**2)) < 1.5 * np.nanmedian(ps[s][inner]), s
+        assert np.nanmedian(ps[s][inner]) < 0.1 * eps[-1]
+        np.testing.assert_allclose(np.nanmedian(dA[s][inner]), (1 + eps[s]) ** 2 - 1, rtol=0.05)
+    # state 0 has no deformation: zero up to the noise
+    assert np.nanmax(np.abs(p[0][inner])) < 6 * np.nanmedian(ps[0][inner])
+
+
+def test_skips_complete_output_and_overwrites(results):
+    d, v, eps, cfg, path = results
+    mtime = path.stat().st_mtime_ns
+    assert run_strain(None, d, cfg) == path
+    assert path.stat().st_mtime_ns == mtime
+    # a different option is a different result: recomputed
+    run_strain(None, d, StrainConfig(gauge_mm=0.9))
+    with h5py.File(path, "r") as f:
+        assert float(f.attrs["gauge_mm"]) == 0.9
+    run_strain(None, d, cfg, overwrite=True)
+    with h5py.File(path, "r") as f:
+        assert float(f.attrs["gauge_mm"]) == 0.8
+
+
+def test_rigid_body_removal_does_not_change_strain(tmp_path):
+    _write_displacement(tmp_path / "displacement.h5", rigid=True)
+    a = run_strain(None, tmp_path, StrainConfig(gauge_mm=0.8))
+    with h5py.File(a, "r") as f:
+        E0 = f["E"][...]
+    b = run_strain(None, tmp_path, StrainConfig(gauge_mm=0.8, remove_rigid_body=True))
+    with h5py.File(b, "r") as f:
+        E1 = f["E"][...]
+        assert int(f.attrs["rigid_body_removed"]) == 1
+    # float32 storage of strains ~2e-4: a few 1e-11 of rounding
+    np.testing.assert_allclose(E1, E0, atol=1e-10, equal_nan=True)
+
+
+def test_errors(tmp_path):
+    with pytest.raises(StageError, match="no displacement.h5"):
+        run_strain(None, tmp_path)
+    with h5py.File(tmp_path / "displacement.h5", "w") as h:
+        h["points_mm"] = np.zeros((3, 3))
+    with pytest.raises(StageError, match="missing dataset"):
+        run_strain(None, tmp_path)
+    _write_displacement(tmp_path / "displacement.h5")
+    with h5py.File(tmp_path / "displacement.h5", "a") as h:
+        h.attrs["complete"] = 0
+    with pytest.raises(StageError, match="incomplete"):
+        run_strain(None, tmp_path)
+    with pytest.raises(ValueError, match="gauge_mm"):
+        StrainConfig(gauge_mm=0.0)
+
+
+def test_cli_registers():
+    import argparse
+
+    from espi3d.strain.cli import register
+
+    ap = argparse.ArgumentParser()
+    register(ap.add_subparsers())
+    a = ap.parse_args(["strain", "EXP", "--gauge-mm", "0.7", "--json", "--overwrite"])
+    assert a.gauge_mm == 0.7 and a.json and a.overwrite and a.out is None and callable(a.func)
