@@ -20,6 +20,7 @@ import cv2  # noqa: F401, I001
 from . import __version__, experiment_cli, displacement_cli, pipeline_cli
 from .errors import Espi3dError
 from .export import cli as export_cli
+from .faults import Terminated, disk_full_message, install_sigterm_handler
 from .phase import cli as phase_cli
 from .rig import cli as rig_cli
 from .shape import cli as shape_cli
@@ -64,6 +65,7 @@ def _error(msg: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    install_sigterm_handler()  # after the imports: it replaces native libraries' handlers (glog's)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO,
@@ -82,6 +84,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         _error("interrupted; finished outputs are kept, rerun to resume")
         return 130
+    except Terminated:
+        _error("terminated (SIGTERM); finished outputs are kept, temporary data removed, rerun to resume")
+        return 143
+    except (OSError, RuntimeError) as exc:
+        msg = disk_full_message(exc)
+        if msg is None or args.debug:
+            raise
+        _error(msg)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

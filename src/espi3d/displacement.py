@@ -54,6 +54,7 @@ from numba import njit
 from . import __version__
 from .camera import Camera
 from .errors import StageError
+from .faults import require_space
 from .io import atomic_path
 from .matching import (Matching, MatchingConfig, MeshMatching, matching_is_for, matching_sources, open_phase_files,
                        read_matching, run_matching, sample_map, shape_files)
@@ -775,6 +776,8 @@ def run_displacement(
         _check_solvable(solver, mm.matching.tuple_size, config, getattr(exp, "root", None))
         white = (np.stack([np.sqrt(np.sum(p.weight**2, axis=1)) for p in mm.matching.plans])
                  if config.interp_noise == "white" else None)
+        n_pts = len(mm.vertices)
+        require_space(out_dir, exp.n_states * n_pts * 29 + n_pts * (60 + 12 * len(cameras)), "displacement.h5")
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
                 ds = _create_outputs(out, mm, solver, exp, config)

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from . import records
+from .faults import results_lock
 from .options import ConfigError, from_mapping, to_mapping
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -277,11 +278,12 @@ def run(
     outcomes: list[StageOutcome] = []
     token = records._started_by.set("by espi3d run")
     try:
-        for spec in stage_specs():
-            outcome = _run_stage(spec, exp, results, config, explicit, overwrite, progress)
-            outcomes.append(outcome)
-            if announce:
-                announce(outcome)
+        with results_lock(results, "espi3d run"):
+            for spec in stage_specs():
+                outcome = _run_stage(spec, exp, results, config, explicit, overwrite, progress)
+                outcomes.append(outcome)
+                if announce:
+                    announce(outcome)
     finally:
         records._started_by.reset(token)
     res: dict[str, Any] = {

@@ -44,9 +44,8 @@ class _Sub:
 
 
 def _print_outcomes(res: dict, quiet: bool) -> None:
-    if quiet:
-        return
-    print(f"results: {res['results']}")
+    if not quiet:
+        print(f"results: {res['results']}")
     for path, label in _final_paths(res):
         print(f"{label}: {path}")
 

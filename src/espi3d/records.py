@@ -210,14 +210,17 @@ def recorded(stage: str, *, inputs, outputs):
 
         @functools.wraps(fn)
         def wrapper(exp, out_dir=None, config=None, **kw):
+            from .faults import results_lock
+
             results = Path(out_dir) if out_dir is not None else Path(exp.results_dir)
             config = default_config if config is None else config
             t0 = time.perf_counter()
-            res = fn(exp, results, config, **kw)
-            files = {k: v for k, v in kw.items() if k not in ("overwrite", "progress")}
-            write_record(results, stage, to_mapping(config), inputs=inputs(exp, results, **files),
-                         outputs=outputs(exp, results, **files), experiment_root=exp.root,
-                         seconds=time.perf_counter() - t0, started_by=_started_by.get())
+            with results_lock(results, f"espi3d {stage}"):
+                res = fn(exp, results, config, **kw)
+                files = {k: v for k, v in kw.items() if k not in ("overwrite", "progress")}
+                write_record(results, stage, to_mapping(config), inputs=inputs(exp, results, **files),
+                             outputs=outputs(exp, results, **files), experiment_root=exp.root,
+                             seconds=time.perf_counter() - t0, started_by=_started_by.get())
             return res
 
         wrapper.stage_inputs = inputs

@@ -4,27 +4,17 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 import tomllib
 
 import pytest
+from conftest import espi3d
 
 from espi3d.options import ConfigError
 from espi3d.pipeline import RunConfig, load_run_config
 
 
 def _espi3d(*args):
-    return subprocess.run([sys.executable, "-m", "espi3d.cli", *args], capture_output=True, text=True)
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """A small simulated experiment with 4 states (phase and displacement in seconds)."""
-    root = tmp_path_factory.mktemp("run") / "exp"
-    r = _espi3d("simulate", "--small", "--states", "4", "--positions", "4", "--out", str(root), "-q")
-    assert r.returncode == 0, r.stderr[-2000:]
-    return root
+    return espi3d(*args)
 
 
 def _stages(stdout: str) -> dict[str, str]:

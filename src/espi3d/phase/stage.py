@@ -52,6 +52,7 @@ import cv2
 import numpy as np
 
 from ..errors import StageError
+from ..faults import require_space
 from ..records import recorded
 from . import kernels, mapstore
 from .filtering import (FILTER_METHODS, estimate_noise, filter_phasor, noise_from_sums, spin_correction,
@@ -495,6 +496,7 @@ class CameraRun:
         self.accum = np.zeros((H, W), np.float32)
         self.alive = ref0.support.copy()
         self.g_first, self.chain_var, self.last_sig = 1.0, 0.0, float("nan")
+        require_space(self.part.parent, self.n_maps * H * W * 5 + H * W * 8, f"the phase maps of camera {self.camera}")
         f = self.f = h5py.File(self.part, "w", **mapstore.file_access_kwargs())
         mapstore.create_map_dataset(f, "phase_rad", (self.n_maps, H, W), np.float32)
         mapstore.create_map_dataset(f, "mask", (self.n_maps, H, W), np.uint8)
@@ -761,11 +763,11 @@ class CameraRun:
             self.loop(progress)
             self.finish()
         except BaseException as exc:
-            try:
-                self.writer.close()
-            except OSError:
-                pass  # the first error is the one to report
-            self.f.close()
+            for close in (self.writer.close, self.f.close):
+                try:
+                    close()
+                except (OSError, RuntimeError):
+                    pass  # the first error is the one to report (a full disk fails the close too)
             if isinstance(exc, mapstore.MapWriteError):  # e.g. a full disk: an expected fault
                 raise StageError(f"camera {self.camera}: {exc.reason}", self.part) from exc
             raise

@@ -267,6 +267,7 @@ def run_shape(
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     tmp = Path(tempfile.mkdtemp(prefix=".shape.", dir=out_dir))
+    tmp.chmod(0o755)  # mkdtemp makes 0700; results are for everyone to read
     try:
         summary, cameras = _run(exp, tmp, config, prog, timings)
         summary["seconds"] = {**timings, "total": time.perf_counter() - t_start}

@@ -1,0 +1,115 @@
+"""Faults: two runs at once, kill -9 and SIGTERM mid-run, temporaries left by a crash, a full disk."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+from conftest import espi3d
+
+from espi3d.errors import StageError
+from espi3d.faults import disk_full_message, remove_stale_temporaries, require_space, results_lock
+
+
+def _one_line(stderr: str) -> str:
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr[-3000:]
+    return lines[0]
+
+
+def test_a_second_writer_is_refused_with_one_line_naming_the_first(tiny, tmp_path):
+    results = tmp_path / "results"
+    with results_lock(results, "espi3d test"):
+        r = espi3d("phase", tiny, "--out", results)
+    assert r.returncode == 2
+    line = _one_line(r.stderr)
+    assert f"pid {os.getpid()}" in line and "being written" in line
+    # re-entrant in one process; released on exit
+    with results_lock(results), results_lock(results):
+        pass
+    assert espi3d("phase", tiny, "--out", results, "-q").returncode == 0
+
+
+def test_two_runs_at_once_never_crash_or_corrupt(tiny, tmp_path):
+    results = tmp_path / "results"
+    cmd = [sys.executable, "-m", "espi3d.cli", "phase", str(tiny), "--out", str(results), "-q"]
+    a = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.2)
+    b = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    outs = [(p.wait(timeout=300), p.stderr.read()) for p in (a, b)]
+    assert all(rc in (0, 2) for rc, _ in outs), outs
+    assert any(rc == 0 for rc, _ in outs), outs
+    for rc, err in outs:
+        if rc == 2:
+            assert "being written" in _one_line(err)
+    with h5py.File(results / "phase" / "cam1.h5") as f:
+        assert f.attrs["complete"] == 1
+
+
+def test_stale_temporaries_are_removed_and_resume_files_kept(tmp_path):
+    r = tmp_path / "results"
+    (r / "phase").mkdir(parents=True)
+    stale = [r / ".displacement.h5.ab12cd34.h5", r / "phase" / ".x.h5.9f8e7d6c.part"]
+    keep = [r / "phase" / ".cam1.h5.part", r / "phase" / ".cam1.resume.npz", r / "displacement.h5"]
+    for p in stale + keep:
+        p.write_bytes(b"x")
+    (r / ".shape.k2j3h4g5").mkdir()
+    with results_lock(r):
+        pass
+    assert not any(p.exists() for p in stale) and not (r / ".shape.k2j3h4g5").exists()
+    assert all(p.exists() for p in keep)
+    assert remove_stale_temporaries(r) == []
+
+
+def test_not_enough_space_is_one_line_before_the_work(tmp_path, monkeypatch):
+    usage = shutil.disk_usage(tmp_path)
+    with pytest.raises(StageError, match=r"needs about .* GB, .* GB are free"):
+        require_space(tmp_path, usage.free * 2, "a test file")
+    require_space(tmp_path, 1000, "a small file")
+    full = OSError(28, os.strerror(28), str(tmp_path / "x.h5"))
+    assert "no space left" in disk_full_message(full) and "x.h5" in disk_full_message(full)
+    assert "file too large" in disk_full_message(RuntimeError("Can't write data (File too large)"))
+    assert disk_full_message(OSError(2, "No such file or directory")) is None
+
+
+def _no_temporaries(results):
+    import re
+
+    pat = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.[A-Za-z0-9]+$|^\.shape\.")
+    return [p for p in results.rglob(".*") if pat.match(p.name)]
+
+
+def _u(results):
+    with h5py.File(results / "displacement.h5") as f:
+        return f["u_nm"][...]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killed_run_resumes_to_the_same_result(tiny, tmp_path, sig):
+    ref = tmp_path / "ref"
+    r = espi3d("run", tiny, "--out", ref, "--shape-from", "truth", "-q")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "espi3d.cli", "run", str(tiny), "--out", str(out), "--shape-from", "truth", "-q"]
+    p = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "matching.h5").exists():  # kill it mid-chain
+        time.sleep(0.05)
+    p.send_signal(sig)
+    rc = p.wait(timeout=120)
+    err = p.stderr.read()
+    if sig == signal.SIGTERM and rc != 0:
+        assert rc == 143, (rc, err[-2000:])
+        assert "terminated" in _one_line(err)
+    r = espi3d("run", tiny, "--out", out, "--shape-from", "truth", "-q")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert np.array_equal(_u(ref), _u(out), equal_nan=True)
+    assert _no_temporaries(out) == []
