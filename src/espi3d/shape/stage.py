@@ -24,6 +24,7 @@ import pycolmap
 
 from ..camera import Camera, save_cameras
 from ..errors import StageError
+from ..faults import require_space
 from ..experiment import Experiment
 from ..io import atomic_write_text, write_ply
 from ..options import to_mapping
@@ -264,6 +265,10 @@ def run_shape(
     if not exp.gcp_mm:
         raise StageError("experiment.toml has no [gcp.markers_mm]: the shape stage needs ground control points", exp.root / "experiment.toml")
     out_dir.mkdir(parents=True, exist_ok=True)
+    # The cloud, mesh and COLMAP model take a few times the images' size (a rough bound: the
+    # stage's output size is not known before the dense stage).
+    images_bytes = sum(p.stat().st_size for p in shape_inputs(exp, out_dir)[1:])
+    require_space(out_dir, 3 * images_bytes + (256 << 20), "the shape stage")
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     tmp = Path(tempfile.mkdtemp(prefix=".shape.", dir=out_dir))
