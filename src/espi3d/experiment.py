@@ -11,10 +11,12 @@ be unreadable when decoded raises the same kind of one-line error.
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import math
 import re
 import tomllib
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -199,17 +201,18 @@ class FrameStack:
         if self.kind == "h5":
             try:
                 return np.asarray(self._dataset()[s0:s1])
-            except OSError as exc:
-                raise ExperimentError(f"cannot read frames {s0}:{s1}: {exc}", self.path) from None
+            except Exception as exc:  # damaged data: OSError or RuntimeError by where it is hit
+                raise ExperimentError(f"cannot read frames of states {s0}:{s1}: {_flat(exc)}", self.path) from None
         if self.kind == "tiff":
             import tifffile
 
             try:
-                if self._tif is None:
-                    self._tif = tifffile.TiffFile(self.path)
-                pages = [self._tif.pages[i].asarray() for i in range(s0 * n, s1 * n)]
+                with _QuietTifffile():
+                    if self._tif is None:
+                        self._tif = tifffile.TiffFile(self.path)
+                    pages = [self._tif.pages[i].asarray() for i in range(s0 * n, s1 * n)]
             except Exception as exc:
-                raise ExperimentError(f"cannot read pages of states {s0}:{s1}: {exc}", self.path) from None
+                raise ExperimentError(f"cannot read pages of states {s0}:{s1}: {_flat(exc)}", self.path) from None
             return np.stack(pages).reshape((s1 - s0, n) + self.shape[2:])
         out = np.empty((s1 - s0,) + self.shape[1:], dtype=self.dtype)
         for i, s in enumerate(range(s0, s1)):
@@ -332,8 +335,36 @@ class Experiment:
 
 
 # --- image headers --------------------------------------------------------------------------
+# ESPI frames are grey levels of one of these integer types in every form (files, HDF5, TIFF):
+# the phase stage takes the dtype's maximum as the saturation level, which a float has not.
+FRAME_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16))
+
+
+def _check_frame_dtype(path: Path, dtype) -> None:
+    if dtype is None or np.dtype(dtype) not in FRAME_DTYPES:
+        raise ExperimentError(f"frames are {dtype}; expected uint8 or uint16 grey levels (8- or 16-bit images)", path)
+
+
+class _QuietTifffile(logging.Filter):
+    """Keeps what tifffile logs while a file is read (it logs every damaged tag at ERROR level,
+    dozens of lines before the one-line :class:`ExperimentError` that says the same)."""
+
+    def __enter__(self):
+        self.messages: list[str] = []
+        logging.getLogger("tifffile").addFilter(self)
+        return self
+
+    def __exit__(self, *exc):
+        logging.getLogger("tifffile").removeFilter(self)
+
+    def filter(self, record) -> bool:
+        if record.levelno >= logging.ERROR:
+            self.messages.append(record.getMessage())
+        return False
+
+
 def _png_header(f: Path) -> tuple[int, int, np.dtype, int]:
-    """(height, width, dtype, colour type) from a PNG's IHDR; checks the IEND trailer."""
+    """(height, width, dtype, channels) from a PNG's IHDR; checks the IEND trailer."""
     with open(f, "rb") as fh:
         head = fh.read(33)
         if len(head) < 33 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
@@ -349,51 +380,137 @@ def _png_header(f: Path) -> tuple[int, int, np.dtype, int]:
         raise ExperimentError(f"unsupported PNG colour type {colour}", f)
     if depth not in (8, 16):
         raise ExperimentError(f"PNG bit depth {depth}; expected 8 or 16", f)
-    return height, width, np.dtype(np.uint8 if depth == 8 else np.uint16), colour
+    channels = {0: 1, 2: 3, 4: 2, 6: 4}[colour]
+    return height, width, np.dtype(np.uint8 if depth == 8 else np.uint16), channels
 
 
-def _image_header(f: Path) -> tuple[int, int, np.dtype]:
-    """(height, width, dtype) of an image file without decoding its pixels where possible."""
+def _png_checked_bytes(f: Path) -> bytes:
+    """The bytes of a PNG whose every chunk passes its CRC (libpng would print a line of its own)."""
+    data = f.read_bytes()
+    pos = 8
+    while True:
+        if pos + 12 > len(data):
+            raise ExperimentError("truncated PNG image (ends inside a chunk)", f)
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        end = pos + 8 + length
+        if end + 4 > len(data):
+            raise ExperimentError("truncated PNG image (ends inside a chunk)", f)
+        if zlib.crc32(data[pos + 4:end]) != int.from_bytes(data[end:end + 4], "big"):
+            name = data[pos + 4:pos + 8].decode("latin-1")
+            raise ExperimentError(f"damaged PNG image (chunk {name!r} at byte {pos} fails its CRC)", f)
+        if data[pos + 4:pos + 8] == b"IEND":
+            return data
+        pos = end + 4
+
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_header(f: Path) -> tuple[int, int, np.dtype, int]:
+    """(height, width, dtype, channels) from a JPEG's start-of-frame segment; checks the EOI marker."""
+    with open(f, "rb") as fh:
+        if fh.read(2) != b"\xff\xd8":
+            raise ExperimentError("not a JPEG image (no start-of-image marker)", f)
+        while True:
+            marker = fh.read(2)
+            if len(marker) < 2 or marker[0] != 0xFF or marker[1] in (0xD9, 0xDA):
+                raise ExperimentError("damaged or truncated JPEG image (no frame header)", f)
+            seg = fh.read(2)
+            if len(seg) < 2:
+                raise ExperimentError("truncated JPEG image", f)
+            length = int.from_bytes(seg, "big")
+            if marker[1] in _JPEG_SOF:
+                sof = fh.read(6)
+                if len(sof) < 6:
+                    raise ExperimentError("truncated JPEG image", f)
+                height, width, channels = int.from_bytes(sof[1:3], "big"), int.from_bytes(sof[3:5], "big"), sof[5]
+                break
+            fh.seek(length - 2, 1)
+        fh.seek(0, 2)
+        fh.seek(max(0, fh.tell() - 1024))
+        tail = fh.read()
+    if b"\xff\xd9" not in tail:
+        raise ExperimentError("truncated JPEG image (no end-of-image marker)", f)
+    return height, width, np.dtype(np.uint8), channels
+
+
+def _bmp_header(f: Path) -> tuple[int, int, np.dtype, int]:
+    """(height, width, dtype, channels) from a BMP's info header; checks the file size it states."""
+    with open(f, "rb") as fh:
+        head = fh.read(30)
+    if len(head) < 30 or head[:2] != b"BM":
+        raise ExperimentError("not a BMP image (bad signature or header)", f)
+    if f.stat().st_size < int.from_bytes(head[2:6], "little"):
+        raise ExperimentError("truncated BMP image (shorter than its header says)", f)
+    width = int.from_bytes(head[18:22], "little", signed=True)
+    height = abs(int.from_bytes(head[22:26], "little", signed=True))
+    bits = int.from_bytes(head[28:30], "little")
+    return height, width, np.dtype(np.uint8), 1 if bits <= 8 else bits // 8
+
+
+def _tiff_header(f: Path) -> tuple[int, int, np.dtype | None, int]:
+    """(height, width, dtype, channels) of a TIFF's first page (dtype None: a sample format numpy lacks)."""
+    import tifffile
+
+    try:
+        with _QuietTifffile(), tifffile.TiffFile(f) as tif:
+            page = tif.pages.first
+            return int(page.imagelength), int(page.imagewidth), page.dtype, int(page.samplesperpixel)
+    except Exception as exc:  # tifffile raises many types on damaged files
+        raise ExperimentError(f"unreadable TIFF image: {_flat(exc)}", f) from None
+
+
+def _image_header(f: Path) -> tuple[int, int, np.dtype | None, int]:
+    """(height, width, dtype, channels) of an image file without decoding its pixels."""
     suffix = f.suffix.lower()
-    if suffix == ".png":
-        h, w, dt, _ = _png_header(f)
-        return h, w, dt
-    if suffix in (".tif", ".tiff"):
-        import tifffile
-
-        try:
-            with tifffile.TiffFile(f) as tif:
-                page = tif.pages[0]
-                return int(page.shape[0]), int(page.shape[1]), np.dtype(page.dtype)
-        except Exception as exc:
-            raise ExperimentError(f"unreadable TIFF image: {exc}", f) from None
-    img = _read_image(f)
-    return img.shape[0], img.shape[1], img.dtype
+    try:
+        if suffix == ".png":
+            return _png_header(f)
+        if suffix in (".tif", ".tiff"):
+            return _tiff_header(f)
+        if suffix in (".jpg", ".jpeg"):
+            return _jpeg_header(f)
+        return _bmp_header(f)
+    except OSError as exc:  # an unreadable file, a folder named like an image, a short file
+        raise ExperimentError(f"cannot read image: {exc.strerror or exc}", f) from None
 
 
 def _read_image(f: Path) -> np.ndarray:
-    """Decode a greyscale image (colour images are converted to grey)."""
+    """Decode an image; colour images are converted to grey."""
     import cv2
 
     try:
         if f.suffix.lower() in (".tif", ".tiff"):
             import tifffile
 
-            img = tifffile.imread(f)
+            with _QuietTifffile():
+                img = tifffile.imread(f)
+        elif f.suffix.lower() == ".png":
+            img = cv2.imdecode(np.frombuffer(_png_checked_bytes(f), np.uint8), cv2.IMREAD_UNCHANGED)
         else:
             img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    except ExperimentError:
+        raise
     except Exception as exc:
-        raise ExperimentError(f"unreadable image: {exc}", f) from None
-    if img is None:
+        raise ExperimentError(f"unreadable image: {_flat(exc)}", f) from None
+    if img is None or img.ndim not in (2, 3):
         raise ExperimentError("unreadable or truncated image", f)
     if img.ndim == 3:
-        if img.shape[2] == 4:
-            img = img[..., :3]
-        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2GRAY)
+        if img.shape[2] < 3:  # grey (+ alpha)
+            return np.ascontiguousarray(img[..., 0])
+        img = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_BGR2GRAY)
     return img
 
 
+def _flat(exc_or_text) -> str:
+    """One line of an exception's (or any) text: messages must not break the CLI's one line."""
+    return " ".join(str(exc_or_text).split())
+
+
 # --- loading ---------------------------------------------------------------------------------
+MAX_PHASE_STEPS = 64  # far beyond any phase-shifting scheme; bounds what a typo can allocate
+
+
 def _inside(root: Path, p: Path) -> None:
     try:
         p.resolve().relative_to(root)
@@ -403,30 +520,93 @@ def _inside(root: Path, p: Path) -> None:
         ) from None
 
 
+def _read_text(path: Path) -> str:
+    """A UTF-8 text file; a byte-order mark (Excel and Notepad write one) is dropped."""
+    try:
+        return path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ExperimentError(
+            f"not UTF-8 text (byte {exc.start} is 0x{exc.object[exc.start]:02x}); save it as UTF-8", path
+        ) from None
+    except OSError as exc:
+        raise ExperimentError(f"cannot read: {exc.strerror or exc}", path) from None
+
+
+def steps_determine_phase(n_steps: int, phase_step_rad: float) -> bool:
+    """Whether N frames stepped by ``phase_step_rad`` determine the phase (docs/experiment-format.md).
+
+    The least-squares fit of ``I_h = A + a cos d_h + b sin d_h`` needs a well-conditioned normal
+    matrix; steps that are multiples of pi (0, pi, 2 pi, ...) make it singular. The threshold is
+    that of :func:`espi3d.phase.step_weights`, so what loads here retrieves there.
+    """
+    d = np.arange(int(n_steps)) * float(phase_step_rad)
+    basis = np.stack([np.ones_like(d), np.cos(d), np.sin(d)], axis=1)
+    return bool(np.linalg.cond(basis.T @ basis) <= 1e8)
+
+
 def _parse_toml(root: Path) -> dict:
     path = root / "experiment.toml"
     if not path.is_file():
         raise ExperimentError("missing experiment.toml (see docs/experiment-format.md)", root)
     _inside(root, path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(_read_text(path))
     except tomllib.TOMLDecodeError as exc:
-        raise ExperimentError(f"invalid TOML: {exc}", path) from None
-    except UnicodeDecodeError:
-        raise ExperimentError("not a text file", path) from None
+        raise ExperimentError(f"invalid TOML: {_flat(exc)}", path) from None
+    except RecursionError:
+        raise ExperimentError("invalid TOML: arrays or tables nested too deeply", path) from None
     _check_table(path, "", data, _TOP)
     if data["format_version"] != FORMAT_VERSION:
         raise ExperimentError(
             f"format_version is {data['format_version']}; this espi3d reads version {FORMAT_VERSION}", path
         )
     _check_table(path, "espi.", data["espi"], _ESPI)
+    _check_espi(path, data["espi"])
     _check_table(path, "illumination.", data["illumination"], _ILLUMINATION)
     ill = data["illumination"]
     if ("direction" in ill) == ("source_mm" in ill):
         raise ExperimentError(
             "[illumination] needs exactly one of 'direction' (collimated) or 'source_mm' (point source)", path
         )
-    cams = data["cameras"]
+    _check_nonzero(path, "illumination.direction", ill.get("direction"))
+    _check_cameras(path, data["cameras"])
+    if "gcp" in data:
+        _check_table(path, "gcp.", data["gcp"], _GCP)
+        markers = data["gcp"]["markers_mm"]
+        if not isinstance(markers, dict):
+            raise ExperimentError("'gcp.markers_mm' must be a table of marker id -> [x, y, z]", path)
+        for k, v in markers.items():
+            _check_value(path, f"gcp.markers_mm.{k}", "vec3", v)
+    if "multiview" in data:
+        _check_table(path, "multiview.", data["multiview"], _MULTIVIEW)
+        _check_nonzero(path, "multiview.table_axis", data["multiview"].get("table_axis"))
+    return data
+
+
+def _check_nonzero(path: Path, key: str, vec) -> None:
+    if vec is not None and not any(vec):
+        raise ExperimentError(f"key '{key}' is the zero vector; expected a direction", path)
+
+
+def _check_espi(path: Path, e: dict) -> None:
+    """Ranges of the [espi] values (their types are checked already)."""
+    if not 3 <= e["phase_steps"] <= MAX_PHASE_STEPS:
+        raise ExperimentError(
+            f"key 'espi.phase_steps' is {e['phase_steps']}; expected 3 to {MAX_PHASE_STEPS} frames per state", path
+        )
+    if e["wavelength_nm"] <= 0:
+        raise ExperimentError(f"key 'espi.wavelength_nm' is {e['wavelength_nm']}; expected > 0", path)
+    if "frame_rate_hz" in e and e["frame_rate_hz"] <= 0:
+        raise ExperimentError(f"key 'espi.frame_rate_hz' is {e['frame_rate_hz']}; expected > 0", path)
+    if not steps_determine_phase(e["phase_steps"], e["phase_step_rad"]):
+        raise ExperimentError(
+            f"key 'espi.phase_step_rad' is {e['phase_step_rad']}: {e['phase_steps']} frames stepped by it do not "
+            "determine the phase (a step must not be a multiple of pi; the paper's is -pi/2)",
+            path,
+        )
+
+
+def _check_cameras(path: Path, cams) -> None:
     if not isinstance(cams, list) or not all(isinstance(c, dict) for c in cams):
         raise ExperimentError("'cameras' must be an array of tables ([[cameras]])", path)
     for i, c in enumerate(cams):
@@ -442,24 +622,10 @@ def _parse_toml(root: Path) -> dict:
     for n in names:
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", n) or n in (".", ".."):
             raise ExperimentError(f"camera name {n!r} is not a plain folder name", path)
-    if "gcp" in data:
-        _check_table(path, "gcp.", data["gcp"], _GCP)
-        markers = data["gcp"]["markers_mm"]
-        if not isinstance(markers, dict):
-            raise ExperimentError("'gcp.markers_mm' must be a table of marker id -> [x, y, z]", path)
-        for k, v in markers.items():
-            _check_value(path, f"gcp.markers_mm.{k}", "vec3", v)
-    if "multiview" in data:
-        _check_table(path, "multiview.", data["multiview"], _MULTIVIEW)
-    e = data["espi"]
-    if e["phase_steps"] < 3:
-        raise ExperimentError(f"key 'espi.phase_steps' is {e['phase_steps']}; expected at least 3", path)
-    if e["wavelength_nm"] <= 0:
-        raise ExperimentError(f"key 'espi.wavelength_nm' is {e['wavelength_nm']}; expected > 0", path)
     for c in cams:
         if c["width_px"] <= 0 or c["height_px"] <= 0 or c["pixel_size_um"] <= 0:
             raise ExperimentError(f"camera {c['name']}: sizes must be positive", path)
-    return data
+        _check_nonzero(path, f"cameras.{c['name']}.sensitivity", c.get("sensitivity"))
 
 
 def _parse_pressure(root: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -467,27 +633,20 @@ def _parse_pressure(root: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if not path.is_file():
         raise ExperimentError("missing pressure.csv (header state,time_s,iop_mmhg)", root)
     _inside(root, path)
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        rows = list(csv.reader(io.StringIO(_read_text(path), newline="")))
+    except csv.Error as exc:
+        raise ExperimentError(f"not a CSV table: {_flat(exc)}", path) from None
     if not rows or [c.strip() for c in rows[0]] != ["state", "time_s", "iop_mmhg"]:
         raise ExperimentError(
-            f"line 1: header is {','.join(rows[0]) if rows else '(empty file)'}; expected state,time_s,iop_mmhg",
+            f"line 1: header is {','.join(rows[0]) if rows else '(empty file)'!r}; expected 'state,time_s,iop_mmhg'",
             path,
         )
     states, times, iops = [], [], []
     for ln, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
-        if len(row) != 3:
-            raise ExperimentError(f"line {ln}: {len(row)} fields; expected 3 (state,time_s,iop_mmhg)", path)
-        try:
-            s = int(row[0])
-            t = float(row[1])
-            p = float(row[2])
-        except ValueError:
-            raise ExperimentError(f"line {ln}: {','.join(row)!r} is not an integer state and two numbers", path) from None
-        if not (math.isfinite(t) and math.isfinite(p)):
-            raise ExperimentError(f"line {ln}: non-finite time or pressure", path)
+        s, t, p = _pressure_row(path, ln, row)
         if s != len(states):
             raise ExperimentError(f"line {ln}: state {s}; expected state {len(states)} (states 0..S-1 in order)", path)
         if times and t < times[-1]:
@@ -498,6 +657,18 @@ def _parse_pressure(root: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if not states:
         raise ExperimentError("no states: the table has a header but no rows", path)
     return np.array(states), np.array(times), np.array(iops)
+
+
+def _pressure_row(path: Path, ln: int, row: list[str]) -> tuple[int, float, float]:
+    if len(row) != 3:
+        raise ExperimentError(f"line {ln}: {len(row)} fields; expected 3 (state,time_s,iop_mmhg)", path)
+    try:
+        s, t, p = int(row[0]), float(row[1]), float(row[2])
+    except ValueError:
+        raise ExperimentError(f"line {ln}: {','.join(row)!r} is not an integer state and two numbers", path) from None
+    if not (math.isfinite(t) and math.isfinite(p)):
+        raise ExperimentError(f"line {ln}: non-finite time or pressure", path)
+    return s, t, p
 
 
 def _list_images(folder: Path, root: Path, suffixes) -> list[Path]:
@@ -521,7 +692,7 @@ def _scan_multiview(root: Path, cams: list[CameraSpec]) -> dict[str, list[Path]]
         if len(files) < 3:
             raise ExperimentError(f"{len(files)} image(s); expected at least 3 multi-view images", folder)
         for f in files:
-            h, w, _ = _image_header(f)
+            h, w, _, _ = _image_header(f)
             if (w, h) != (c.width_px, c.height_px):
                 raise ExperimentError(
                     f"image is {w}x{h}; expected {c.width_px}x{c.height_px} (camera {c.name} in experiment.toml)", f
@@ -548,38 +719,10 @@ def _scan_espi(root: Path, cams: list[CameraSpec], n_steps: int, n_states: int) 
         expected = (n_states, n_steps, c.height_px, c.width_px)
         if h5.is_file():
             _inside(root, h5)
-            import h5py
-
-            try:
-                with h5py.File(h5, "r") as f:
-                    if "frames" not in f:
-                        raise ExperimentError("no dataset 'frames' (S, N, H, W)", h5)
-                    ds = f["frames"]
-                    shape, dtype = ds.shape, ds.dtype
-            except OSError as exc:
-                raise ExperimentError(f"unreadable or truncated HDF5 file: {exc}", h5) from None
-            if dtype not in (np.uint8, np.uint16):
-                raise ExperimentError(f"frames are {dtype}; expected uint8 or uint16", h5)
-            _check_stack_shape(h5, shape, expected, c.name)
-            out[c.name] = {"kind": "h5", "path": h5, "shape": shape, "dtype": dtype}
+            out[c.name] = _scan_h5_stack(h5, expected, c.name)
         elif tif is not None:
             _inside(root, tif)
-            import tifffile
-
-            try:
-                with tifffile.TiffFile(tif) as t:
-                    n_pages = len(t.pages)
-                    p0 = t.pages[0]
-                    shape = (n_pages // n_steps if n_pages % n_steps == 0 else -1, n_steps) + tuple(p0.shape)
-                    dtype = p0.dtype
-            except Exception as exc:
-                raise ExperimentError(f"unreadable TIFF stack: {exc}", tif) from None
-            if shape[0] < 0:
-                raise ExperimentError(
-                    f"{n_pages} pages is not a whole number of states of {n_steps} steps", tif
-                )
-            _check_stack_shape(tif, shape, expected, c.name)
-            out[c.name] = {"kind": "tiff", "path": tif, "shape": shape, "dtype": dtype}
+            out[c.name] = _scan_tiff_stack(tif, expected, c.name)
         elif folder.is_dir():
             _inside(root, folder)
             out[c.name] = _scan_frame_files(root, folder, c, n_steps, n_states)
@@ -592,7 +735,63 @@ def _scan_espi(root: Path, cams: list[CameraSpec], n_steps: int, n_states: int) 
     return out
 
 
+def _scan_h5_stack(h5: Path, expected: tuple, cam: str) -> dict:
+    import h5py
+
+    try:
+        with h5py.File(h5, "r") as f:
+            if "frames" not in f:
+                raise ExperimentError("no dataset 'frames' (S, N, H, W)", h5)
+            ds = f["frames"]
+            if not isinstance(ds, h5py.Dataset):
+                raise ExperimentError("'frames' is a group; expected a dataset (S, N, H, W)", h5)
+            shape, dtype = ds.shape, ds.dtype
+    except ExperimentError:
+        raise
+    except Exception as exc:  # damaged metadata gives OSError, RuntimeError, KeyError... by where it is hit
+        raise ExperimentError(f"unreadable, truncated or damaged HDF5 file: {_flat(exc)}", h5) from None
+    _check_stack_shape(h5, shape, expected, cam)
+    _check_frame_dtype(h5, dtype)
+    return {"kind": "h5", "path": h5, "shape": shape, "dtype": dtype}
+
+
+def _scan_tiff_stack(tif: Path, expected: tuple, cam: str) -> dict:
+    """Every page's header (not only the first): one page of another size must fail here, not in phase."""
+    import tifffile
+
+    try:
+        with _QuietTifffile() as quiet, tifffile.TiffFile(tif) as t:
+            pages = [(tuple(p.shape), p.dtype) for p in t.pages]
+    except Exception as exc:  # tifffile raises many types on damaged files
+        raise ExperimentError(f"unreadable TIFF stack: {_flat(exc)}", tif) from None
+    if quiet.messages:
+        raise ExperimentError(f"damaged TIFF stack: {_flat(quiet.messages[0])}", tif)
+    if not pages:
+        raise ExperimentError("TIFF stack without pages", tif)
+    n_steps = expected[1]
+    for i, (shape, dtype) in enumerate(pages):
+        if len(shape) != 2:
+            raise ExperimentError(f"page {i} has shape {shape}; expected grey pages (rows, columns)", tif)
+        if (shape, dtype) != pages[0]:
+            raise ExperimentError(
+                f"page {i} is {shape[1]}x{shape[0]} {dtype}; expected {pages[0][0][1]}x{pages[0][0][0]} "
+                f"{pages[0][1]} like page 0",
+                tif,
+            )
+    if len(pages) % n_steps:
+        raise ExperimentError(f"{len(pages)} pages is not a whole number of states of {n_steps} steps", tif)
+    shape = (len(pages) // n_steps, n_steps) + pages[0][0]
+    _check_stack_shape(tif, shape, expected, cam)
+    _check_frame_dtype(tif, pages[0][1])
+    return {"kind": "tiff", "path": tif, "shape": shape, "dtype": pages[0][1]}
+
+
 def _check_stack_shape(path: Path, shape, expected, cam: str) -> None:
+    if shape is None or len(shape) != 4:
+        colour = " (colour frames? ESPI frames are grey)" if shape and len(shape) == 5 and shape[-1] in (3, 4) else ""
+        raise ExperimentError(
+            f"frames have shape {shape}; expected 4 dimensions (states, steps, rows, columns){colour}", path
+        )
     names = ("states", "steps", "rows", "columns")
     for got, exp, what in zip(shape, expected, names):
         if got != exp:
@@ -602,8 +801,8 @@ def _check_stack_shape(path: Path, shape, expected, cam: str) -> None:
             )
 
 
-def _scan_frame_files(root: Path, folder: Path, c: CameraSpec, n_steps: int, n_states: int) -> dict:
-    files = _list_images(folder, root, FRAME_SUFFIXES)
+def _frame_grid(folder: Path, files: list[Path], n_steps: int, n_states: int) -> dict[tuple[int, int], Path]:
+    """(state, step) -> file, every frame present once."""
     grid: dict[tuple[int, int], Path] = {}
     for f in files:
         m = _FRAME_RE.match(f.stem)
@@ -625,32 +824,76 @@ def _scan_frame_files(root: Path, folder: Path, c: CameraSpec, n_steps: int, n_s
                     f"{n_steps} steps per state from experiment.toml, {n_states} states from pressure.csv)",
                     folder,
                 )
-    shape0 = dtype0 = None
+    return grid
+
+
+def _scan_frame_files(root: Path, folder: Path, c: CameraSpec, n_steps: int, n_states: int) -> dict:
+    grid = _frame_grid(folder, _list_images(folder, root, FRAME_SUFFIXES), n_steps, n_states)
+    first = grid[(0, 1)]
+    hh, ww, dtype0, channels = _image_header(first)
+    if (ww, hh) != (c.width_px, c.height_px):
+        raise ExperimentError(
+            f"frame is {ww}x{hh}; expected {c.width_px}x{c.height_px} (camera {c.name} in experiment.toml)", first
+        )
     for s in range(n_states):
         for h in range(1, n_steps + 1):
             f = grid[(s, h)]
-            hh, ww, dt = _image_header(f)
-            if shape0 is None:
-                shape0, dtype0 = (hh, ww), dt
-                if (ww, hh) != (c.width_px, c.height_px):
-                    raise ExperimentError(
-                        f"frame is {ww}x{hh}; expected {c.width_px}x{c.height_px} (camera {c.name} in experiment.toml)",
-                        f,
-                    )
-            elif (hh, ww) != shape0 or dt != dtype0:
+            hh, ww, dt, channels = _image_header(f)
+            if channels != 1:
+                raise ExperimentError(f"frame has {channels} channels; ESPI frames are grey (one channel)", f)
+            if (hh, ww) != (c.height_px, c.width_px) or dt != dtype0:
                 raise ExperimentError(
-                    f"frame is {ww}x{hh} {dt}; expected {shape0[1]}x{shape0[0]} {dtype0} like "
-                    f"{grid[(0, 1)].name}",
-                    f,
+                    f"frame is {ww}x{hh} {dt}; expected {c.width_px}x{c.height_px} {dtype0} like {first.name}", f
                 )
+            _check_frame_dtype(f, dt)
     files_grid = [[grid[(s, h)] for h in range(1, n_steps + 1)] for s in range(n_states)]
     return {
         "kind": "files",
         "files": files_grid,
-        "shape": (n_states, n_steps) + shape0,
+        "shape": (n_states, n_steps, c.height_px, c.width_px),
         "dtype": dtype0,
         "path": folder,
     }
+
+
+def _results_dir(root: Path, results_dir: str | Path | None) -> Path:
+    """Where results go; a regular file there is an error now rather than in the first stage."""
+    if results_dir is not None:
+        out = Path(results_dir)
+        if out.exists() and not out.is_dir():
+            raise ExperimentError("--out names a file; expected a folder for the results", out)
+        return out
+    out = root / "results"
+    if out.exists() and not out.is_dir():
+        raise ExperimentError(
+            "is a file where espi3d keeps its results folder; move it away or pass --out FOLDER", out
+        )
+    return out
+
+
+def _cameras(data: dict) -> list[CameraSpec]:
+    return [
+        CameraSpec(
+            name=c["name"],
+            pixel_size_um=float(c["pixel_size_um"]),
+            width_px=int(c["width_px"]),
+            height_px=int(c["height_px"]),
+            sensitivity=None if "sensitivity" not in c else np.asarray(c["sensitivity"], dtype=np.float64),
+        )
+        for c in data["cameras"]
+    ]
+
+
+def _table_angles(path: Path, mv: dict, n_positions: int) -> np.ndarray | None:
+    if "table_angles_deg" not in mv:
+        return None
+    angles = np.asarray(mv["table_angles_deg"], dtype=np.float64)
+    if len(angles) != n_positions:
+        raise ExperimentError(
+            f"key 'multiview.table_angles_deg' has {len(angles)} angles; there are {n_positions} multi-view positions",
+            path,
+        )
+    return angles
 
 
 def load_experiment(path: str | Path, *, results_dir: str | Path | None = None) -> Experiment:
@@ -661,7 +904,8 @@ def load_experiment(path: str | Path, *, results_dir: str | Path | None = None) 
     path : str or Path
         The experiment folder (docs/experiment-format.md).
     results_dir : str or Path, optional
-        Where stages write results; default ``<path>/results``.
+        Where stages write results; default ``<path>/results``. It is not created here, but a
+        regular file in its place is an error.
 
     Returns
     -------
@@ -670,51 +914,40 @@ def load_experiment(path: str | Path, *, results_dir: str | Path | None = None) 
     Raises
     ------
     ExperimentError
-        One line naming the file (line or key), what is wrong and what was expected.
+        One line naming the file (line or key), what is wrong and what was expected
+        (docs/errors.md lists them).
     """
-    root = Path(path)
+    try:
+        return _load(Path(path), results_dir)
+    except ExperimentError as exc:
+        if "\n" not in str(exc) and "\r" not in str(exc):
+            raise
+        # a key, a file name or a library's message with a line break in it
+        one = ExperimentError(_flat(exc))
+        one.path, one.message = exc.path, _flat(exc.message)
+        raise one from None
+
+
+def _load(root: Path, results_dir: str | Path | None) -> Experiment:
     if not root.exists():
         raise ExperimentError("experiment folder not found", root)
     if not root.is_dir():
         raise ExperimentError("not a folder (expected an experiment folder)", root)
     root = root.resolve()
     data = _parse_toml(root)
-    e = data["espi"]
-    cams = [
-        CameraSpec(
-            name=c["name"],
-            pixel_size_um=float(c["pixel_size_um"]),
-            width_px=int(c["width_px"]),
-            height_px=int(c["height_px"]),
-            sensitivity=None if "sensitivity" not in c else np.asarray(c["sensitivity"], dtype=np.float64),
-        )
-        for c in data["cameras"]
-    ]
+    results = _results_dir(root, results_dir)
+    e, ill, mv = data["espi"], data["illumination"], data.get("multiview", {})
+    cams = _cameras(data)
     states, times, iops = _parse_pressure(root)
     multiview = _scan_multiview(root, cams)
     espi = _scan_espi(root, cams, int(e["phase_steps"]), len(states))
-    ill = data["illumination"]
     direction = source = None
     if "direction" in ill:
         direction = np.asarray(ill["direction"], dtype=np.float64)
-        n = np.linalg.norm(direction)
-        if n == 0:
-            raise ExperimentError("key 'illumination.direction' is the zero vector", root / "experiment.toml")
-        direction = direction / n
+        direction = direction / np.linalg.norm(direction)
     else:
         source = np.asarray(ill["source_mm"], dtype=np.float64)
-    mv = data.get("multiview", {})
-    angles = None
-    if "table_angles_deg" in mv:
-        angles = np.asarray(mv["table_angles_deg"], dtype=np.float64)
-        n_pos = len(next(iter(multiview.values())))
-        if len(angles) != n_pos:
-            raise ExperimentError(
-                f"key 'multiview.table_angles_deg' has {len(angles)} angles; there are {n_pos} multi-view positions",
-                root / "experiment.toml",
-            )
     axis = np.asarray(mv.get("table_axis", [0.0, 0.0, 1.0]), dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
     gcp = {str(k): np.asarray(v, dtype=np.float64) for k, v in data.get("gcp", {}).get("markers_mm", {}).items()}
     return Experiment(
         root=root,
@@ -728,12 +961,12 @@ def load_experiment(path: str | Path, *, results_dir: str | Path | None = None) 
         illumination_source_mm=source,
         cameras=cams,
         gcp_mm=gcp,
-        table_angles_deg=angles,
-        table_axis=axis,
+        table_angles_deg=_table_angles(root / "experiment.toml", mv, len(next(iter(multiview.values())))),
+        table_axis=axis / np.linalg.norm(axis),
         states=states,
         time_s=times,
         iop_mmhg=iops,
-        results_dir=Path(results_dir) if results_dir is not None else root / "results",
+        results_dir=results,
         _multiview=multiview,
         _espi=espi,
     )

@@ -8,13 +8,14 @@ final name and a later run can tell finished outputs from unfinished ones.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_path", "atomic_write_text", "write_ply", "read_ply"]
+__all__ = ["atomic_path", "atomic_write_text", "ensure_results_dir", "write_ply", "read_ply"]
 
 
 @contextlib.contextmanager
@@ -44,6 +45,42 @@ def atomic_path(path: str | Path, suffix: str | None = None):
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
+
+
+def ensure_results_dir(path: str | Path) -> Path:
+    """Create the results folder if needed and make sure a file can be written in it.
+
+    Called where a command first needs its results folder, so that a read-only experiment, or a
+    regular file where the folder should be, is one line before any work rather than a
+    ``PermissionError`` traceback after it.
+
+    Returns
+    -------
+    Path
+        ``path``, an existing writable folder.
+
+    Raises
+    ------
+    StageError
+        One line naming the folder: a file in its place, or read-only (pass ``--out``).
+    """
+    from .errors import StageError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise StageError("is a file, not a folder for the results; move it away or pass --out FOLDER", path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            where = next((p for p in (path, *path.parents) if p.exists()), path)
+            raise StageError(
+                f"cannot write the results: {where} is read-only; pass --out FOLDER to write them elsewhere", path
+            ) from None
+        raise StageError(f"cannot create the results folder: {exc.strerror or exc}", path) from None
+    return path
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
