@@ -11,6 +11,7 @@ be unreadable when decoded raises the same kind of one-line error.
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import logging
 import math
@@ -34,6 +35,8 @@ __all__ = [
     "load_experiment",
     "write_experiment",
     "convert_to_stacks",
+    "image_header",
+    "read_image",
 ]
 
 FORMAT_VERSION = 1
@@ -184,7 +187,7 @@ class FrameStack:
         return self._h5["frames"]
 
     def _read_file(self, f: Path) -> np.ndarray:
-        img = _read_image(f)
+        img = read_image(f)
         if img.shape != self.shape[2:] or img.dtype != self.dtype:
             raise ExperimentError(
                 f"frame is {img.shape[1]}x{img.shape[0]} {img.dtype}; expected "
@@ -460,8 +463,11 @@ def _tiff_header(f: Path) -> tuple[int, int, np.dtype | None, int]:
         raise ExperimentError(f"unreadable TIFF image: {_flat(exc)}", f) from None
 
 
-def _image_header(f: Path) -> tuple[int, int, np.dtype | None, int]:
-    """(height, width, dtype, channels) of an image file without decoding its pixels."""
+def image_header(f: Path) -> tuple[int, int, np.dtype | None, int]:
+    """(height, width, dtype, channels) of a PNG, TIFF, JPEG or BMP file without decoding its pixels.
+
+    Raises :class:`ExperimentError` (one line) for a file that is not such an image or is truncated.
+    """
     suffix = f.suffix.lower()
     try:
         if suffix == ".png":
@@ -475,8 +481,12 @@ def _image_header(f: Path) -> tuple[int, int, np.dtype | None, int]:
         raise ExperimentError(f"cannot read image: {exc.strerror or exc}", f) from None
 
 
-def _read_image(f: Path) -> np.ndarray:
-    """Decode an image; colour images are converted to grey."""
+def read_image(f: Path) -> np.ndarray:
+    """Decode an image to grey levels, ``(H, W)`` of its own dtype; colour is converted to grey.
+
+    A damaged or truncated file is a one-line :class:`ExperimentError` naming it; nothing else is
+    printed (PNG chunk CRCs are checked before libpng sees the data, tifffile's log is kept).
+    """
     import cv2
 
     try:
@@ -692,7 +702,7 @@ def _scan_multiview(root: Path, cams: list[CameraSpec]) -> dict[str, list[Path]]
         if len(files) < 3:
             raise ExperimentError(f"{len(files)} image(s); expected at least 3 multi-view images", folder)
         for f in files:
-            h, w, _, _ = _image_header(f)
+            h, w, _, _ = image_header(f)
             if (w, h) != (c.width_px, c.height_px):
                 raise ExperimentError(
                     f"image is {w}x{h}; expected {c.width_px}x{c.height_px} (camera {c.name} in experiment.toml)", f
@@ -746,12 +756,13 @@ def _scan_h5_stack(h5: Path, expected: tuple, cam: str) -> dict:
             if not isinstance(ds, h5py.Dataset):
                 raise ExperimentError("'frames' is a group; expected a dataset (S, N, H, W)", h5)
             shape, dtype = ds.shape, ds.dtype
+            _check_stack_shape(h5, shape, expected, cam)
+            _check_frame_dtype(h5, dtype)
+            ds[0, 0]  # one frame: a filter this h5py lacks or a damaged first chunk shows now, not in phase
     except ExperimentError:
         raise
     except Exception as exc:  # damaged metadata gives OSError, RuntimeError, KeyError... by where it is hit
         raise ExperimentError(f"unreadable, truncated or damaged HDF5 file: {_flat(exc)}", h5) from None
-    _check_stack_shape(h5, shape, expected, cam)
-    _check_frame_dtype(h5, dtype)
     return {"kind": "h5", "path": h5, "shape": shape, "dtype": dtype}
 
 
@@ -830,7 +841,7 @@ def _frame_grid(folder: Path, files: list[Path], n_steps: int, n_states: int) ->
 def _scan_frame_files(root: Path, folder: Path, c: CameraSpec, n_steps: int, n_states: int) -> dict:
     grid = _frame_grid(folder, _list_images(folder, root, FRAME_SUFFIXES), n_steps, n_states)
     first = grid[(0, 1)]
-    hh, ww, dtype0, channels = _image_header(first)
+    hh, ww, dtype0, channels = image_header(first)
     if (ww, hh) != (c.width_px, c.height_px):
         raise ExperimentError(
             f"frame is {ww}x{hh}; expected {c.width_px}x{c.height_px} (camera {c.name} in experiment.toml)", first
@@ -838,7 +849,7 @@ def _scan_frame_files(root: Path, folder: Path, c: CameraSpec, n_steps: int, n_s
     for s in range(n_states):
         for h in range(1, n_steps + 1):
             f = grid[(s, h)]
-            hh, ww, dt, channels = _image_header(f)
+            hh, ww, dt, channels = image_header(f)
             if channels != 1:
                 raise ExperimentError(f"frame has {channels} channels; ESPI frames are grey (one channel)", f)
             if (hh, ww) != (c.height_px, c.width_px) or dt != dtype0:
@@ -1081,14 +1092,27 @@ def convert_to_stacks(exp: Experiment, cameras: list[str] | None = None, *, prog
             continue
         stack = exp.espi_stack(name)
         target = exp.root / "espi" / f"{name}.h5"
-        with atomic_path(target, suffix=".h5") as tmp:
-            with h5py.File(tmp, "w") as f:
-                ds = f.create_dataset("frames", shape=stack.shape, dtype=stack.dtype, chunks=(1,) + stack.shape[1:])
-                ds.attrs["layout"] = "state, step, row, column"
-                for s in range(stack.n_states):
-                    ds[s] = stack.read(s)
-                    done += 1
-                    if progress:
-                        progress(done / max(total, 1), f"{name}: state {s + 1}/{stack.n_states}")
+        try:
+            with atomic_path(target, suffix=".h5") as tmp:
+                with h5py.File(tmp, "w") as f:
+                    ds = f.create_dataset("frames", shape=stack.shape, dtype=stack.dtype,
+                                          chunks=(1,) + stack.shape[1:])
+                    ds.attrs["layout"] = "state, step, row, column"
+                    for s in range(stack.n_states):
+                        ds[s] = stack.read(s)
+                        done += 1
+                        if progress:
+                            progress(done / max(total, 1), f"{name}: state {s + 1}/{stack.n_states}")
+        except OSError as exc:
+            raise ExperimentError(_write_problem(exc), target) from None
         written.append(target)
     return written
+
+
+def _write_problem(exc: OSError) -> str:
+    """What stopped a write into the experiment folder, in words (``convert`` writes beside the frames)."""
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return "cannot write the stack: the experiment folder is read-only (convert writes espi/<camera>.h5 in it)"
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return f"cannot write the stack: {exc.strerror} (it needs the size of the camera's frames, uncompressed)"
+    return f"cannot write the stack: {_flat(exc)}"

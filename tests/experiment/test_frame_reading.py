@@ -58,3 +58,22 @@ def test_intact_frames_read_back(root):
     shutil.rmtree(root / "espi" / "cam3")
     tifffile.imwrite(root / "espi" / "cam3.tif", np.zeros((S * N, H, W), np.uint16) + 7, compression="zlib")
     assert (load_experiment(root).espi_stack("cam3").read_range(0, S) == 7).all()
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".bmp", ".png", ".tif"])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_image_header_agrees_with_the_decoder(tmp_path, suffix, channels):
+    """The header parsers (no decoding) give the decoder's size; the multi-view images may be any of these."""
+    import cv2
+
+    from espi3d.experiment import image_header, read_image
+
+    img = np.random.default_rng(5).integers(0, 255, (37, 53, channels)[: 2 if channels == 1 else 3], dtype=np.uint8)
+    path = tmp_path / f"im{suffix}"
+    if suffix == ".tif":
+        tifffile.imwrite(path, img)
+    else:
+        assert cv2.imwrite(str(path), img)
+    h, w, dtype, ch = image_header(path)
+    assert (h, w, dtype, ch) == (37, 53, np.uint8, channels)
+    assert read_image(path).shape == (37, 53)

@@ -69,3 +69,17 @@ def test_read_only_experiment(tmp_path):
     assert res.returncode == 2, res.stderr
     _matches("results-read-only", res.stdout.strip(), EXP=str(root))
     assert not (root / "results").exists()
+
+
+def test_convert_on_read_only_experiment(tmp_path):
+    """``espi3d convert`` writes into the experiment: read-only is one line, and nothing is left."""
+    root = make_experiment(tmp_path / "exp")
+    code = f"import sys\nfrom espi3d.cli import main\nsys.exit(main(['convert', '-q', {str(root)!r}]))\n"
+    try:
+        res = _read_only_command(root, code)
+    finally:
+        os.chmod(root, 0o755)
+    assert res.returncode == 2 and res.stdout == "", res.stderr
+    assert res.stderr.count("\n") == 1, res.stderr
+    _matches("convert-read-only", res.stderr.strip().removeprefix("error: "), EXP=str(root))
+    assert sorted(p.name for p in (root / "espi").iterdir()) == ["cam1", "cam2", "cam3"]
