@@ -2,7 +2,7 @@
 
 Usage::
 
-    python docs/make_screenshots.py EXPERIMENT [--out docs/img]
+    python docs/make_screenshots.py EXPERIMENT [--results RESULTS] [--out docs/img]
 
 EXPERIMENT is a finished run (``espi3d demo --small --out DIR`` or ``espi3d run DIR``). The
 script writes its report (``espi3d report``), opens it in headless chromium (Playwright) and
@@ -73,7 +73,7 @@ def figures(exp, out: Path) -> list[Path]:
     written = []
     with load_results(exp.results_dir) as r:
         regions = standard_regions(r.points_mm, r.faces, r.normals, r.tuple_size >= 3)
-        data = collect(r, regions, display_vertices=30000)
+        data = collect(r, regions, display_vertices=20000)
         figs = make_figures(r, data, state=int(r.iop_mmhg.argmax()), truth_dir=exp.truth_dir)
         for name in ("fig7b_coverage", "fig8_maps", "fig9_curves"):
             buf = io.BytesIO()
@@ -86,13 +86,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("experiment", type=Path, help="a finished experiment (espi3d demo --small --out DIR)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "img", help="folder of the PNGs (default docs/img)")
+    ap.add_argument("--results", type=Path, default=None, help="results folder (default EXPERIMENT/results)")
     args = ap.parse_args(argv)
     from espi3d.experiment import load_experiment
     from espi3d.report import ReportConfig, run_report
 
-    exp = load_experiment(args.experiment)
+    exp = load_experiment(args.experiment, results_dir=args.results)
     args.out.mkdir(parents=True, exist_ok=True)
-    report = run_report(exp, exp.results_dir, ReportConfig(figure_dpi=110))
+    report = run_report(exp, exp.results_dir, ReportConfig(figure_dpi=110), overwrite=True)
     for p in screenshots(report, args.out) + figures(exp, args.out):
         print(f"{p} ({p.stat().st_size / 1e3:.0f} KB)")
     return 0

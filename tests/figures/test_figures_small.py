@@ -269,3 +269,18 @@ def test_save_figure_writes_png_svg_pdf(drawn, tmp_path):
     assert paths[1].read_text().lstrip().startswith("<?xml") and paths[2].read_bytes()[:4] == b"%PDF"
     with pytest.raises(ValueError, match="png, svg or pdf"):
         F.save_figure(fig, tmp_path / "x", ("jpg",))
+
+
+def test_fig9_unloading_is_its_own_dashed_branch():
+    # a load-unload cycle: IOP up over states 0..4, down over 5..8 (the turning state 4 is in both)
+    iop = np.array([5, 10, 15, 20, 25, 20, 15, 10, 5], float)
+    curve = {"time_s": np.arange(9.0), "iop_mmhg": iop, "loading": np.r_[True, np.diff(iop) > 0],
+             "mean_abs_nm": 4 * (iop - 5), "std_abs_nm": np.ones(9), "mean_normal_nm": 3 * (iop - 5),
+             "std_normal_nm": np.ones(9), "mean_sigma_nm": np.full(9, 0.5)}
+    fig = F.mean_curves(curve)
+    up, down = _line(fig, "mean_abs_nm:loading"), _line(fig, "mean_abs_nm:unloading")
+    np.testing.assert_array_equal(up.get_xdata(), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(down.get_xdata(), [4, 5, 6, 7, 8])
+    assert up.get_linestyle() == "-" and down.get_linestyle() == "--"
+    fig = F.region_curves({"a": curve})
+    np.testing.assert_array_equal(_line(fig, "a:unloading").get_xdata(), iop[4:])

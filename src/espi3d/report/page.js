@@ -194,58 +194,63 @@
     gd.on("plotly_click", go);
     gd.on("plotly_hover", go);
   }
-  const whole = D.curves["whole surface"];
-  let ct = [];
-  [["mean_abs_nm", "std_abs_nm", "mean |u|"], ["mean_normal_nm", "std_normal_nm", "mean u normal"]].forEach(([k, sk, lab], n) => {
-    ct = ct.concat(curveTraces(whole, k, sk, lab, COLOURS[n], "time_s", "x", true));
-    ct = ct.concat(curveTraces(whole, k, sk, lab, COLOURS[n], "iop_mmhg", "x2", false));
-  });
-  const curvesDiv = document.getElementById("curves");
-  Plotly.newPlot(curvesDiv, ct, {
-    margin: { l: 60, r: 10, t: 30, b: 50 }, height: 360, hovermode: "closest", shapes: markers(),
-    title: { text: "whole surface (band: spread, 1 SD; bars: mean sigma)", font: { size: 13 } },
-    xaxis: { domain: [0, 0.47], title: { text: "time (s)" } }, xaxis2: { domain: [0.53, 1], title: { text: "IOP (mmHg)" }, anchor: "y" },
-    yaxis: { title: { text: "displacement (nm)" } }, legend: { orientation: "h", y: -0.25 },
-  }, { responsive: true, displaylogo: false }).then(() => bindStates(curvesDiv));
-
-  const regionDiv = document.getElementById("regions");
-  const regionSelect = document.getElementById("region-quantity");
-  function regionPlot() {
-    const q = regionSelect.value;
-    const src = q.startsWith("strain:") ? D.strain_curves : D.curves;
-    const key = q.replace("strain:", "");
-    let tr = [];
-    Object.keys(src).forEach((name, n) => {
-      tr = tr.concat(curveTraces(src[name], key, null, name, COLOURS[n % COLOURS.length], "iop_mmhg", "x", true)
-        .map((t) => Object.assign(t, { legendgroup: name, showlegend: t.line.dash === "solid" })));
+  // The curves are drawn after the model's first frame (the page's first view is the model).
+  function drawCurves() {
+    const whole = D.curves["whole surface"];
+    let ct = [];
+    [["mean_abs_nm", "std_abs_nm", "mean |u|"], ["mean_normal_nm", "std_normal_nm", "mean u normal"]].forEach(([k, sk, lab], n) => {
+      ct = ct.concat(curveTraces(whole, k, sk, lab, COLOURS[n], "time_s", "x", true));
+      ct = ct.concat(curveTraces(whole, k, sk, lab, COLOURS[n], "iop_mmhg", "x2", false));
     });
-    const unit = D.curve_units[q] || "";
-    return Plotly.react(regionDiv, tr, {
-      margin: { l: 60, r: 10, t: 30, b: 50 }, height: 360, hovermode: "closest",
-      title: { text: "by region", font: { size: 13 } }, xaxis: { title: { text: "IOP (mmHg)" } },
-      yaxis: { title: { text: regionSelect.options[regionSelect.selectedIndex].text + " (" + unit + ")" } },
-    }, { responsive: true, displaylogo: false });
+    const curvesDiv = document.getElementById("curves");
+    const first = Plotly.newPlot(curvesDiv, ct, {
+      margin: { l: 60, r: 10, t: 30, b: 50 }, height: 360, hovermode: "closest", shapes: markers(),
+      title: { text: "whole surface (band: spread, 1 SD; bars: mean sigma)", font: { size: 13 } },
+      xaxis: { domain: [0, 0.47], title: { text: "time (s)" } }, xaxis2: { domain: [0.53, 1], title: { text: "IOP (mmHg)" }, anchor: "y" },
+      yaxis: { title: { text: "displacement (nm)" } }, legend: { orientation: "h", y: -0.25 },
+    }, { responsive: true, displaylogo: false }).then(() => bindStates(curvesDiv));
+
+    const regionDiv = document.getElementById("regions");
+    const regionSelect = document.getElementById("region-quantity");
+    function regionPlot() {
+      const q = regionSelect.value;
+      const src = q.startsWith("strain:") ? D.strain_curves : D.curves;
+      const key = q.replace("strain:", "");
+      let tr = [];
+      Object.keys(src).forEach((name, n) => {
+        tr = tr.concat(curveTraces(src[name], key, null, name, COLOURS[n % COLOURS.length], "iop_mmhg", "x", true)
+          .map((t) => Object.assign(t, { legendgroup: name, showlegend: t.line.dash === "solid" })));
+      });
+      const unit = D.curve_units[q] || "";
+      return Plotly.react(regionDiv, tr, {
+        margin: { l: 60, r: 10, t: 30, b: 50 }, height: 360, hovermode: "closest",
+        title: { text: "by region", font: { size: 13 } }, xaxis: { title: { text: "IOP (mmHg)" } },
+        yaxis: { title: { text: regionSelect.options[regionSelect.selectedIndex].text + " (" + unit + ")" } },
+      }, { responsive: true, displaylogo: false });
+    }
+    for (const [value, label] of D.curve_quantities) {
+      const o = document.createElement("option");
+      o.value = value; o.textContent = label;
+      regionSelect.appendChild(o);
+    }
+    regionSelect.addEventListener("change", regionPlot);
+    return Promise.all([first, regionPlot().then(() => bindStates(regionDiv))]);
   }
-  for (const [value, label] of D.curve_quantities) {
-    const o = document.createElement("option");
-    o.value = value; o.textContent = label;
-    regionSelect.appendChild(o);
-  }
-  regionSelect.addEventListener("change", regionPlot);
-  regionPlot().then(() => bindStates(regionDiv));
 
   window.espi3dReport = {
     setState: setState, setField: setField, get: () => ({ state: cur.state, field: cur.field }),
     colorbarTitle: () => (gd3.data && gd3.data[1].colorbar.title.text) || "",
     fields: D.field_order.slice(), nStates: S,
   };
-  T.curves = performance.now();
   redraw3d().then(() => {
     T.model = performance.now();
     // the first frame is on screen after the next two animation frames
     requestAnimationFrame(() => requestAnimationFrame(() => {
       window.espi3dFirstFrameMs = performance.now();
-      document.body.dataset.ready = "1";
+      drawCurves().then(() => {
+        T.curves = performance.now();
+        document.body.dataset.ready = "1";
+      });
     }));
   });
 })();

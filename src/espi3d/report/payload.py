@@ -134,7 +134,7 @@ def _limits(values, signed: bool, percentile: float = 99.5):
     return (-m, m) if signed else (0.0, m)
 
 
-def collect(results, regions: dict, *, display_vertices: int = 30000, progress=None) -> ReportData:
+def collect(results, regions: dict, *, display_vertices: int = 20000, progress=None) -> ReportData:
     """Read the results once: the display mesh, its per-state fields, the colour limits and curves.
 
     Parameters

@@ -29,7 +29,7 @@ __all__ = ["ReportConfig", "run_report", "report_path", "report_inputs", "report
 class ReportConfig:
     """Options of the report."""
 
-    display_vertices: int = 30000
+    display_vertices: int = 20000
     """Vertices of the simplified mesh the page shows (the data files keep every vertex)."""
     field: str = "abs"
     """Field shown first: abs, normal, inplane, x, y, z, sigma, tuple_size, strain_max, ... or texture."""
@@ -253,6 +253,8 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
             from ..evaluate import evaluate
 
             evaluation = evaluate(exp, results_dir)
+            # kept beside the page: espi3d demo prints these figures without evaluating again
+            atomic_write_text(out.parent / "evaluation.json", json.dumps(evaluation, indent=1, default=str))
         say(0.7, "figures")
         figs = make_figures(r, data, state=state, camera=camera, view=config.view_deg, truth_dir=truth)
         from ..figures import save_figure
