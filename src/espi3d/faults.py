@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from .errors import StageError
+from .io import ensure_results_dir
 
 __all__ = ["Terminated", "results_lock", "remove_stale_temporaries", "require_space", "disk_full_message"]
 
@@ -66,8 +67,7 @@ def results_lock(results_dir: str | Path, what: str = "espi3d"):
     StageError
         The folder is being written by another process (the line names it).
     """
-    results_dir = Path(results_dir)
-    results_dir.mkdir(parents=True, exist_ok=True)
+    results_dir = ensure_results_dir(results_dir)
     key = str(results_dir.resolve())
     if key in _held:
         _held[key][1] += 1
@@ -135,7 +135,11 @@ if hasattr(errno, "EDQUOT"):
 
 
 def disk_full_message(exc: BaseException) -> str | None:
-    """The one line for an error caused by a full disk or a file-size limit, or None for others."""
+    """The one line for an error caused by a full disk or a file-size limit, or None for others.
+
+    The file is the one being written, by its final name (HDF5 reports the temporary one, which
+    ``atomic_path`` has removed by the time the line is printed).
+    """
     code = getattr(exc, "errno", None)
     text = str(exc)
     reason = _FULL.get(code)
@@ -147,12 +151,20 @@ def disk_full_message(exc: BaseException) -> str | None:
     if reason is None:
         return None
     where = getattr(exc, "filename", None)
+    if not where:
+        m = re.search(r"filename = '([^']+)'", text)
+        where = m.group(1) if m else None
+    if where:
+        p = Path(where)
+        m = _TEMP_NAME.match(p.name)
+        where = p.with_name(m.group(1)) if m else p
     free = ""
     with contextlib.suppress(OSError, TypeError):
-        probe = Path(where).parent if where else Path.cwd()
-        free = f"; {shutil.disk_usage(probe).free / 1e9:.2f} GB free there"
-    return f"{where}: {reason} while writing{free}; nothing half-written was kept" if where else \
-        f"{reason} while writing ({text}){free}"
+        free = f"; {shutil.disk_usage(Path(where).parent if where else Path.cwd()).free / 1e9:.2f} GB free there"
+    return f"{where or 'a results file'}: {reason} while writing{free}; nothing half-written was kept"
+
+
+_TEMP_NAME = re.compile(r"^\.(.+)\.[A-Za-z0-9_]{8}\.[A-Za-z0-9]+$")
 
 
 def install_sigterm_handler() -> None:

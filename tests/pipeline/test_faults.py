@@ -113,3 +113,71 @@ def test_killed_run_resumes_to_the_same_result(tiny, tmp_path, sig):
     assert r.returncode == 0, r.stderr[-2000:]
     assert np.array_equal(_u(ref), _u(out), equal_nan=True)
     assert _no_temporaries(out) == []
+
+
+def _fsize_limit(nbytes):
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
+    return limit
+
+
+def test_a_file_size_limit_met_while_writing_is_one_line_and_leaves_nothing(tiny, tmp_path):
+    out = tmp_path / "results"
+    assert espi3d("phase", tiny, "--out", out, "-q").returncode == 0
+    r = espi3d("displacement", tiny, "--out", out, "--shape-from", "truth", "-q", preexec_fn=_fsize_limit(3_000_000))
+    assert r.returncode == 2, r.stderr[-2000:]
+    line = _one_line(r.stderr)
+    assert "file too large" in line and "nothing half-written was kept" in line
+    assert f"{out / 'matching.h5'}:" in line  # the final name, not the removed temporary
+    assert _no_temporaries(out) == [] and not (out / "matching.h5").exists()
+
+
+def test_a_full_disk_is_one_line(tiny, tmp_path):
+    """A 6 MB tmpfs (mounted in a private mount namespace): phase's maps do not fit."""
+    if not shutil.which("unshare"):
+        pytest.skip("no unshare: cannot mount a small file system here")
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    script = (f'mount -t tmpfs -o size=6m tmpfs "{mnt}" || exit 97; '
+              f'"{sys.executable}" -m espi3d.cli phase "{tiny}" --out "{mnt}/results" -q')
+    r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True)
+    if r.returncode == 97 or "unshare:" in r.stderr:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()[:200]}")
+    assert r.returncode == 2, r.stderr[-2000:]
+    line = _one_line(r.stderr)
+    assert "not enough disk space" in line or "no space left" in line, line
+
+
+def test_ctrl_c_is_one_line_and_keeps_finished_outputs(tiny, tmp_path):
+    out = tmp_path / "results"
+    cmd = [sys.executable, "-m", "espi3d.cli", "run", str(tiny), "--out", str(out), "--shape-from", "truth", "-q"]
+    p = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / ".stages" / "phase.json").exists():
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    rc = p.wait(timeout=120)
+    err = p.stderr.read()
+    if rc == 0:
+        pytest.skip("the run finished before the signal arrived")
+    assert rc == 130, (rc, err[-2000:])
+    assert "interrupted" in _one_line(err)
+    assert (out / "phase" / "cam1.h5").is_file()
+    assert _no_temporaries(out) == []
+
+
+def test_a_truncated_output_is_redone_not_trusted(tiny, tmp_path):
+    out = tmp_path / "results"
+    assert espi3d("run", tiny, "--out", out, "--shape-from", "truth", "-q").returncode == 0
+    ref = _u(out)
+    disp = out / "displacement.h5"
+    with open(disp, "r+b") as f:
+        f.truncate(disp.stat().st_size // 2)
+    r = espi3d("run", tiny, "--out", out, "--shape-from", "truth")
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("displacement "))
+    assert "truncated" in line, r.stdout
+    assert np.array_equal(ref, _u(out), equal_nan=True)

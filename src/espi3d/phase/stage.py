@@ -53,6 +53,7 @@ import numpy as np
 
 from ..errors import StageError
 from ..faults import require_space
+from ..io import ensure_results_dir
 from ..records import recorded
 from . import kernels, mapstore
 from .filtering import (FILTER_METHODS, estimate_noise, filter_phasor, noise_from_sums, spin_correction,
@@ -878,8 +879,8 @@ def run_phase(
     dict
         Camera name -> path of its ``<camera>.h5``.
     """
-    out_dir = Path(out_dir) / "phase"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = ensure_results_dir(out_dir) / "phase"
+    out_dir.mkdir(exist_ok=True)
     outputs = {c: out_dir / f"{c}.h5" for c in exp.camera_names}
     todo = []
     for c, p in outputs.items():

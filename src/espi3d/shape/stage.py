@@ -25,8 +25,8 @@ import pycolmap
 from ..camera import Camera, save_cameras
 from ..errors import StageError
 from ..faults import require_space
-from ..experiment import Experiment
-from ..io import atomic_write_text, write_ply
+from ..experiment import Experiment, read_image
+from ..io import atomic_write_text, ensure_results_dir, write_ply
 from ..options import to_mapping
 from ..records import check, recorded
 from .dense import DenseOptions, DenseView, dense_cloud, select_pairs
@@ -264,7 +264,7 @@ def run_shape(
                          "replace them", final)
     if not exp.gcp_mm:
         raise StageError("experiment.toml has no [gcp.markers_mm]: the shape stage needs ground control points", exp.root / "experiment.toml")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_results_dir(out_dir)
     # The cloud, mesh and COLMAP model take a few times the images' size (a rough bound: the
     # stage's output size is not known before the dense stage).
     images_bytes = sum(p.stat().st_size for p in shape_inputs(exp, out_dir)[1:])
@@ -315,11 +315,7 @@ def _images(exp: Experiment) -> tuple[list[SfmImage], dict[str, Path]]:
 
 
 def _grey(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise StageError("unreadable image", path)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    img = read_image(path)  # grey, one-line error, no library output
     if img.dtype != np.uint8:
         img = (img / 257.0).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
     return img
