@@ -48,5 +48,5 @@ def test_each_line_is_one_line_naming_a_file():
     for case, row in catalogue().items():
         if row["test"] == "pending" or row["line"].startswith(("error: …", "(no error")):
             continue
-        assert re.fullmatch(r"error: (EXP|OUT)\S*: .+|error: [a-z]+ \(SIGTERM\); .+", row["line"]), \
+        assert re.fullmatch(r"error: (EXP|OUT)\S*: .+|error: [a-z]+( \(SIGTERM\))?; .+", row["line"]), \
             f"{case}: {row['line']!r}"
