@@ -181,3 +181,22 @@ def test_a_truncated_output_is_redone_not_trusted(tiny, tmp_path):
     line = next(ln for ln in r.stdout.splitlines() if ln.startswith("displacement "))
     assert "truncated" in line, r.stdout
     assert np.array_equal(ref, _u(out), equal_nan=True)
+
+
+def test_sigterm_during_shape_is_one_line_without_a_native_stack_dump(tiny, tmp_path):
+    """pycolmap's glog installs its own SIGTERM handler at import; the CLI's replaces it."""
+    out = tmp_path / "results"
+    p = subprocess.Popen([sys.executable, "-m", "espi3d.cli", "shape", str(tiny), "--out", str(out), "-q"],
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and not any(out.glob(".shape.*")):  # inside the stage's work
+        time.sleep(0.05)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    rc = p.wait(timeout=120)
+    err = p.stderr.read()
+    if rc == 0:
+        pytest.skip("the shape stage finished before the signal arrived")
+    assert rc == 143, (rc, err[-2000:])
+    assert "terminated" in _one_line(err)
+    assert _no_temporaries(out) == []
