@@ -88,13 +88,25 @@ def _parser():
     return parser
 
 
-def test_report_cli_is_current_then_overwrites(small_report, small_run, capsys):
-    args = _parser().parse_args(["report", str(small_run.root), "--json"])
+def test_report_cli_keeps_a_current_report(small_report, small_run, capsys):
+    from espi3d.report.stage import ReportConfig, _is_current
+
+    # the fixture's options, given as flags: the page is current and kept
+    args = _parser().parse_args(["report", str(small_run.root), "--figure-dpi", "60", "--display-vertices", "12000",
+                                 "--json"])
     before = small_report.stat().st_mtime_ns
     assert args.func(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["path"] == str(small_report) and out["bytes"] == small_report.stat().st_size
-    assert small_report.stat().st_mtime_ns == before  # newer than its inputs: kept
+    assert small_report.stat().st_mtime_ns == before
+    # other options, or results newer than the page, make it stale
+    made = ReportConfig(figure_dpi=60, display_vertices=12000)
+    assert _is_current(small_report, small_run.results_dir, made)
+    assert not _is_current(small_report, small_run.results_dir, ReportConfig(figure_dpi=60, display_vertices=12000,
+                                                                              field="normal"))
+    with pytest.raises(Espi3dError, match="field must be one of"):
+        bad = _parser().parse_args(["report", str(small_run.root), "--field", "speed"])
+        bad.func(bad)
 
 
 def test_figures_cli_writes_the_formats(small_run, tmp_path, capsys):

@@ -55,6 +55,10 @@ class ReportConfig:
     def __post_init__(self):
         if self.display_vertices < 100:
             raise ValueError(f"display_vertices must be >= 100, got {self.display_vertices}")
+        from .payload import FIELDS
+
+        if self.field not in FIELDS:
+            raise ValueError(f"field must be one of {', '.join(FIELDS)}, got {self.field!r}")
         bad = [f for f in self.format_list if f not in ("png", "svg", "pdf")]
         if bad or not self.format_list:
             raise ValueError(f"formats must be a comma-separated list of png, svg, pdf, got {self.formats!r}")
@@ -63,6 +67,17 @@ class ReportConfig:
     def format_list(self) -> tuple[str, ...]:
         """The figure formats as a tuple."""
         return tuple(f.strip().lower() for f in self.formats.split(",") if f.strip())
+
+
+def _is_current(out: Path, results_dir: Path, config: ReportConfig) -> bool:
+    """The page is newer than the results it shows and was made with these options."""
+    if not out.is_file():
+        return False
+    inputs = [results_dir / "displacement.h5", results_dir / "strain.h5"]
+    if any(p.exists() and p.stat().st_mtime >= out.stat().st_mtime for p in inputs):
+        return False
+    made = _json_file(out.parent / "report.json") or {}
+    return made.get("config") == json.loads(json.dumps(asdict(config)))
 
 
 def report_path(results_dir) -> Path:
@@ -224,8 +239,7 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
     exp = experiment if isinstance(experiment, Experiment) else load_experiment(experiment, results_dir=results_dir)
     results_dir = Path(results_dir) if results_dir is not None else Path(exp.results_dir)
     out = report_path(results_dir)
-    inputs = [results_dir / "displacement.h5", results_dir / "strain.h5"]
-    if not overwrite and out.is_file() and all(out.stat().st_mtime > p.stat().st_mtime for p in inputs if p.exists()):
+    if not overwrite and _is_current(out, results_dir, config):
         log.info("report is current: %s", out)
         return out
     say = progress or (lambda f, m="": None)
@@ -269,7 +283,10 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
         say(0.9, "page")
         from .data import grey01
 
-        blob = page_data(data, initial_state=state, initial_field=config.field, grey=grey01(r))
+        try:
+            blob = page_data(data, initial_state=state, initial_field=config.field, grey=grey01(r))
+        except ValueError as exc:  # a strain field without strain.h5, the texture without a textured mesh
+            raise StageError(str(exc), r.paths["displacement"]) from None
         title = f"espi3d report: {exp.toml.get('name') or exp.root.name}"
         text = render_page(title=title, data_json=blob, figures=embedded, sections=_sections(exp, r, evaluation))
     atomic_write_text(out, text)
