@@ -7,7 +7,12 @@ noise, as the modulation mask of a real map leaves it. The same masked map goes 
 method (skimage gets it as a masked array). Correct = the unwrapped value minus the truth is
 the same 2-pi multiple as at the map's median, on the valid pixels.
 
-Run: ``python benchmarks/bench_unwrap.py --json`` (medians of ``--repeat`` runs after a warm-up).
+``--real`` adds the real maps: every residue-free shearography map of
+``../shared/data/real/shearography_wrapped`` (full size, 1050 x 1920) unwrapped exactly, its
+phase times ``--factor`` (48) wrapped again: real noise and fringe shapes made residue-rich;
+correct = the right 2-pi multiple against that truth, on every pixel.
+
+Run: ``python benchmarks/bench_unwrap.py --json [--real]`` (medians of ``--repeat`` runs after a warm-up).
 """
 
 from __future__ import annotations
@@ -59,10 +64,42 @@ def _time(fn, repeat):
     return float(np.median(times)), out
 
 
+def real_maps(factor: float, repeat: int) -> list[dict]:
+    """Every unwrapper on the residue-rich real maps: fraction correct and time, per map."""
+    import glob
+    from pathlib import Path
+
+    import cv2
+    from skimage.restoration import unwrap_phase
+
+    from espi3d.phase import residues, unwrap_spatial, wrap
+
+    folder = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real" / "shearography_wrapped"
+    out = []
+    for f in sorted(glob.glob(str(folder / "*.png"))):
+        p = cv2.imread(f, cv2.IMREAD_GRAYSCALE).astype(np.float64) / 255 * 2 * np.pi - np.pi
+        if np.abs(residues(p)).sum():
+            continue  # its exact unwrapping is path-dependent: no truth
+        truth = unwrap_phase(p) * factor
+        w = wrap(truth).astype(np.float32)
+        ok = np.ones(w.shape, bool)
+        row = {"map": Path(f).name, "residues": int(np.abs(residues(w)).sum())}
+        t_sk, u = _time(lambda: unwrap_phase(w), repeat)
+        row["skimage"] = {"time_s": round(t_sk, 4), "fraction_correct": fraction_correct(u, truth, ok)}
+        for method in ("quality", "wls"):
+            t, u = _time(lambda m=method: unwrap_spatial(w, method=m), repeat)
+            row[method] = {"time_s": round(t, 4), "fraction_correct": fraction_correct(u, truth, ok),
+                           "speedup_vs_skimage": round(t_sk / t, 2)}
+        out.append(row)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--real", action="store_true", help="also the residue-rich real shearography maps")
+    ap.add_argument("--factor", type=float, default=48.0, help="phase factor that makes the real maps residue-rich")
     args = ap.parse_args(argv)
 
     from skimage.restoration import unwrap_phase
@@ -79,6 +116,8 @@ def main(argv=None) -> int:
         res[method] = {"time_s": round(t, 4), "fraction_correct": fraction_correct(u, truth, mask),
                        "speedup_vs_skimage": round(t_sk / t, 2)}
     res["speedup_vs_skimage"] = res["quality"]["speedup_vs_skimage"]
+    if args.real:
+        res["real"] = real_maps(args.factor, args.repeat)
     res["load_avg_after"] = os.getloadavg()
     if args.json:
         print(json.dumps(res, indent=1))

@@ -59,14 +59,57 @@ def test_masked_noise_does_not_spread_and_regions_unwrap_separately():
         assert _fraction_correct(u, truth, region) > 0.999
 
 
-def test_tiny_regions_are_left_invalid():
-    truth, wrapped, mask, _ = _test_map()
+def test_tiny_regions_are_kept_unless_a_minimum_is_asked_for():
+    truth, wrapped, mask, _ = _test_map(noise=0.0)
     m = mask.copy()
     m[:4, :4] = True  # 16 isolated pixels
     m[4:8, :8] = False
     m[:8, 4:8] = False
+    wrapped[:4, :4] = wrap(truth[:4, :4])
+    for method in ("quality", "wls"):
+        u = unwrap_spatial(wrapped, mask=m, method=method)  # default: every region is unwrapped
+        assert np.isfinite(u[:4, :4]).all()
+        assert _fraction_correct(u, truth, np.pad(np.ones((4, 4), bool), ((0, 236), (0, 296)))) == 1.0
     u = unwrap_spatial(wrapped, mask=m, min_region_px=64)
     assert np.isnan(u[:4, :4]).all()
+
+
+def _real_residue_rich_maps(factor=48.0, crop=(slice(300, 556), slice(600, 856))):
+    """Real shearography phase maps made residue-rich, with their exact unwrapped phase.
+
+    The maps of ../shared/data/real/shearography_wrapped with no residue unwrap exactly (every
+    path gives the same result); that phase times ``factor`` is the truth and its wrap the
+    input: the sensor's real noise and fringe shapes, steepened until the map is full of
+    residues (640-2,250 in a 256 x 256 crop at 48x), as the re-wrapped InSAR maps of issue 17.
+    """
+    import glob
+    from pathlib import Path
+
+    import cv2
+    from skimage.restoration import unwrap_phase
+
+    folder = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real" / "shearography_wrapped"
+    out = []
+    for f in sorted(glob.glob(str(folder / "sample_*nostripes*.png"))):
+        p = cv2.imread(f, cv2.IMREAD_GRAYSCALE).astype(np.float64) / 255 * TWO_PI - np.pi
+        if np.abs(residues(p)).sum() == 0:
+            truth = unwrap_phase(p[crop]) * factor
+            out.append((Path(f).name, truth, wrap(truth).astype(np.float32)))
+    if not out:
+        pytest.skip("shearography maps not found under ../shared/data/real")
+    return out
+
+
+def test_real_residue_rich_maps_every_method_at_least_as_correct_as_skimage():
+    from skimage.restoration import unwrap_phase
+
+    for name, truth, wrapped in _real_residue_rich_maps():
+        assert np.abs(residues(wrapped)).sum() > 200, name  # residue-rich indeed
+        ok = np.ones(truth.shape, bool)
+        ref = _fraction_correct(unwrap_phase(wrapped), truth, ok)
+        for method in ("quality", "wls"):
+            # measured: skimage 0.958 / 0.9955 / 0.992, quality and wls 0.965 / 0.9956 / 0.993
+            assert _fraction_correct(unwrap_spatial(wrapped, method=method), truth, ok) >= ref, (name, method)
 
 
 def test_spatial_unwrap_rejects_bad_arguments():

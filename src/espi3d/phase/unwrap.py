@@ -13,13 +13,22 @@ Spatial unwrapping, for tests with few states:
   disconnected regions are unwrapped separately, each from its best pixel.
 - ``'wls'``: weighted least squares (Ghiglia & Romero 1994): preconditioned conjugate
   gradients on the weighted Poisson equation with a DCT (Neumann) preconditioner, weights
-  from the modulation (0 on masked pixels), then made congruent with the wrapped map.
+  from the modulation (0 on masked pixels), then made congruent with the wrapped map along
+  the quality-guided paths (see :func:`unwrap_spatial`'s notes: per-pixel rounding is wrong on
+  residue-rich maps); the least-squares solution sets each region's 2-pi multiple.
+
+Quality (:func:`phase_quality`): the phase derivative variance times the second-difference
+reliability of Herraez et al. (2002); on residue-rich real maps the product was at least as
+correct as scikit-image's unwrapper (which sorts by the latter) and 4-5x faster.
 
 References
 ----------
 .. [1] D. C. Ghiglia, M. D. Pritt, *Two-Dimensional Phase Unwrapping*, Wiley (1998).
 .. [2] D. C. Ghiglia, L. A. Romero, "Robust two-dimensional weighted and unweighted phase
    unwrapping that uses fast transforms and iterative methods", JOSA A 11, 107-117 (1994).
+.. [3] M. A. Herraez, D. R. Burton, M. J. Lalor, M. A. Gdeisat, "Fast two-dimensional phase
+   unwrapping algorithm based on sorting by reliability following a noncontinuous path",
+   Applied Optics 41, 7437-7444 (2002).
 """
 
 from __future__ import annotations
@@ -125,22 +134,28 @@ def phase_quality(
 ) -> np.ndarray:
     """Pixel quality in [0, 1] for quality-guided unwrapping.
 
-    ``weights`` (normalised to its 99th percentile) times ``1 / (1 + pdv)`` where ``pdv`` is
-    the phase derivative variance (Ghiglia & Pritt, sec. 3.4): the local standard deviation of
-    the wrapped row and column differences in a ``size`` window, rad. 0 on invalid pixels.
+    ``weights`` (normalised to its 99th percentile) times ``1 / (1 + pdv)`` times
+    ``1 / (1 + D)``: ``pdv`` is the phase derivative variance (Ghiglia & Pritt, sec. 3.4), the
+    local standard deviation of the wrapped row and column differences in a ``size`` window,
+    rad; ``D`` is the wrapped second difference of the pixel along rows, columns and both
+    diagonals (the reliability of Herraez et al. 2002, the one scikit-image's unwrapper sorts
+    by), rad. The first measures noise over a window, the second the curvature at the pixel:
+    on residue-rich maps their product puts fewer pixels on the wrong side of a residue than
+    either alone (see docs/real-data.md). 0 on invalid pixels.
     """
     p = np.asarray(wrapped, dtype=np.float32)
     valid = np.isfinite(p)
     if mask is not None:
         valid &= np.asarray(mask, dtype=bool)
-    dx, dy = _wrapped_gradients(np.ascontiguousarray(p), valid.view(np.uint8))
+    pc = np.ascontiguousarray(np.where(valid, p, 0).astype(np.float32))
+    dx, dy = _wrapped_gradients(pc, valid.view(np.uint8))
     k = (size, size)
     pdv = np.zeros_like(dx)
     for d in (dx, dy):
         m = cv2.blur(d, k, borderType=cv2.BORDER_REFLECT)
         m2 = cv2.blur(d * d, k, borderType=cv2.BORDER_REFLECT)
         pdv += np.sqrt(np.maximum(m2 - m * m, 0))
-    q = 1.0 / (1.0 + pdv)
+    q = 1.0 / ((1.0 + pdv) * (1.0 + _second_differences(pc, valid.view(np.uint8))))
     if weights is not None:
         wts = np.asarray(weights, dtype=np.float32)
         sub = wts[::4, ::4][valid[::4, ::4]]  # a percentile needs no million samples
@@ -148,6 +163,39 @@ def phase_quality(
         q *= np.clip(wts * (1.0 / max(scale, 1e-12)), 0, 1)
     q[~valid] = 0
     return q.astype(np.float32, copy=False)
+
+
+@nb.njit(cache=True, fastmath=True)
+def _wrap1(d):
+    pi = np.float32(np.pi)
+    tp = np.float32(2 * np.pi)
+    d = d - tp if d > pi else d
+    return d + tp if d < -pi else d
+
+
+@nb.njit(cache=True, fastmath=True)
+def _second_differences(p, valid):
+    """Root sum of squares of the wrapped second differences (rows, columns, diagonals), rad.
+
+    A direction whose two neighbours are not both valid is left out of the sum.
+    """
+    h, w = p.shape
+    out = np.zeros((h, w), np.float32)
+    di = (0, 1, 1, 1)
+    dj = (1, 0, 1, -1)
+    for i in range(h):
+        for j in range(w):
+            if not valid[i, j]:
+                continue
+            c = p[i, j]
+            s = np.float32(0)
+            for k in range(4):
+                i0, j0, i1, j1 = i - di[k], j - dj[k], i + di[k], j + dj[k]
+                if 0 <= i0 < h and 0 <= j0 < w and 0 <= i1 < h and 0 <= j1 < w and valid[i0, j0] and valid[i1, j1]:
+                    d = _wrap1(p[i0, j0] - c) - _wrap1(c - p[i1, j1])
+                    s += d * d
+            out[i, j] = np.sqrt(s)
+    return out
 
 
 @nb.njit(cache=True, fastmath=True)
@@ -310,7 +358,7 @@ def unwrap_spatial(
     weights: np.ndarray | None = None,
     mask: np.ndarray | None = None,
     method: str = "quality",
-    min_region_px: int = 64,
+    min_region_px: int = 0,
     tol: float = 1e-4,
     max_iter: int = 50,
 ) -> np.ndarray:
@@ -325,9 +373,11 @@ def unwrap_spatial(
     mask : (H, W) bool, optional
         Valid pixels.
     method : {'quality', 'wls'}
-        Quality-guided flood fill (fast, default) or weighted least squares (PCG + DCT).
+        Quality-guided flood fill (fast, default) or weighted least squares (PCG + DCT) made
+        congruent along the same quality-guided paths.
     min_region_px : int
-        Connected valid regions smaller than this are left NaN (no reliable path into them).
+        Connected valid regions smaller than this are left NaN (0, the default: every region
+        is unwrapped, each from its own best pixel).
     tol, max_iter : float, int
         PCG stopping rule ('wls').
 
@@ -336,7 +386,19 @@ def unwrap_spatial(
     (H, W) float32
         Unwrapped phase, rad, congruent with ``wrapped`` (differs by multiples of 2 pi) on valid
         pixels; NaN on invalid ones. Each connected region keeps the wrapped value of its seed
-        (its best pixel) for 'quality'; 'wls' keeps the least-squares offset.
+        (its best pixel) for 'quality'; for 'wls' each region's 2-pi multiple is the one nearest
+        to the least-squares solution.
+
+    Notes
+    -----
+    The congruence step of 'wls' (Ghiglia & Pritt, sec. 5.3: the least-squares solution ``x``
+    brought to the nearest value congruent with the wrapped phase, ``x + wrap(psi - x)``) is
+    wrong wherever ``x`` is more than pi from the true phase, which the least-squares fit is
+    near residues (it spreads their rotational part over the map, flattening the slopes): on
+    residue-rich maps that per-pixel rounding left 52-88 % of the pixels right where
+    scikit-image had 95-99 %, at any iteration count. Here the integer field is instead built
+    along quality-guided paths (neighbour to neighbour, so it cannot jump where the wrapped
+    gradients do not) and the least-squares solution fixes each region's 2-pi multiple.
 
     Examples
     --------
@@ -361,15 +423,16 @@ def unwrap_spatial(
     small = stats[:, cv2.CC_STAT_AREA] < min_region_px
     small[0] = True  # background label
     keep = ~small[labels]
-    if method == "wls":
-        wts = np.ones_like(p) if weights is None else np.asarray(weights, np.float32)
-        x = _wls(p, wts, keep, tol, max_iter)
-        out = p + _TWO_PI * np.rint((x - p) / _TWO_PI)
-        return np.where(keep, out, np.nan).astype(np.float32)
     q = phase_quality(p, weights=weights, mask=keep)
     # One seed per region: its best pixel; regions in order of their seed's quality.
     seeds = _region_seeds(labels.astype(np.int32), q, keep.astype(np.uint8), n_lab)
     seeds = seeds[seeds >= 0]
     seeds = seeds[np.argsort(-q.ravel()[seeds], kind="stable")].astype(np.int64)
     out = _quality_guided(np.where(keep, p, 0).astype(np.float32), q, keep, seeds, 1024)
+    if method == "wls":
+        wts = np.ones_like(p) if weights is None else np.asarray(weights, np.float32)
+        x = _wls(p, wts, keep, tol, max_iter)
+        lab = labels[keep]
+        k = np.bincount(lab, ((x - out)[keep]) / _TWO_PI, n_lab) / np.maximum(np.bincount(lab, minlength=n_lab), 1)
+        out[keep] += (_TWO_PI * np.rint(k))[lab].astype(np.float32)
     return out
