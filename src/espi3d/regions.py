@@ -154,16 +154,23 @@ def polygon_image(pixels_xy, seen, polygon_xy) -> np.ndarray:
 
 
 def standard_regions(points_mm, faces, normals, covered, *, apex_radius_mm: float = 2.0,
-                     limbus_width_mm: float = 1.5, band_edges_mm=(0.0, 3.0, 6.0, 9.0, 12.0)) -> dict[str, np.ndarray]:
-    """The report's regions: apex, limbus and geodesic bands from the apex, over the covered vertices.
+                     limbus_width_mm: float = 1.5, band_edges_mm=(0.0, 3.0, 6.0, 9.0, 12.0),
+                     band_origin_mm=None) -> dict[str, np.ndarray]:
+    """The report's regions: apex, limbus and geodesic bands, over the covered vertices.
 
-    Only the mesh's largest connected piece counts, so that a stray island cannot be the apex.
+    The bands are measured from the covered vertex nearest ``band_origin_mm`` (3,), default
+    the apex. Only the mesh's largest connected piece counts, so that a stray island cannot be
+    the apex.
     """
     covered = np.asarray(covered, bool) & largest_component(faces, len(points_mm))
     axis = shell_axis(normals)
     out = {"apex / ONH": apex(points_mm, normals, radius_mm=apex_radius_mm, axis=axis, within=covered) & covered,
            "limbus": limbus(points_mm, normals, width_mm=limbus_width_mm, axis=axis, within=covered)}
-    src = apex_index(points_mm, normals, axis=axis, within=covered)
+    if band_origin_mm is None:
+        src = apex_index(points_mm, normals, axis=axis, within=covered)
+    else:
+        d = np.linalg.norm(np.asarray(points_mm, float) - np.asarray(band_origin_mm, float), axis=1)
+        src = int(np.argmin(np.where(covered, d, np.inf)))
     for k, m in geodesic_bands(points_mm, faces, src, band_edges_mm).items():
         out[f"band {k}"] = m & covered
     return {k: m for k, m in out.items() if m.any()}

@@ -99,3 +99,11 @@ def test_standard_regions_are_inside_the_covered_part(cap):
     assert list(regs) == ["apex / ONH", "limbus", "band 0-4 mm", "band 4-8 mm"]
     for m in regs.values():
         assert m.any() and not (m & ~covered).any()
+
+
+def test_bands_from_a_chosen_point(cap):
+    pts, faces, nrm, t = cap
+    origin = pts[np.argmax(pts[:, 0])]  # the rim at +x
+    regs = R.standard_regions(pts, faces, nrm, np.ones(len(pts), bool), band_edges_mm=(0.0, 2.0), band_origin_mm=origin)
+    near = regs["band 0-2 mm"]
+    assert near.any() and np.all(np.linalg.norm(pts[near] - origin, axis=1) < 2.0)

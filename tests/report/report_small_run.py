@@ -13,6 +13,18 @@ from pathlib import Path
 _CACHE: dict[Path, object] = {}
 
 
+def _report_config():
+    from espi3d.report import ReportConfig
+
+    # a square in world x, y and one on cam1's image (320 x 256 px) add the user-polygon regions
+    return ReportConfig(figure_dpi=60, display_vertices=12000, polygon_world_mm=(-3, -3, 3, -3, 3, 3, -3, 3),
+                        polygon_image_px=(130, 100, 190, 100, 190, 150, 130, 150))
+
+
+REPORT_CONFIG = _report_config()
+"""The options of the tests' report (figures at a low dpi to keep the tests short)."""
+
+
 def small_run(tmp_path_factory):
     """The Experiment of a finished --small sclera run (phase, displacement, strain)."""
     base = Path(tmp_path_factory.getbasetemp())

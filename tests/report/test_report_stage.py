@@ -63,6 +63,14 @@ def test_page_data_are_the_results(small_report, small_run):
         np.testing.assert_allclose(whole["mean_normal_nm"], mc["mean_normal_nm"], rtol=1e-5)
         np.testing.assert_allclose(whole["std_abs_nm"], mc["std_abs_nm"], rtol=1e-5)
         assert [k for k in d["curves"]][:2] == ["whole surface", "apex / ONH"]
+        # the user's polygons: the square of the fixture in world x, y (the map axis is z here)
+        from espi3d.regions import polygon_world
+
+        inside = polygon_world(r.points_mm, [(-3, -3), (3, -3), (3, 3), (-3, 3)], normals=r.normals) & (r.tuple_size >= 3)
+        assert inside.sum() > 100
+        np.testing.assert_allclose(d["curves"]["polygon (world)"]["mean_abs_nm"], r.mean_curve(inside)["mean_abs_nm"],
+                                   rtol=1e-5, equal_nan=True)
+        assert "polygon (cam1)" in d["curves"]
     assert d["fields"]["normal"]["cmin"] == -d["fields"]["normal"]["cmax"]
     assert d["fields"]["abs"]["cmin"] == 0
     assert "strain_max" in d["fields"] or not (small_run.results_dir / "strain.h5").exists()
@@ -93,17 +101,22 @@ def test_report_cli_keeps_a_current_report(small_report, small_run, capsys):
 
     # the fixture's options, given as flags: the page is current and kept
     args = _parser().parse_args(["report", str(small_run.root), "--figure-dpi", "60", "--display-vertices", "12000",
-                                 "--json"])
+                                 "--polygon-world-mm=-3,-3,3,-3,3,3,-3,3",  # '=' as the list starts with '-' 
+                                 "--polygon-image-px", "130,100,190,100,190,150,130,150", "--json"])
     before = small_report.stat().st_mtime_ns
     assert args.func(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["path"] == str(small_report) and out["bytes"] == small_report.stat().st_size
     assert small_report.stat().st_mtime_ns == before
     # other options, or results newer than the page, make it stale
-    made = ReportConfig(figure_dpi=60, display_vertices=12000)
-    assert _is_current(small_report, small_run.results_dir, made)
-    assert not _is_current(small_report, small_run.results_dir, ReportConfig(figure_dpi=60, display_vertices=12000,
-                                                                              field="normal"))
+    import dataclasses
+
+    from report_small_run import REPORT_CONFIG
+
+    assert _is_current(small_report, small_run.results_dir, REPORT_CONFIG)
+    assert not _is_current(small_report, small_run.results_dir, dataclasses.replace(REPORT_CONFIG, field="normal"))
+    with pytest.raises(ValueError, match="x, y pairs"):
+        ReportConfig(polygon_world_mm=(1, 2, 3))
     with pytest.raises(Espi3dError, match="field must be one of"):
         bad = _parser().parse_args(["report", str(small_run.root), "--field", "speed"])
         bad.func(bad)

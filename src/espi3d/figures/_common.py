@@ -16,7 +16,7 @@ from ..regions import plane_basis, shell_axis
 
 __all__ = [
     "COLUMN_IN", "PAGE_IN", "style", "new_figure", "signed_norm", "magnitude_norm", "view_basis",
-    "decimate", "DisplayMesh", "draw_surface", "projected_map", "shell_axis", "save_figure",
+    "decimate", "DisplayMesh", "draw_surface", "projected_map", "map_axis", "shell_axis", "save_figure",
     "SIGNED_CMAP", "MAGNITUDE_CMAP",
 ]
 
@@ -202,6 +202,11 @@ def _snap(axis, max_angle_deg: float = 20.0):
     return axis
 
 
+def map_axis(normals) -> np.ndarray:
+    """The direction the 2D maps look along: the shell's mean normal, snapped to a world axis within 20 deg."""
+    return _snap(shell_axis(normals))
+
+
 def projected_map(ax, points_mm, faces, normals, values, *, cmap, norm, axis=None):
     """The field as a smooth 2D map of the shell projected along its axis; returns the artist.
 
@@ -210,7 +215,7 @@ def projected_map(ax, points_mm, faces, normals, values, *, cmap, norm, axis=Non
     are left out. Map axes are mm in the plane normal to ``axis`` (world x, y for a z axis).
     """
     p = np.asarray(points_mm, float)
-    axis = _snap(shell_axis(normals)) if axis is None else np.asarray(axis, float)
+    axis = map_axis(normals) if axis is None else np.asarray(axis, float)
     e1, e2 = plane_basis(axis)
     fn = _face_normals(p, faces, np.asarray(normals, float))
     values = np.asarray(values, float)

@@ -77,11 +77,10 @@ def _figures_cli(args) -> int:
     from ..errors import StageError
     from ..experiment import load_experiment
     from ..figures import save_figure
-    from ..regions import standard_regions
     from ..results import load_results
     from .figureset import make_figures
     from .payload import collect
-    from .stage import ReportConfig
+    from .stage import ReportConfig, report_regions
 
     try:
         cfg = ReportConfig(formats=args.formats, display_vertices=args.display_vertices)
@@ -94,7 +93,7 @@ def _figures_cli(args) -> int:
         state = args.state if args.state is not None else int(r.iop_mmhg.argmax())
         if not -r.n_states <= state < r.n_states:
             raise StageError(f"state {state} out of range 0..{r.n_states - 1}", r.paths["displacement"])
-        regions = standard_regions(r.points_mm, r.faces, r.normals, r.tuple_size >= 3)
+        regions = report_regions(r, cfg)
         data = collect(r, regions, display_vertices=cfg.display_vertices)
         for name, (fig, _caption) in make_figures(r, data, state=state % r.n_states, camera=args.camera,
                                                   view=cfg.view_deg, truth_dir=exp.truth_dir).items():

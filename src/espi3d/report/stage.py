@@ -22,7 +22,7 @@ from ..io import atomic_write_text
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReportConfig", "run_report", "report_path", "report_inputs", "report_outputs"]
+__all__ = ["ReportConfig", "run_report", "report_path", "report_regions", "report_inputs", "report_outputs"]
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,15 @@ class ReportConfig:
     limbus_width_mm: float = 1.5
     """Radial width of the limbus ring inside the covered rim."""
     band_edges_mm: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0)
-    """Edges of the geodesic distance bands from the apex."""
+    """Edges of the geodesic distance bands."""
+    band_origin_mm: tuple[float, ...] = ()
+    """x, y, z of the point the bands are measured from (the nearest covered vertex); empty: the apex."""
+    polygon_world_mm: tuple[float, ...] = ()
+    """A region: polygon x1, y1, x2, y2, ... in world mm, seen along the shell's axis (empty: none)."""
+    polygon_image_px: tuple[float, ...] = ()
+    """A region: polygon x1, y1, ... in pixels (x = column) on the image of ``polygon_camera``."""
+    polygon_camera: str | None = None
+    """Camera of ``polygon_image_px``; default the first."""
     evaluate: bool = True
     """For a simulated experiment, include the accuracy table of ``espi3d evaluate``."""
 
@@ -59,6 +67,12 @@ class ReportConfig:
 
         if self.field not in FIELDS:
             raise ValueError(f"field must be one of {', '.join(FIELDS)}, got {self.field!r}")
+        for name in ("polygon_world_mm", "polygon_image_px"):
+            v = getattr(self, name)
+            if v and (len(v) % 2 or len(v) < 6):
+                raise ValueError(f"{name} must be x, y pairs of at least 3 corners, got {len(v)} numbers")
+        if self.band_origin_mm and len(self.band_origin_mm) != 3:
+            raise ValueError(f"band_origin_mm must be x, y, z, got {self.band_origin_mm!r}")
         bad = [f for f in self.format_list if f not in ("png", "svg", "pdf")]
         if bad or not self.format_list:
             raise ValueError(f"formats must be a comma-separated list of png, svg, pdf, got {self.formats!r}")
@@ -67,6 +81,31 @@ class ReportConfig:
     def format_list(self) -> tuple[str, ...]:
         """The figure formats as a tuple."""
         return tuple(f.strip().lower() for f in self.formats.split(",") if f.strip())
+
+
+def report_regions(results, config: ReportConfig) -> dict:
+    """The named regions of the report's curves: apex, limbus, bands and the user's polygons."""
+    from ..figures._common import map_axis
+    from ..regions import polygon_image, polygon_world, standard_regions
+
+    covered = results.tuple_size >= 3
+    out = standard_regions(results.points_mm, results.faces, results.normals, covered,
+                           apex_radius_mm=config.apex_radius_mm, limbus_width_mm=config.limbus_width_mm,
+                           band_edges_mm=config.band_edges_mm, band_origin_mm=config.band_origin_mm or None)
+    if config.polygon_world_mm:
+        poly = np.reshape(config.polygon_world_mm, (-1, 2))
+        # the polygon is drawn looking down the shell's axis, as on the report's 2D maps
+        out["polygon (world)"] = polygon_world(results.points_mm, poly, axis=map_axis(results.normals),
+                                               normals=results.normals) & covered
+    if config.polygon_image_px:
+        from .figureset import camera_arrays
+
+        cam = config.polygon_camera or results.camera_names[0]
+        if cam not in results.camera_names:
+            raise StageError(f"no camera {cam!r} (cameras: {', '.join(results.camera_names)})", results.paths["displacement"])
+        c = camera_arrays(results, cam, 0)
+        out[f"polygon ({cam})"] = polygon_image(c["pixels_xy"], c["seen"], np.reshape(config.polygon_image_px, (-1, 2))) & covered
+    return {k: m for k, m in out.items() if m.any()}
 
 
 def _is_current(out: Path, results_dir: Path, config: ReportConfig) -> bool:
@@ -230,7 +269,6 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
         The page.
     """
     from ..experiment import Experiment, load_experiment
-    from ..regions import standard_regions
     from ..results import load_results
     from .figureset import make_figures
     from .page import page_data, render_page
@@ -255,9 +293,7 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
         if camera not in r.camera_names:
             raise StageError(f"no camera {camera!r} (cameras: {', '.join(r.camera_names)})", r.paths["displacement"])
         say(0.02, "regions")
-        regions = standard_regions(r.points_mm, r.faces, r.normals, r.tuple_size >= 3,
-                                   apex_radius_mm=config.apex_radius_mm, limbus_width_mm=config.limbus_width_mm,
-                                   band_edges_mm=config.band_edges_mm)
+        regions = report_regions(r, config)
         say(0.05, "reading the states")
         data = collect(r, regions, display_vertices=config.display_vertices,
                        progress=lambda f, m="": say(0.05 + 0.55 * f, m))
