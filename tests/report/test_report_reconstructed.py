@@ -19,6 +19,9 @@ def test_demo_ends_with_a_report_on_the_textured_model(tmp_path):
     page = report_path(res["results"])
     assert page.is_file() and page.stat().st_size < 50e6
     assert (page.parent / "evaluation.json").is_file()
+    text = page.read_text()
+    # the shape stage's figures: GCP residuals and the self-calibrated intrinsics
+    assert "Ground control points" in text and "Camera intrinsics" in text and 'id="fig-shape"' in text
     with load_results(res["results"]) as r:
         grey = grey01(r)
         assert grey is not None  # the shape stage's mesh carries the texture
