@@ -124,13 +124,18 @@ def test_report_cli_keeps_a_current_report(small_report, small_run, capsys):
 
 def test_figures_cli_writes_the_formats(small_run, tmp_path, capsys):
     args = _parser().parse_args(["figures", str(small_run.root), "--state", "-1", "--format", "png,svg",
-                                 "--dpi", "50", "--display-vertices", "3000", "--dir", str(tmp_path), "--json"])
+                                 "--dpi", "50", "--display-vertices", "3000", "--dir", str(tmp_path), "--json",
+                                 "--only", "fig8_maps,fig9_curves,fig7a_vertices_on_phase"])
     assert args.func(args) == 0
     files = json.loads(capsys.readouterr().out)
     names = {p.rsplit("/", 1)[1] for p in files}
-    assert {"fig8_maps.png", "fig8_maps.svg", "fig9_curves.png", "fig7a_vertices_on_phase.svg"} <= names
+    assert names == {f"{n}.{e}" for n in ("fig8_maps", "fig9_curves", "fig7a_vertices_on_phase") for e in ("png", "svg")}
+    assert all((tmp_path / n).stat().st_size > 1000 for n in names)
     bad = _parser().parse_args(["figures", str(small_run.root), "--state", "99", "--dir", str(tmp_path)])
     with pytest.raises(Espi3dError, match="state 99 out of range"):
+        bad.func(bad)
+    bad = _parser().parse_args(["figures", str(small_run.root), "--only", "fig10", "--dir", str(tmp_path)])
+    with pytest.raises(Espi3dError, match="no figure 'fig10'"):
         bad.func(bad)
     bad = _parser().parse_args(["figures", str(small_run.root), "--format", "gif", "--dir", str(tmp_path)])
     with pytest.raises(Espi3dError, match="png, svg, pdf"):

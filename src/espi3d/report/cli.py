@@ -38,6 +38,7 @@ def register(subparsers, common=None) -> None:
     p.add_argument("--dir", type=Path, default=None, help="folder for the figures (default RESULTS/figures)")
     p.add_argument("--display-vertices", type=int, default=30000,
                    help="vertices of the simplified mesh the maps are drawn on (default 30000)")
+    p.add_argument("--only", default=None, help="comma-separated figure names (default all; see docs/report.md)")
     p.add_argument("--json", action="store_true", help="print the written files as JSON")
     p.set_defaults(func=_figures_cli)
 
@@ -95,8 +96,10 @@ def _figures_cli(args) -> int:
             raise StageError(f"state {state} out of range 0..{r.n_states - 1}", r.paths["displacement"])
         regions = report_regions(r, cfg)
         data = collect(r, regions, display_vertices=cfg.display_vertices)
-        for name, (fig, _caption) in make_figures(r, data, state=state % r.n_states, camera=args.camera,
-                                                  view=cfg.view_deg, truth_dir=exp.truth_dir).items():
+        only = [n.strip() for n in args.only.split(",") if n.strip()] if args.only else None
+        figs = make_figures(r, data, state=state % r.n_states, camera=args.camera, view=cfg.view_deg,
+                            truth_dir=exp.truth_dir, only=only)
+        for name, (fig, _caption) in figs.items():
             written += save_figure(fig, out_dir / name, cfg.format_list, dpi=args.dpi)
     if args.json:
         print(json.dumps([str(p) for p in written], indent=1))

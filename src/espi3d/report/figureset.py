@@ -9,7 +9,12 @@ import numpy as np
 from .. import figures as F
 from .data import grey01, phase_quality
 
-__all__ = ["make_figures", "camera_arrays", "truth_distance"]
+__all__ = ["make_figures", "camera_arrays", "truth_distance", "FIGURE_NAMES"]
+
+FIGURE_NAMES = ("shape", "shape_error", "fig7a_vertices_on_phase", "fig7b_coverage", "fig8_maps", "fig8_model",
+                "fig8_image", "fig9_curves", "fig9_regions", "strain_maps", "strain_glyphs", "strain_regions",
+                "quality_cameras", "quality_vertices", "consistency")
+"""The static figures, in the report's order (those without their data are left out)."""
 
 
 def camera_arrays(results, camera: str, state: int) -> dict:
@@ -47,7 +52,7 @@ def truth_distance(results, truth_dir) -> np.ndarray | None:
 
 
 def make_figures(results, data, *, state: int, camera: str | None = None, view=(35.0, -60.0),
-                 truth_dir=None) -> dict:
+                 truth_dir=None, only=None) -> dict:
     """Every static figure: ``{name: (Figure, caption)}``.
 
     Parameters
@@ -61,7 +66,20 @@ def make_figures(results, data, *, state: int, camera: str | None = None, view=(
         The camera of Fig. 7a and of the field over an image (default the first).
     truth_dir : Path, optional
         A simulated experiment's ``truth/``: adds the shape error figure.
+    only : iterable of str, optional
+        Draw only these of :data:`FIGURE_NAMES`.
     """
+    from ..errors import StageError
+
+    if only is not None:
+        only = set(only)
+        if only - set(FIGURE_NAMES):
+            raise StageError(f"no figure {sorted(only - set(FIGURE_NAMES))[0]!r} (figures: {', '.join(FIGURE_NAMES)})",
+                             results.paths["displacement"])
+
+    def want(*names):
+        return only is None or bool(only & set(names))
+
     m = data.mesh
     g = grey01(results)
     gd = m.sample(g) if g is not None else None
@@ -69,63 +87,71 @@ def make_figures(results, data, *, state: int, camera: str | None = None, view=(
     t, p = st.time_s, st.iop_mmhg
     camera = camera or results.camera_names[0]
     if camera not in results.camera_names:
-        from ..errors import StageError
-
         raise StageError(f"no camera {camera!r} (cameras: {', '.join(results.camera_names)})", results.paths["displacement"])
     out = {}
-    out["shape"] = (F.shape_view(m.points_mm, m.faces, m.normals, gd, view=view),
-                    "The reconstructed 3D model with its grey texture.")
-    dist = truth_distance(results, truth_dir)
+    if want("shape"):
+        out["shape"] = (F.shape_view(m.points_mm, m.faces, m.normals, gd, view=view),
+                        "The reconstructed 3D model with its grey texture.")
+    dist = truth_distance(results, truth_dir) if want("shape_error") else None
     if dist is not None:
         fig = F.shape_error(m.points_mm, m.faces, m.normals, m.sample(dist), weights=m.sample(results.vertex_area_mm2))
         out["shape_error"] = (fig, "Distance of the reconstruction to the true surface (Table 1 as a picture).")
-    cam = camera_arrays(results, camera, state)
-    if cam["phase_rad"] is not None:
+    no_cam = {"phase_rad": None, "image": None}
+    cam = camera_arrays(results, camera, state) if want("fig7a_vertices_on_phase", "fig8_image") else no_cam
+    if cam["phase_rad"] is not None and want("fig7a_vertices_on_phase"):
         out["fig7a_vertices_on_phase"] = (
             F.vertices_on_phase(cam["phase_rad"], cam["pixels_xy"], cam["seen"], camera=camera, state=state),
             f"Fig. 7a: the mesh vertices projected on {camera}'s phase map (matching function, Eq. 5).")
     pct = F.coverage_percentages(results.tuple_size, results.vertex_area_mm2)
-    out["fig7b_coverage"] = (F.coverage_model(m.points_mm, m.faces, m.normals, m.sample(results.tuple_size),
-                                              percentages=pct, view=view),
-                             "Fig. 7b: 3- and 4-tuple coverage on the 3D model (shares of the surface area).")
+    if want("fig7b_coverage"):
+        out["fig7b_coverage"] = (F.coverage_model(m.points_mm, m.faces, m.normals, m.sample(results.tuple_size),
+                                                  percentages=pct, view=view),
+                                 "Fig. 7b: 3- and 4-tuple coverage on the 3D model (shares of the surface area).")
     u = m.sample(st.u_nm)
-    out["fig8_maps"] = (F.displacement_maps(m.points_mm, m.faces, m.normals, u, state=state, time_s=t, iop_mmhg=p),
-                        "Fig. 8: |u| and each component, the shell projected along its axis.")
-    out["fig8_model"] = (F.field_on_model(m.points_mm, m.faces, m.normals, m.sample(st.abs_nm), grey=gd, view=view,
-                                          state=state, time_s=t, iop_mmhg=p),
-                         "Fig. 8: |u| on the textured 3D model.")
-    if cam["image"] is not None:
+    if want("fig8_maps"):
+        out["fig8_maps"] = (F.displacement_maps(m.points_mm, m.faces, m.normals, u, state=state, time_s=t, iop_mmhg=p),
+                            "Fig. 8: |u| and each component, the shell projected along its axis.")
+    if want("fig8_model"):
+        out["fig8_model"] = (F.field_on_model(m.points_mm, m.faces, m.normals, m.sample(st.abs_nm), grey=gd, view=view,
+                                              state=state, time_s=t, iop_mmhg=p),
+                             "Fig. 8: |u| on the textured 3D model.")
+    if cam["image"] is not None and want("fig8_image"):
         out["fig8_image"] = (F.field_on_image(cam["image"], m.sample(cam["pixels_xy"]), m.sample(st.normal_nm),
                                               name="normal", camera=camera, state=state, time_s=t, iop_mmhg=p),
                              f"Fig. 8: the normal displacement over {camera}'s reference image.")
     whole = data.curves["whole surface"]
-    out["fig9_curves"] = (F.mean_curves(whole),
-                          "Fig. 9: area-weighted mean |u| and normal displacement; band: spread over the surface "
-                          "(1 SD), bars: mean sigma; solid loading, dashed unloading.")
+    if want("fig9_curves"):
+        out["fig9_curves"] = (F.mean_curves(whole),
+                              "Fig. 9: area-weighted mean |u| and normal displacement; band: spread over the surface "
+                              "(1 SD), bars: mean sigma; solid loading, dashed unloading.")
     regions = {k: v for k, v in data.curves.items() if k != "whole surface"}
-    if regions:
+    if regions and want("fig9_regions"):
         out["fig9_regions"] = (F.region_curves(regions, title="regions"),
                                "Fig. 9 by region: mean normal displacement against IOP.")
     if st.strain is not None:
         s = st.strain
-        out["strain_maps"] = (F.strain_maps(m.points_mm, m.faces, m.normals, m.sample(s["principal"]),
-                                            m.sample(s["area_change"]), state=state, time_s=t, iop_mmhg=p),
-                              "Max and min principal Green-Lagrange strain and area change.")
-        out["strain_glyphs"] = (F.principal_glyphs(m.points_mm, m.faces, m.normals, m.sample(s["direction_max"]),
-                                                   m.sample(s["principal"]), grey=gd),
-                                "Principal strain directions on the 3D model.")
+        if want("strain_maps"):
+            out["strain_maps"] = (F.strain_maps(m.points_mm, m.faces, m.normals, m.sample(s["principal"]),
+                                                m.sample(s["area_change"]), state=state, time_s=t, iop_mmhg=p),
+                                  "Max and min principal Green-Lagrange strain and area change.")
+        if want("strain_glyphs"):
+            out["strain_glyphs"] = (F.principal_glyphs(m.points_mm, m.faces, m.normals, m.sample(s["direction_max"]),
+                                                       m.sample(s["principal"]), grey=gd),
+                                    "Principal strain directions on the 3D model.")
         sc = {k: {kk: (1e6 * vv if kk.startswith("mean_") else vv) for kk, vv in c.items()}
               for k, c in data.strain_curves.items()}
-        out["strain_regions"] = (F.region_curves(sc, quantity="mean_max_principal", unit="microstrain",
-                                                 ylabel="mean max principal strain (microstrain)", title="strain by region"),
-                                 "Mean max principal strain by region against IOP.")
-    q = phase_quality(results.results_dir)
+        if want("strain_regions"):
+            out["strain_regions"] = (F.region_curves(sc, quantity="mean_max_principal", unit="microstrain",
+                                                     ylabel="mean max principal strain (microstrain)", title="strain by region"),
+                                     "Mean max principal strain by region against IOP.")
+    q = phase_quality(results.results_dir) if want("quality_cameras") else None
     if q:
         out["quality_cameras"] = (F.camera_quality(q), "Per camera and state: valid pixels, speckle correlation, noise.")
-    out["quality_vertices"] = (F.vertex_quality(m.points_mm, m.faces, m.normals, m.sample(st.sigma_nm),
-                                                m.sample(results.tuple_size), state=state),
-                               "Per vertex: propagated uncertainty and tuple size.")
+    if want("quality_vertices"):
+        out["quality_vertices"] = (F.vertex_quality(m.points_mm, m.faces, m.normals, m.sample(st.sigma_nm),
+                                                    m.sample(results.tuple_size), state=state),
+                                   "Per vertex: propagated uncertainty and tuple size.")
     cons = results.attrs.get("consistency_json")
-    if isinstance(cons, dict):
+    if isinstance(cons, dict) and want("consistency"):
         out["consistency"] = (F.consistency_summary(cons), "Consistency check of the 4-tuple residuals.")
     return out
