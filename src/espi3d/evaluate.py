@@ -373,7 +373,7 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
 
 
 def crease_band(truth_points: np.ndarray, truth_normals: np.ndarray, points: np.ndarray, band_mm: float,
-                max_angle_deg: float = 20.0) -> np.ndarray:
+                max_angle_deg: float = 10.0) -> np.ndarray:
     """(N,) bool: the point is within ``band_mm`` of a crease of the sampled truth surface.
 
     A truth point is on a crease when a truth point within ``band_mm`` has a normal more than

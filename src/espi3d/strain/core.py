@@ -14,7 +14,9 @@ Two routes to the in-plane deformation of a surface, both ending in the same kin
   operator, built once and applied to every state; the per-point sigma is propagated through
   the same operator.
 
-The gauge fit (per vertex ``i``, tangent basis ``e1, e2``, normal ``n``): for each neighbour
+The gauge fit (per vertex ``i``; its tangent plane ``e1, e2``, normal ``n`` is the weighted
+least-squares plane of the gauge's points, since a mesh's vertex normal is off by degrees and
+would tilt the tangent coordinates): for each neighbour
 ``j`` with offset ``d = x_j - x_i``, tangent coordinates ``a = (d.e1, d.e2)`` and height
 ``h = d.n``, the displacement is modelled as ``u_j = u0 + G a + g h`` (three components each), by
 least squares with the biweight kernel ``w = (1 - rho^2 / r^2)^2`` (``rho = |a|``). ``G = [du/da1,
@@ -323,10 +325,11 @@ def build_gauge_operator(
     centre_mask: np.ndarray | None = None,
     target_points: int = 64,
     min_points: int = 10,
-    max_normal_angle_deg: float = 45.0,
+    max_normal_angle_deg: float = 20.0,
     min_isotropy: float = 0.1,
     height_term: bool = True,
     fit_normal: bool = True,
+    plane_fraction: float = 1.0,
     point_weights: np.ndarray | None = None,
     block: int = 8192,
     workers: int = 1,
@@ -363,6 +366,9 @@ def build_gauge_operator(
     fit_normal : bool, optional
         Take each gauge's tangent plane from a weighted plane fit of its points (the basis
         returned in the operator) instead of the given vertex normal.
+    plane_fraction : float, optional
+        Radius of that plane fit in gauge radii: smaller keeps the plane local, so that a gauge
+        next to a crease (the optic-nerve stump's base) takes the plane of its own side.
     point_weights : (N,) ndarray, optional
         Weight of each vertex in the fits, multiplying the kernel: ``1 / sigma^2`` of its
         displacement makes the fit the best linear unbiased one for independent errors (the
@@ -405,7 +411,7 @@ def build_gauge_operator(
                 support = _subsample(P, sup_all, spacing)
                 spacing *= math.sqrt(max(mean_count(support), 1.0) / target_points)
             support = _subsample(P, sup_all, spacing)
-    kq = int(min(max(3 * target_points, 2 * min_points), max(len(support), 1)))
+    kq = int(min(max(2 * target_points, 2 * min_points), max(len(support), 1)))
     cos_max = math.cos(math.radians(max_normal_angle_deg))
     rows, cols, v1, v2 = [], [], [], []
     n_gauge = np.zeros(N, dtype=np.int32)
@@ -427,18 +433,18 @@ def build_gauge_operator(
             nbc = np.where(found, nb, 0)
             off = Ps[nbc] - P[ci][:, None, :]
             n_mesh = nrm[ci]
-            side = found & (np.einsum("bkc,bc->bk", Ns[nbc], n_mesh) >= cos_max)
+            side = found & ((Ns[nbc] @ n_mesh[:, :, None])[..., 0] >= cos_max)
             wp = pw[nbc]
             if fit_normal:
                 # the tangent plane at the gauge's scale: the weighted least-squares plane of the
                 # neighbours (a mesh's vertex normal is off by degrees, which would tilt the
                 # tangent coordinates and correlate the height term with them)
-                d2 = np.sum(off * off, axis=2) / (r * r)
+                d2 = np.sum(off * off, axis=2) / (r * r * plane_fraction * plane_fraction)
                 w0 = np.where(side & (d2 < 1.0), (1.0 - d2) ** 2 * wp, 0.0)
                 sw0 = np.maximum(w0.sum(axis=1), 1e-300)
-                c0 = np.einsum("bk,bkc->bc", w0, off) / sw0[:, None]
+                c0 = (w0[:, None, :] @ off)[:, 0] / sw0[:, None]
                 oc = off - c0[:, None, :]
-                cov3 = np.einsum("bk,bki,bkj->bij", w0, oc, oc)
+                cov3 = np.swapaxes(oc * w0[:, :, None], 1, 2) @ oc
                 _, vec = np.linalg.eigh(cov3)
                 n0 = vec[:, :, 0]
                 n0 *= np.where(np.sum(n0 * n_mesh, axis=1) < 0, -1.0, 1.0)[:, None]
@@ -448,9 +454,8 @@ def build_gauge_operator(
                 e1, e2 = bb[:, 0], bb[:, 1]
             else:
                 e1, e2, n0 = basis[ci, 0], basis[ci, 1], n_mesh
-            a1 = np.einsum("bkc,bc->bk", off, e1) / r
-            a2 = np.einsum("bkc,bc->bk", off, e2) / r
-            hh = np.einsum("bkc,bc->bk", off, n0) / r
+            loc = off @ (np.stack([e1, e2, n0], axis=2) / r)  # tangent coordinates and height, in gauge radii
+            a1, a2, hh = loc[..., 0], loc[..., 1], loc[..., 2]
             rho2 = a1 * a1 + a2 * a2
             ok = side & (rho2 < 1.0) & (np.abs(hh) < 1.0) & (wp > 0)
             w = np.where(ok, (1.0 - rho2) ** 2 * wp, 0.0)
