@@ -176,7 +176,9 @@
     for (const [branch, idx] of branches(c)) {
       const x = idx.map((i) => c[xkey][i]), y = idx.map((i) => c[key][i]);
       if (stdKey) {
-        const lo = idx.map((i) => c[key][i] - c[stdKey][i]), hi = idx.map((i) => c[key][i] + c[stdKey][i]);
+        // null (no covered vertex in that state) stays a gap, not a zero
+        const off = (i, sign) => (c[key][i] === null || c[stdKey][i] === null ? null : c[key][i] + sign * c[stdKey][i]);
+        const lo = idx.map((i) => off(i, -1)), hi = idx.map((i) => off(i, 1));
         out.push({ x: x.concat(x.slice().reverse()), y: hi.concat(lo.reverse()), fill: "toself", type: "scatter",
           mode: "lines", line: { width: 0 }, fillcolor: colour, opacity: 0.15, hoverinfo: "skip",
           showlegend: false, xaxis: axis, yaxis: "y" });
