@@ -22,11 +22,13 @@ from .errors import Espi3dError
 from .export import cli as export_cli
 from .faults import Terminated, disk_full_message, install_sigterm_handler
 from .phase import cli as phase_cli
+from .report import cli as report_cli
 from .rig import cli as rig_cli
 from .shape import cli as shape_cli
 
 # In the order of the pipeline.
-COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, displacement_cli, export_cli, pipeline_cli)
+COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, displacement_cli, export_cli, report_cli,
+                   pipeline_cli)
 
 
 def _common() -> argparse.ArgumentParser:

@@ -329,7 +329,6 @@ def demo(out: str | Path, *, specimen: str = "sclera", small: bool = False, seed
 
     Returns the :func:`run` result with ``"evaluation"`` (the figures of ``espi3d evaluate``).
     """
-    from .evaluate import evaluate
     from .experiment import load_experiment
     from .rig import RigConfig, simulate
 
@@ -343,6 +342,22 @@ def demo(out: str | Path, *, specimen: str = "sclera", small: bool = False, seed
             progress("simulate", 1.0, f"{time.perf_counter() - t0:.0f} s")
     exp = load_experiment(out)
     res = run(exp, config=config, progress=progress, announce=announce)
-    res["evaluation"] = evaluate(exp, res["results"])
+    res["evaluation"] = _evaluation(exp, Path(res["results"]))
     return res
+
+
+def _evaluation(exp, results: Path) -> dict:
+    """``espi3d evaluate``'s figures: those the report stage wrote for these results, or computed now."""
+    import json
+
+    from .evaluate import evaluate
+
+    saved = results / "report" / "evaluation.json"
+    disp = results / "displacement.h5"
+    if saved.is_file() and disp.is_file() and saved.stat().st_mtime >= disp.stat().st_mtime:
+        try:
+            return json.loads(saved.read_text())
+        except ValueError:
+            pass
+    return evaluate(exp, results)
 
