@@ -59,10 +59,14 @@ def _strain_cli(args) -> int:
     return 0
 
 
-def register(subparsers) -> None:
-    """Add ``espi3d strain`` to an argparse subparsers object."""
+def register(subparsers, common=None) -> None:
+    """Add ``espi3d strain`` to an argparse subparsers object (``common``: a parent parser)."""
     p = subparsers.add_parser(
-        "strain", help="surface strain over a gauge (Green-Lagrange, principal, J, von Mises) -> results/strain.h5",
+        "strain", parents=[common] if common is not None else [],
+        help="surface strain over a gauge (Green-Lagrange, principal, J, von Mises) -> results/strain.h5",
+        description="Reads results/displacement.h5 by chunks of states and writes results/strain.h5: per vertex "
+        "and state the Green-Lagrange strain in a stored tangent basis, principal strains and directions, "
+        "area change, von Mises equivalent strain and their sigma, fitted over a gauge. See docs/strain.md.",
     )
     p.add_argument("experiment", type=Path, help="the experiment folder")
     p.add_argument("--out", type=Path, default=None,
