@@ -368,7 +368,10 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         "consistency_flags": consistency.get("flags", []),
     }
     if (results_dir / "strain.h5").is_file():
-        res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
+        try:
+            res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
+        except StageError as exc:  # no truth/rig.json (an older simulation): the displacement figures stand
+            res["strain"] = {"error": str(exc)}
     return res
 
 
@@ -528,9 +531,10 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
     overall["max_err_pct_of_rms_true"] = (100 * overall["rms_max_err_ue"] / overall["rms_true_max_ue"]
                                           if overall["rms_true_max_ue"] > 0 else float("nan"))
     last = dict(states[-1]) if states else {}
-    if last:
-        last["pass"] = bool(last["max_err_pct_of_rms_true"] <= max_err_pct
-                            and not last["rms_direction_err_3sigma_deg"] > max_direction_deg)
+    for row in (last, away):
+        if row:
+            row["pass"] = bool(row["max_err_pct_of_rms_true"] <= max_err_pct
+                               and not row["rms_direction_err_3sigma_deg"] > max_direction_deg)
     return {
         "strain": str(spath),
         "gauge_mm": gauge,
