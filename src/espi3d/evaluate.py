@@ -75,6 +75,29 @@ __all__ = ["evaluate", "evaluate_strain", "interpolate_truth"]
 log = logging.getLogger(__name__)
 
 
+def _interpolation_weights(truth_points, truth_normals, points, k: int = 8):
+    """Neighbours ``idx`` (N, k) and weights ``wts`` (N, k) of the local linear fit at ``points``:
+    the fitted value is ``sum_k wts * u[idx]``; also the nearest truth normal and distance."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(truth_points)
+    dist, idx = tree.query(points, k=k)
+    n = truth_normals[idx[:, 0]]
+    # tangent basis per point
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t1 = np.cross(n, a)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    off = truth_points[idx] - points[:, None, :]  # (N, k, 3)
+    A = np.stack([np.ones(idx.shape), np.einsum("nkj,nj->nk", off, t1), np.einsum("nkj,nj->nk", off, t2)], axis=2)
+    w = 1.0 / (dist + 1e-3)  # closer samples count more; mm
+    AtW = A.transpose(0, 2, 1) * w[:, None, :]
+    M = AtW @ A + 1e-9 * np.eye(3)
+    coef0 = np.linalg.solve(M, np.eye(3)[None].repeat(len(points), 0))[:, 0, :]  # row of M^-1 for the constant
+    wts = np.einsum("nj,njk->nk", coef0, AtW)  # (N, k): the fit's value at the point is sum wts * u
+    return idx, wts, n, dist[:, 0]
+
+
 def interpolate_truth(
     truth_points: np.ndarray, truth_normals: np.ndarray, truth_u: np.ndarray, points: np.ndarray,
     *, k: int = 8, max_dist_mm: float = 0.5,
@@ -105,27 +128,10 @@ def interpolate_truth(
     dist_mm : (N,) ndarray
         Distance to the nearest truth point.
     """
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(truth_points)
-    dist, idx = tree.query(points, k=k)
-    n = truth_normals[idx[:, 0]]
-    # tangent basis per point
-    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    t1 = np.cross(n, a)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    t2 = np.cross(n, t1)
-    off = truth_points[idx] - points[:, None, :]  # (N, k, 3)
-    A = np.stack([np.ones(idx.shape), np.einsum("nkj,nj->nk", off, t1), np.einsum("nkj,nj->nk", off, t2)], axis=2)
-    w = 1.0 / (dist + 1e-3)  # closer samples count more; mm
-    AtW = A.transpose(0, 2, 1) * w[:, None, :]
-    M = AtW @ A + 1e-9 * np.eye(3)
-    coef0 = np.linalg.solve(M, np.eye(3)[None].repeat(len(points), 0))[:, 0, :]  # row of M^-1 for the constant
-    wts = np.einsum("nj,njk->nk", coef0, AtW)  # (N, k): the fit's value at the point is sum wts * u
+    idx, wts, n, dist = _interpolation_weights(truth_points, truth_normals, points, k)
     u = np.stack([np.einsum("nk,nkc->nc", wts, ts[idx]) for ts in truth_u])
-    far = dist[:, 0] > max_dist_mm
-    u[:, far] = np.nan
-    return u, n, dist[:, 0]
+    u[:, dist > max_dist_mm] = np.nan
+    return u, n, dist
 
 
 def _rim_points(tree, truth_points: np.ndarray, truth_normals: np.ndarray, k: int = 12):
@@ -200,34 +206,51 @@ def _check_rig_json(rig_json: Path) -> None:
         ) from None
 
 
-def _truth_at(exp, points: np.ndarray, n_states: int, edge_tol: float = 0.5):
-    tdir = exp.truth_dir
-    if tdir is None or not (Path(tdir) / "displacement.h5").is_file():
-        raise StageError("no truth/displacement.h5: evaluate needs a simulated experiment", exp.root)
-    tpath = Path(tdir) / "displacement.h5"
-    with _open_h5(tpath, ("points_mm", "normals", "u_nm")) as f:
-        tp = f["points_mm"][...]
-        tn = f["normals"][...]
-        if f["u_nm"].shape[0] != n_states:
-            raise StageError(f"truth has {f['u_nm'].shape[0]} states, the results {n_states}", tpath)
-        from scipy.spatial import cKDTree
+class _Truth:
+    """The truth displacement at the reconstructed vertices, one state at a time (bounded memory).
 
-        dist, idx = cKDTree(tp).query(points)
-        normals = tn[idx]
+    The rig's field is separable (a load factor per state times a field of the points), so it is
+    evaluated once; a sampled truth (``truth/displacement.h5``) is interpolated state by state with
+    weights computed once.
+    """
+
+    def __init__(self, exp, points: np.ndarray, n_states: int, edge_tol: float, max_dist_mm: float = 0.5):
+        tdir = exp.truth_dir
+        if tdir is None or not (Path(tdir) / "displacement.h5").is_file():
+            raise StageError("no truth/displacement.h5: evaluate needs a simulated experiment", exp.root)
+        self.path = Path(tdir) / "displacement.h5"
+        with _open_h5(self.path, ("points_mm", "normals", "u_nm")) as f:
+            tp = f["points_mm"][...]
+            tn = f["normals"][...]
+            if f["u_nm"].shape[0] != n_states:
+                raise StageError(f"truth has {f['u_nm'].shape[0]} states, the results {n_states}", self.path)
         rig_json = Path(tdir) / "rig.json"
-        method = None
-        u = None
+        self.over = _over_surface(tp, tn, points, edge_tol)
         if rig_json.is_file():
-            _check_rig_json(rig_json)
-            from .rig import true_displacement
+            from scipy.spatial import cKDTree
 
-            u = np.asarray(true_displacement(rig_json, points, np.arange(n_states)), dtype=np.float64)
-            method = "espi3d.rig.true_displacement"
-        if u is None:
-            u, normals, dist = interpolate_truth(tp, tn, f["u_nm"][...].astype(np.float64), points)
-            method = "local linear fit on truth/displacement.h5"
-        over = _over_surface(tp, tn, points, edge_tol)
-    return u, normals, dist, method, over
+            from .rig.loading import true_field
+
+            _check_rig_json(rig_json)
+            self.dist, nearest = cKDTree(tp).query(points)
+            self.normals = tn[nearest]
+            self.load, self.base = true_field(rig_json, points)
+            self.method = "espi3d.rig.true_displacement"
+        else:
+            self.idx, self.wts, self.normals, self.dist = _interpolation_weights(tp, tn, points)
+            self.far = self.dist > max_dist_mm
+            self.load = None
+            self.method = "local linear fit on truth/displacement.h5"
+
+    def state(self, s: int) -> np.ndarray:
+        """(N, 3) float64 true displacement at state ``s``, nm."""
+        if self.load is not None:
+            return self.load[s] * self.base
+        with _open_h5(self.path, ("u_nm",)) as f:
+            ts = f["u_nm"][s].astype(np.float64)
+        u = np.einsum("nk,nkc->nc", self.wts, ts[self.idx])
+        u[self.far] = np.nan
+        return u
 
 
 def _rms(x, w=None) -> float:
@@ -239,8 +262,67 @@ def _rms(x, w=None) -> float:
     return float(np.sqrt(np.sum(w * x**2) / np.sum(w))) if x.size and np.sum(w) > 0 else float("nan")
 
 
+class _Pooled:
+    """Weighted sums over all deformed states, for the pooled RMS and shares (one state at a time)."""
+
+    def __init__(self):
+        self.sq: dict[str, float] = {}
+        self.w: dict[str, float] = {}
+
+    def add(self, key: str, x: np.ndarray, w: np.ndarray) -> None:
+        x = np.asarray(x, np.float64)
+        f = np.isfinite(x)
+        self.sq[key] = self.sq.get(key, 0.0) + float(np.sum(w[f] * x[f] ** 2))
+        self.w[key] = self.w.get(key, 0.0) + float(np.sum(w[f]))
+
+    def rms(self, key: str) -> float:
+        w = self.w.get(key, 0.0)
+        return float(np.sqrt(self.sq[key] / w)) if w > 0 else float("nan")
+
+    def share(self, key: str) -> float:
+        """Weighted mean of an indicator added as ``x`` (x**2 == x for 0/1), in per cent."""
+        w = self.w.get(key, 0.0)
+        return float(100 * self.sq[key] / w) if w > 0 else float("nan")
+
+
+def _median_of_positive(values, n_states: int, n_comp: int = 3) -> list[float]:
+    """Exact median per component of ``values(s, c)`` (1-D, finite, >= 0) over all states.
+
+    Two passes with memory bounded by one state: a histogram of the float32 bit patterns' top 16
+    bits (monotonic for non-negative floats) finds the bins of the middle ranks, and the second
+    pass keeps and sorts only the values in them.
+    """
+    hist = np.zeros((n_comp, 1 << 16), np.int64)
+    for s in range(n_states):
+        for c in range(n_comp):
+            hist[c] += np.bincount(np.asarray(values(s, c), np.float32).view(np.uint32) >> 16, minlength=1 << 16)
+    cum = np.cumsum(hist, axis=1)
+    n = cum[:, -1]
+    ranks = [((int(k) - 1) // 2, int(k) // 2) for k in n]
+    bins = [[int(np.searchsorted(cum[c], r, side="right")) for r in ranks[c]] for c in range(n_comp)]
+    picked: list[list[np.ndarray]] = [[] for _ in range(n_comp)]
+    for s in range(n_states):
+        for c in range(n_comp):
+            if n[c]:
+                x = np.asarray(values(s, c), np.float32)
+                picked[c].append(x[np.isin(x.view(np.uint32) >> 16, bins[c])])
+    out = []
+    for c in range(n_comp):
+        if not n[c]:
+            out.append(float("nan"))
+            continue
+        sel = np.sort(np.concatenate(picked[c]))
+        below = int(cum[c][bins[c][0] - 1]) if bins[c][0] > 0 else 0
+        a, b = (float(sel[r - below]) for r in ranks[c])
+        out.append((a + b) / 2)
+    return out
+
+
 def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5) -> dict:
     """Compare ``results/displacement.h5`` with the truth of a simulated experiment.
+
+    The states are read one at a time, so the memory is a few per-vertex arrays whatever the
+    length of the test.
 
     Parameters
     ----------
@@ -266,15 +348,33 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         raise StageError("no displacement.h5 (run espi3d displacement first)", path)
     with _open_h5(path, ("points_mm", "u_nm", "sigma_nm", "tuple_size"), complete=True) as f:
         pts = f["points_mm"][...]
-        u = f["u_nm"][...].astype(np.float64)
-        sg = f["sigma_nm"][...].astype(np.float64)
+        n_s, n_p, _ = f["u_nm"].shape
         tsize = f["tuple_size"][...]
         areas = f["vertex_area_mm2"][...] if "vertex_area_mm2" in f else None
         consistency = json.loads(f.attrs.get("consistency_json", "{}"))
-    n_s, n_p, _ = u.shape
-    ut, nrm, dist, method, over = _truth_at(exp, pts, n_s, edge_tol)
-    beyond = (dist <= max_dist_mm) & ~over
-    near = (dist <= max_dist_mm) & over
+        truth = _Truth(exp, pts, n_s, edge_tol, max_dist_mm)
+        near = (truth.dist <= max_dist_mm) & truth.over
+        beyond = (truth.dist <= max_dist_mm) & ~truth.over
+        # every figure is a surface integral: vertices weigh by their area, so that a mesh denser in
+        # one region (Poisson's octree, a truth mesh sampled finer at the pole) does not tilt the means
+        area_weighted = areas is not None and bool(np.all(np.isfinite(areas))) and areas.sum() > 0
+        wv = np.asarray(areas, np.float64) if area_weighted else np.ones(n_p)
+        pooled = _Pooled()
+        states = [{"state": 0, "reference": True}]
+        for s in range(1, n_s):
+            states.append(_state_figures(s, f["u_nm"][s].astype(np.float64), f["sigma_nm"][s].astype(np.float64),
+                                         truth.state(s), truth.normals, near, wv, pooled))
+
+        cache: dict = {}
+
+        def sigma_values(s, c):
+            if cache.get("s") != s:  # the components of a state are asked for one after the other
+                ok = np.isfinite(f["u_nm"][s + 1]).all(axis=1) & near & np.isfinite(truth.state(s + 1)).all(axis=1)
+                cache.update(s=s, ok=ok, sg=f["sigma_nm"][s + 1])
+            sg = cache["sg"][:, c]
+            return sg[cache["ok"] & np.isfinite(sg)]
+
+        median_sigma = _median_of_positive(sigma_values, n_s - 1)
 
     from .matching import coverage
 
@@ -284,58 +384,10 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
     covv = coverage(tsize[near])
     cov_all = coverage(tsize, areas)
     off_area = float(100 * areas[~near].sum() / areas.sum()) if areas is not None and areas.sum() > 0 else None
-    # deformed states only; covered = has a displacement
-    err = (u - ut)[1:]
-    sgm = sg[1:]
-    ok = np.isfinite(err).all(axis=2) & near[None]
-    en = np.einsum("sni,ni->sn", err, nrm)
-    et = err - en[..., None] * nrm
-    etn = np.linalg.norm(et, axis=2)
-    mag = np.linalg.norm(u[1:], axis=2) - np.linalg.norm(ut[1:], axis=2)
-    vec = np.linalg.norm(err, axis=2)
-    okc = np.broadcast_to(ok[..., None], err.shape) & np.isfinite(sgm)
-    within = np.abs(err) <= sgm
-    within2 = np.abs(err) <= 2 * sgm
-    # every figure is a surface integral: vertices weigh by their area, so that a mesh denser in
-    # one region (Poisson's octree, a truth mesh sampled finer at the pole) does not tilt the means
-    area_weighted = areas is not None and bool(np.all(np.isfinite(areas))) and areas.sum() > 0
-    wv = np.asarray(areas, np.float64) if area_weighted else np.ones(n_p)
-    W = np.broadcast_to(wv[None], ok.shape)
-    Wc = np.broadcast_to(wv[None, :, None], err.shape)
-
-    states = []
-    worst = 0.0
-    all_pass = True
-    for s in range(n_s):
-        if s == 0:
-            states.append({"state": 0, "reference": True})
-            continue
-        m = ok[s - 1]
-        mean_true = (float(np.average(np.linalg.norm(ut[s][m], axis=1), weights=wv[m]))
-                     if m.any() and wv[m].sum() > 0 else float("nan"))
-        rabs = _rms(mag[s - 1][m], wv[m])
-        rel = 100 * rabs / mean_true if mean_true > 0 else float("nan")
-        limit = max(0.02 * mean_true, 3.0) if np.isfinite(mean_true) else float("nan")
-        passed = bool(rabs <= limit)
-        all_pass &= passed
-        if np.isfinite(rel):
-            worst = max(worst, rel)
-        states.append({
-            "state": s,
-            "covered_vertices": int(m.sum()),
-            "mean_abs_true_nm": mean_true,
-            "rms_abs_nm": rabs,
-            "rms_vector_nm": _rms(vec[s - 1][m], wv[m]),
-            "rms_normal_nm": _rms(en[s - 1][m], wv[m]),
-            "rms_inplane_nm": _rms(etn[s - 1][m], wv[m]),
-            "rel_err_pct": rel,
-            "limit_nm": limit,
-            "pass": passed,
-        })
-    n_sig = int(okc.sum())
+    deformed = [st for st in states if not st.get("reference")]
     res = {
         "results": str(path),
-        "truth_method": method,
+        "truth_method": truth.method,
         "states": states,
         "n_states": int(n_s),
         "n_vertices": int(n_p),
@@ -353,26 +405,59 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         "coverage_3_vertex_pct": covv["coverage_3_pct"],
         "coverage_all_pct": cov_all["coverage_pct"],
         "off_truth_area_pct": off_area,
-        "rms_normal_nm": _rms(en[ok], W[ok]),
-        "rms_inplane_nm": _rms(etn[ok], W[ok]),
-        "rms_inplane_component_nm": _rms(etn[ok], W[ok]) / np.sqrt(2.0),
-        "rms_abs_nm": _rms(mag[ok], W[ok]),
-        "rms_vector_nm": _rms(vec[ok], W[ok]),
-        "rms_xyz_nm": [_rms(err[..., c][ok], W[ok]) for c in range(3)],
-        "worst_state_rel_err_pct": float(worst),
-        "all_states_within_limit": bool(all_pass),
-        "sigma_coverage_pct": float(100 * np.average(within[okc], weights=Wc[okc])) if n_sig else float("nan"),
-        "sigma2_coverage_pct": float(100 * np.average(within2[okc], weights=Wc[okc])) if n_sig else float("nan"),
-        "median_sigma_nm": [float(np.median(sgm[..., c][okc[..., c]])) if n_sig else float("nan") for c in range(3)],
+        "rms_normal_nm": pooled.rms("normal"),
+        "rms_inplane_nm": pooled.rms("inplane"),
+        "rms_inplane_component_nm": pooled.rms("inplane") / np.sqrt(2.0),
+        "rms_abs_nm": pooled.rms("abs"),
+        "rms_vector_nm": pooled.rms("vector"),
+        "rms_xyz_nm": [pooled.rms(f"xyz{c}") for c in range(3)],
+        "worst_state_rel_err_pct": float(max([st["rel_err_pct"] for st in deformed
+                                              if np.isfinite(st["rel_err_pct"])], default=0.0)),
+        "all_states_within_limit": bool(all(st["pass"] for st in deformed)),
+        "sigma_coverage_pct": pooled.share("within1"),
+        "sigma2_coverage_pct": pooled.share("within2"),
+        "median_sigma_nm": median_sigma,
         "consistency_ok": bool(consistency.get("ok", True)),
         "consistency_flags": consistency.get("flags", []),
     }
     if (results_dir / "strain.h5").is_file():
-        try:
-            res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
-        except StageError as exc:  # no truth/rig.json (an older simulation): the displacement figures stand
-            res["strain"] = {"error": str(exc)}
+        res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
     return res
+
+
+def _state_figures(s: int, u, sg, ut, nrm, near, wv, pooled: _Pooled) -> dict:
+    """One deformed state's figures (and its share of the pooled sums): errors of u against the truth."""
+    err = u - ut
+    m = np.isfinite(err).all(axis=1) & near
+    en = np.einsum("ni,ni->n", err, nrm)
+    etn = np.linalg.norm(err - en[:, None] * nrm, axis=1)
+    mag = np.linalg.norm(u, axis=1) - np.linalg.norm(ut, axis=1)
+    vec = np.linalg.norm(err, axis=1)
+    w = wv[m]
+    for key, x in (("normal", en), ("inplane", etn), ("abs", mag), ("vector", vec),
+                   *((f"xyz{c}", err[:, c]) for c in range(3))):
+        pooled.add(key, x[m], w)
+    okc = m[:, None] & np.isfinite(sg)
+    wc = np.broadcast_to(wv[:, None], sg.shape)[okc]
+    pooled.add("within1", (np.abs(err) <= sg)[okc].astype(np.float64), wc)
+    pooled.add("within2", (np.abs(err) <= 2 * sg)[okc].astype(np.float64), wc)
+    mean_true = (float(np.average(np.linalg.norm(ut[m], axis=1), weights=w))
+                 if m.any() and w.sum() > 0 else float("nan"))
+    rabs = _rms(mag[m], w)
+    rel = 100 * rabs / mean_true if mean_true > 0 else float("nan")
+    limit = max(0.02 * mean_true, 3.0) if np.isfinite(mean_true) else float("nan")
+    return {
+        "state": s,
+        "covered_vertices": int(m.sum()),
+        "mean_abs_true_nm": mean_true,
+        "rms_abs_nm": rabs,
+        "rms_vector_nm": _rms(vec[m], w),
+        "rms_normal_nm": _rms(en[m], w),
+        "rms_inplane_nm": _rms(etn[m], w),
+        "rel_err_pct": rel,
+        "limit_nm": limit,
+        "pass": bool(rabs <= limit),
+    }
 
 
 def crease_band(truth_points: np.ndarray, truth_normals: np.ndarray, points: np.ndarray, band_mm: float,
@@ -423,7 +508,7 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
 
     from .rig.loading import _as_config, load_factor, schedule
     from .rig.strain_truth import true_gradient
-    from .strain.core import _from_tensor, _tensor_from_basis, _tensor_to_basis, strain_from_gradient
+    from .strain.core import strain_from_components, strain_from_gradient, tensor_from_basis, tensor_to_basis
 
     results_dir = Path(results_dir) if results_dir else Path(exp.results_dir)
     spath = results_dir / "strain.h5"
@@ -492,8 +577,8 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
         g = load_factor(cfg, iop)
         for s in range(1, n_s):
             res_t = strain_from_gradient(g[s] * Gu, bt)
-            tE = _tensor_to_basis(_tensor_from_basis(res_t["E"], bt), basis)
-            t = _from_tensor(tE, basis)
+            tE = tensor_to_basis(tensor_from_basis(res_t["E"], bt), basis)
+            t = strain_from_components(tE, basis)
             pm = f["principal"][s].astype(np.float64)
             ps = f["principal_sigma"][s].astype(np.float64)
             dm = f["direction_max"][s].astype(np.float64)

@@ -14,7 +14,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..strain.core import NM_PER_MM, _from_tensor, _tensor_from_basis, _tensor_to_basis, strain_from_gradient, tangent_basis
+from ..strain.core import (
+    NM_PER_MM,
+    strain_from_components,
+    strain_from_gradient,
+    tangent_basis,
+    tensor_from_basis,
+    tensor_to_basis,
+)
 from .loading import _as_config, amplitude_nm, load_factor, schedule, unit_field
 from .specimens import build_specimen
 
@@ -134,8 +141,8 @@ def true_strain(rig, points_mm: np.ndarray, state=None, *, iop_mmhg=None, basis:
     res = strain_from_gradient(g[:, None, None, None] * Gu[None], bt[None])
     if basis is not None:
         b = np.asarray(basis, dtype=np.float64)
-        E = _tensor_to_basis(_tensor_from_basis(res["E"], bt[None]), b[None])
-        res = _from_tensor(E, b[None])
+        E = tensor_to_basis(tensor_from_basis(res["E"], bt[None]), b[None])
+        res = strain_from_components(E, b[None])
     out = {k: res[k] for k in ("E", "principal", "direction_max", "area_change", "max_shear", "equivalent")}
     if scalar:
         out = {k: v[0] for k, v in out.items()}

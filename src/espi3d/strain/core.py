@@ -56,6 +56,9 @@ __all__ = [
     "gauge_gradient",
     "gauge_strain",
     "remove_rigid_body",
+    "strain_from_components",
+    "tensor_from_basis",
+    "tensor_to_basis",
     "NM_PER_MM",
 ]
 
@@ -168,20 +171,27 @@ def strain_from_gradient(G: np.ndarray, basis: np.ndarray, *, almansi: bool = Fa
     return out
 
 
-def _tensor_to_basis(T3: np.ndarray, basis: np.ndarray) -> np.ndarray:
-    """Components (11, 22, 12) of 3D tangent tensors (..., 3, 3) in a 2D basis (..., 2, 3)."""
+def tensor_to_basis(T3: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Components (11, 22, 12) of 3D tangent tensors (..., 3, 3) in a 2D basis (..., 2, 3).
+
+    With :func:`tensor_from_basis`, moves a strain from one tangent basis to another (the
+    other's plane may be tilted: the tensor is projected on it).
+    """
     M = np.einsum("...ki,...ij,...lj->...kl", basis, T3, basis)
     return np.stack([M[..., 0, 0], M[..., 1, 1], 0.5 * (M[..., 0, 1] + M[..., 1, 0])], axis=-1)
 
 
-def _tensor_from_basis(E: np.ndarray, basis: np.ndarray) -> np.ndarray:
+def tensor_from_basis(E: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """3D tensors (..., 3, 3) ``B E B^T`` of 2D components (..., 3) in a basis (..., 2, 3)."""
     M = np.stack([np.stack([E[..., 0], E[..., 2]], -1), np.stack([E[..., 2], E[..., 1]], -1)], -2)
     return np.einsum("...ki,...kl,...lj->...ij", basis, M, basis)
 
 
-def _from_tensor(E: np.ndarray, basis: np.ndarray) -> dict:
-    """Principal values, direction and derived scalars of strain components E (..., 3) in basis."""
+def strain_from_components(E: np.ndarray, basis: np.ndarray) -> dict:
+    """Principal values, direction and derived scalars of Green-Lagrange components E (..., 3) in a basis.
+
+    Returns :func:`strain_from_gradient`'s keys (without the Almansi ones).
+    """
     E11, E22, E12 = E[..., 0], E[..., 1], E[..., 2]
     E1, E2, theta = principal_2x2(E11, E22, E12)
     dmax = np.cos(theta)[..., None] * basis[..., 0, :] + np.sin(theta)[..., None] * basis[..., 1, :]
@@ -257,7 +267,7 @@ def triangle_deformation(points_mm: np.ndarray, faces: np.ndarray, u_nm: np.ndar
     bv = tangent_basis(vn)
     from scipy.sparse import csr_matrix
 
-    T = _tensor_from_basis(tri["E"], bt)  # (..., M, 3, 3)
+    T = tensor_from_basis(tri["E"], bt)  # (..., M, 3, 3)
     lead = T.shape[:-3]
     Tm = np.moveaxis(T, -3, 0).reshape(len(f), -1)
     # vertex <- adjacent triangles, weighted by area; a NaN triangle makes its vertices NaN
@@ -266,7 +276,7 @@ def triangle_deformation(points_mm: np.ndarray, faces: np.ndarray, u_nm: np.ndar
     with np.errstate(invalid="ignore", divide="ignore"):
         Tv = (A @ Tm) / wsum[:, None]
     Tv = np.moveaxis(Tv.reshape((len(P),) + lead + (3, 3)), 0, -3)
-    vert = _from_tensor(_tensor_to_basis(Tv, bv), bv)
+    vert = strain_from_components(tensor_to_basis(Tv, bv), bv)
     vert["basis"] = bv
     return {"triangle": tri, "vertex": vert}
 
