@@ -154,6 +154,25 @@ def _as_config(rig) -> RigConfig:
     raise TypeError(f"rig must be a RigConfig, a rig.json path or dict, or an experiment folder; got {type(rig)}")
 
 
+def true_field(rig, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rig's true field in separable form: ``u(state s) = load[s] * base`` (nm).
+
+    Returns
+    -------
+    load : (S,) ndarray
+        The load factor of every state (0 at the reference for the default rig).
+    base : (N, 3) ndarray
+        The displacement field at the points for a load factor of 1, nm, world frame.
+
+    Evaluating one state at a time from these costs no more memory than one state, and equals
+    :func:`true_displacement` bit for bit.
+    """
+    cfg = _as_config(rig)
+    spec = build_specimen(cfg.specimen)
+    base = amplitude_nm(cfg) * unit_field(spec, points_mm) + cfg.rigid_body_nm * _RIGID_DIRECTION
+    return load_factor(cfg, schedule(cfg)[1]), base
+
+
 def true_displacement(rig, points_mm: np.ndarray, state=None, *, iop_mmhg=None) -> np.ndarray:
     """True displacement (nm, world frame) of the simulated specimen at any points and states.
 
