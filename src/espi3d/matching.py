@@ -235,6 +235,7 @@ def match_vertices(
     max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG,
     depth_tol_px: float = 2.0,
     border_px: float = 1.0,
+    progress: Callable[[float, str], None] | None = None,
 ) -> Matching:
     """Evaluate the matching function M (Eq. 5) on a mesh.
 
@@ -250,6 +251,8 @@ def match_vertices(
         A camera's phase enters a vertex's tuple only where the modulation is at least this.
     max_view_angle_deg, depth_tol_px, border_px
         Passed to :func:`espi3d.visibility.visible_vertices`.
+    progress : callable, optional
+        ``progress(fraction, message)`` after each camera.
     """
     k = len(cameras)
     n = len(vertices)
@@ -274,6 +277,8 @@ def match_vertices(
                     f"modulation map of camera {cam.name} is {m.shape}, camera is {(cam.height, cam.width)}"
                 )
             mod[j] = np.where(vis[j], sample_map(m, plan, jump_rad=None), np.nan)
+        if progress is not None:
+            progress((j + 1) / k, f"camera {cam.name} matched")
     with np.errstate(invalid="ignore"):
         matched = vis & (mod >= min_modulation)
     return Matching([c.name for c in cameras], xy, vis, cosv, mod, matched, plans)
@@ -362,7 +367,8 @@ class MeshMatching:
 
 
 def match_mesh(cameras: list[Camera], vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None,
-               modulation_maps: list[np.ndarray] | None, config: MatchingConfig = MatchingConfig()) -> MeshMatching:
+               modulation_maps: list[np.ndarray] | None, config: MatchingConfig = MatchingConfig(),
+               progress: Callable[[float, str], None] | None = None) -> MeshMatching:
     """Orient and smooth the normals, then evaluate the matching function (Eq. 5) on the mesh.
 
     ``normals`` are the mesh's own (None: area-weighted from the faces).
@@ -374,7 +380,7 @@ def match_mesh(cameras: list[Camera], vertices: np.ndarray, faces: np.ndarray, n
     normals = orient_normals(smooth_normals(normals, faces, config.normal_smoothing), vertices, cameras)
     match = match_vertices(cameras, vertices, faces, normals, modulation_maps,
                            min_modulation=config.tuple_min_modulation, max_view_angle_deg=config.max_view_angle_deg,
-                           depth_tol_px=config.depth_tol_px, border_px=config.border_px)
+                           depth_tol_px=config.depth_tol_px, border_px=config.border_px, progress=progress)
     areas = vertex_areas(vertices, faces)
     return MeshMatching(vertices, faces, normals, areas, match, list(cameras),
                         coverage(match.tuple_size, areas), coverage(match.tuple_size))
@@ -527,7 +533,8 @@ def run_matching(exp, out_dir: Path, config: MatchingConfig = MatchingConfig(), 
         for _, f in heads:
             f.close()
     report(0.05, "visibility and matching")
-    mm = match_mesh(cameras, verts, faces, normals, modulation, config)
+    mm = match_mesh(cameras, verts, faces, normals, modulation, config,
+                    progress=lambda f, m: report(0.05 + 0.9 * f, m))
     for j, cam in enumerate(cameras):
         if not mm.matching.visible[j].any():
             raise StageError(f"camera {cam.name} sees none of the {len(verts)} mesh vertices (wrong pose, camera "
