@@ -711,6 +711,23 @@ def _write_attrs(out, exp, names, mm: MeshMatching, flags, consistency, config, 
     out.attrs["complete"] = 1
 
 
+def _solver(exp, mm: MeshMatching, heads, config: DisplacementConfig):
+    """Sensitivity vectors, noise model and the per-vertex least-squares operators of Eq. (2)."""
+    cameras = mm.cameras
+    E = sensitivity_vectors(mm.vertices, np.array([c.center_mm for c in cameras]), exp.illumination_at(mm.vertices),
+                            [spec.sensitivity for spec in exp.cameras])
+    raw = np.stack([np.asarray(f["noise_rad"][...], dtype=np.float64) for _, f in heads])  # (K, S)
+    if raw.shape[1] != exp.n_states:
+        raise StageError(f"noise_rad has {raw.shape[1]} states, expected {exp.n_states}", heads[0][0])
+    noise, ref_noise, scale = noise_model(raw, mm.matching, config)
+    solver = prepare_solver(E, mm.matching.matched, 1.0 / (ref_noise[:, None] * scale) ** 2,
+                            max_condition=config.max_condition)
+    _check_solvable(solver, mm.matching.tuple_size, config, getattr(exp, "root", None))
+    white = (np.stack([np.sqrt(np.sum(p.weight**2, axis=1)) for p in mm.matching.plans])
+             if config.interp_noise == "white" else None)
+    return noise, scale, solver, white
+
+
 @recorded("displacement", inputs=displacement_inputs, outputs=displacement_outputs)
 def run_displacement(
     exp,
@@ -765,17 +782,7 @@ def run_displacement(
     heads = open_phase_files(exp, phase_dir, cameras)
     try:
         flags = phase_attribute_flags(exp, heads, cameras)
-        E = sensitivity_vectors(mm.vertices, np.array([c.center_mm for c in cameras]), exp.illumination_at(mm.vertices),
-                                [spec.sensitivity for spec in exp.cameras])
-        raw = np.stack([np.asarray(f["noise_rad"][...], dtype=np.float64) for _, f in heads])  # (K, S)
-        if raw.shape[1] != exp.n_states:
-            raise StageError(f"noise_rad has {raw.shape[1]} states, expected {exp.n_states}", heads[0][0])
-        noise, ref_noise, scale = noise_model(raw, mm.matching, config)
-        solver = prepare_solver(E, mm.matching.matched, 1.0 / (ref_noise[:, None] * scale) ** 2,
-                                max_condition=config.max_condition)
-        _check_solvable(solver, mm.matching.tuple_size, config, getattr(exp, "root", None))
-        white = (np.stack([np.sqrt(np.sum(p.weight**2, axis=1)) for p in mm.matching.plans])
-                 if config.interp_noise == "white" else None)
+        noise, scale, solver, white = _solver(exp, mm, heads, config)
         n_pts = len(mm.vertices)
         require_space(out_dir, exp.n_states * n_pts * 29 + n_pts * (60 + 12 * len(cameras)), "displacement.h5")
         with atomic_path(out_path, suffix=".h5") as tmp:

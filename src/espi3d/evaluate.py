@@ -376,6 +376,17 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
 
         median_sigma = _median_of_positive(sigma_values, n_s - 1)
 
+    res = _summary(path, truth, states, pooled, median_sigma, tsize, areas, near, beyond, area_weighted, n_s,
+                   consistency)
+    if (results_dir / "strain.h5").is_file():
+        res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
+    return res
+
+
+def _summary(path, truth, states, pooled, median_sigma, tsize, areas, near, beyond, area_weighted, n_s,
+             consistency) -> dict:
+    """The figures of :func:`evaluate` from its per-state figures and pooled sums."""
+    n_p = len(tsize)
     from .matching import coverage
 
     # the reconstructed surface of the specimen: a mesh from the shape stage may also hold parts of
@@ -420,8 +431,6 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         "consistency_ok": bool(consistency.get("ok", True)),
         "consistency_flags": consistency.get("flags", []),
     }
-    if (results_dir / "strain.h5").is_file():
-        res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
     return res
 
 

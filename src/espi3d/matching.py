@@ -434,8 +434,8 @@ def load_measuring_cameras(exp, cameras_json: Path) -> list[Camera]:
     return cameras
 
 
-def open_phase_files(exp, phase_dir: Path, cameras: list[Camera]) -> list[tuple[Path, "h5py.File"]]:  # noqa: F821
-    """Open every camera's phase file, checked against the cameras and the experiment.
+def open_phase_files(exp, phase_dir: Path, cameras: list[Camera]) -> list[tuple[Path, object]]:
+    """Open every camera's phase file (``h5py.File``), checked against the cameras and the experiment.
 
     The caller closes the files. Raises :class:`StageError` naming the file on any mismatch.
     """

@@ -409,7 +409,7 @@ class CameraRun:
 
     # ---------------------------------------------------------------- frames
     def read_states(self, s0, s1):
-        S, N, H, W = self.S, self.N, self.H, self.W
+        N, H, W = self.N, self.H, self.W
         block = self.stack.read_range(s0, s1) if self.mm_frames is None else self.mm_frames.states(s0, s1)
         if block.shape != (s1 - s0, N, H, W):
             raise StageError(f"camera {self.camera}: states {s0}:{s1} read as shape {block.shape}, expected "
@@ -707,7 +707,7 @@ class CameraRun:
     # ---------------------------------------------------------------- the loop
     def chunk_timeline(self, m: int, s0: int, s1: int, tail):
         """(maps of this chunk, their frames as one timeline, its first frame, the sliding tail)."""
-        S, N, H, W = self.S, self.N, self.H, self.W
+        N, H, W = self.N, self.H, self.W
         if self.sliding and self.mm_frames is not None:
             # zero-copy: the windows of this chunk's maps straight from the mapped stack
             maps = range(m, min(self.n_maps, s1 * N - N + 1))

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import cv2
+import cv2  # noqa: F401  (before pycolmap: its wheel exports zlib symbols that break cv2)
 import numpy as np
 import pycolmap
 
