@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from pathlib import Path
 
 import numpy as np
@@ -76,82 +78,119 @@ def make_figures(results, data, *, state: int, camera: str | None = None, view=(
         if only - set(FIGURE_NAMES):
             raise StageError(f"no figure {sorted(only - set(FIGURE_NAMES))[0]!r} (figures: {', '.join(FIGURE_NAMES)})",
                              results.paths["displacement"])
-
-    def want(*names):
-        return only is None or bool(only & set(names))
-
-    m = data.mesh
-    g = grey01(results)
-    gd = m.sample(g) if g is not None else None
-    st = results.state(state)
-    t, p = st.time_s, st.iop_mmhg
     camera = camera or results.camera_names[0]
     if camera not in results.camera_names:
         raise StageError(f"no camera {camera!r} (cameras: {', '.join(results.camera_names)})", results.paths["displacement"])
-    out = {}
-    if want("shape"):
-        out["shape"] = (F.shape_view(m.points_mm, m.faces, m.normals, gd, view=view),
+    g = grey01(results)
+    ctx = _Context(results, data, data.mesh, None if g is None else data.mesh.sample(g), results.state(state), state,
+                   camera, view, only)
+    out: dict = {}
+    for part in (_shape_figures, _displacement_figures, _strain_figures, _quality_figures):
+        part(ctx, out, truth_dir)
+    return out
+
+
+@dataclass
+class _Context:
+    """What every figure of the set draws from: the results, the display mesh and the chosen state."""
+
+    results: object
+    data: object
+    m: object
+    gd: object
+    st: object
+    state: int
+    camera: str
+    view: tuple
+    only: set | None
+    cam: dict | None = None
+    """The camera's phase map, image and the vertices' pixels (set by the shape figures)."""
+
+    def want(self, *names) -> bool:
+        return self.only is None or bool(self.only & set(names))
+
+
+def _shape_figures(c: _Context, out: dict, truth_dir) -> None:
+    """The textured model, its distance to the truth, Fig. 7a and 7b."""
+    m, results = c.m, c.results
+    if c.want("shape"):
+        out["shape"] = (F.shape_view(m.points_mm, m.faces, m.normals, c.gd, view=c.view),
                         "The reconstructed 3D model with its grey texture.")
-    dist = truth_distance(results, truth_dir) if want("shape_error") else None
+    dist = truth_distance(results, truth_dir) if c.want("shape_error") else None
     if dist is not None:
         fig = F.shape_error(m.points_mm, m.faces, m.normals, m.sample(dist), weights=m.sample(results.vertex_area_mm2))
         out["shape_error"] = (fig, "Distance of the reconstruction to the true surface (Table 1 as a picture).")
-    no_cam = {"phase_rad": None, "image": None}
-    cam = camera_arrays(results, camera, state) if want("fig7a_vertices_on_phase", "fig8_image") else no_cam
-    if cam["phase_rad"] is not None and want("fig7a_vertices_on_phase"):
+    c.cam = (camera_arrays(results, c.camera, c.state) if c.want("fig7a_vertices_on_phase", "fig8_image")
+             else {"phase_rad": None, "image": None})
+    if c.cam["phase_rad"] is not None and c.want("fig7a_vertices_on_phase"):
         out["fig7a_vertices_on_phase"] = (
-            F.vertices_on_phase(cam["phase_rad"], cam["pixels_xy"], cam["seen"], camera=camera, state=state),
-            f"Fig. 7a: the mesh vertices projected on {camera}'s phase map (matching function, Eq. 5).")
+            F.vertices_on_phase(c.cam["phase_rad"], c.cam["pixels_xy"], c.cam["seen"], camera=c.camera, state=c.state),
+            f"Fig. 7a: the mesh vertices projected on {c.camera}'s phase map (matching function, Eq. 5).")
     pct = F.coverage_percentages(results.tuple_size, results.vertex_area_mm2)
-    if want("fig7b_coverage"):
+    if c.want("fig7b_coverage"):
         out["fig7b_coverage"] = (F.coverage_model(m.points_mm, m.faces, m.normals, m.sample(results.tuple_size),
-                                                  percentages=pct, view=view),
+                                                  percentages=pct, view=c.view),
                                  "Fig. 7b: 3- and 4-tuple coverage on the 3D model (shares of the surface area).")
-    u = m.sample(st.u_nm)
-    if want("fig8_maps"):
-        out["fig8_maps"] = (F.displacement_maps(m.points_mm, m.faces, m.normals, u, state=state, time_s=t, iop_mmhg=p),
+
+
+def _displacement_figures(c: _Context, out: dict, truth_dir) -> None:
+    """Fig. 8 (maps, on the model, over an image) and Fig. 9 (curves, by region)."""
+    m, st, state = c.m, c.st, c.state
+    t, p = st.time_s, st.iop_mmhg
+    if c.want("fig8_maps"):
+        out["fig8_maps"] = (F.displacement_maps(m.points_mm, m.faces, m.normals, m.sample(st.u_nm), state=state,
+                                                time_s=t, iop_mmhg=p),
                             "Fig. 8: |u| and each component, the shell projected along its axis.")
-    if want("fig8_model"):
-        out["fig8_model"] = (F.field_on_model(m.points_mm, m.faces, m.normals, m.sample(st.abs_nm), grey=gd, view=view,
-                                              state=state, time_s=t, iop_mmhg=p),
+    if c.want("fig8_model"):
+        out["fig8_model"] = (F.field_on_model(m.points_mm, m.faces, m.normals, m.sample(st.abs_nm), grey=c.gd,
+                                              view=c.view, state=state, time_s=t, iop_mmhg=p),
                              "Fig. 8: |u| on the textured 3D model.")
-    if cam["image"] is not None and want("fig8_image"):
-        out["fig8_image"] = (F.field_on_image(cam["image"], m.sample(cam["pixels_xy"]), m.sample(st.normal_nm),
-                                              name="normal", camera=camera, state=state, time_s=t, iop_mmhg=p),
-                             f"Fig. 8: the normal displacement over {camera}'s reference image.")
-    whole = data.curves["whole surface"]
-    if want("fig9_curves"):
-        out["fig9_curves"] = (F.mean_curves(whole),
+    if c.cam["image"] is not None and c.want("fig8_image"):
+        out["fig8_image"] = (F.field_on_image(c.cam["image"], m.sample(c.cam["pixels_xy"]), m.sample(st.normal_nm),
+                                              name="normal", camera=c.camera, state=state, time_s=t, iop_mmhg=p),
+                             f"Fig. 8: the normal displacement over {c.camera}'s reference image.")
+    if c.want("fig9_curves"):
+        out["fig9_curves"] = (F.mean_curves(c.data.curves["whole surface"]),
                               "Fig. 9: area-weighted mean |u| and normal displacement; band: spread over the surface "
                               "(1 SD), bars: mean sigma; solid loading, dashed unloading.")
-    regions = {k: v for k, v in data.curves.items() if k != "whole surface"}
-    if regions and want("fig9_regions"):
+    regions = {k: v for k, v in c.data.curves.items() if k != "whole surface"}
+    if regions and c.want("fig9_regions"):
         out["fig9_regions"] = (F.region_curves(regions, title="regions"),
                                "Fig. 9 by region: mean normal displacement against IOP.")
-    if st.strain is not None:
-        s = st.strain
-        if want("strain_maps"):
-            out["strain_maps"] = (F.strain_maps(m.points_mm, m.faces, m.normals, m.sample(s["principal"]),
-                                                m.sample(s["area_change"]), state=state, time_s=t, iop_mmhg=p),
-                                  "Max and min principal Green-Lagrange strain and area change.")
-        if want("strain_glyphs"):
-            out["strain_glyphs"] = (F.principal_glyphs(m.points_mm, m.faces, m.normals, m.sample(s["direction_max"]),
-                                                       m.sample(s["principal"]), grey=gd),
-                                    "Principal strain directions on the 3D model.")
-        sc = {k: {kk: (1e6 * vv if kk.startswith("mean_") else vv) for kk, vv in c.items()}
-              for k, c in data.strain_curves.items()}
-        if want("strain_regions"):
-            out["strain_regions"] = (F.region_curves(sc, quantity="mean_max_principal", unit="microstrain",
-                                                     ylabel="mean max principal strain (microstrain)", title="strain by region"),
-                                     "Mean max principal strain by region against IOP.")
-    q = phase_quality(results.results_dir) if want("quality_cameras") else None
+
+
+def _strain_figures(c: _Context, out: dict, truth_dir) -> None:
+    """Principal strain maps and directions, strain by region (when the strain stage ran)."""
+    m, st = c.m, c.st
+    if st.strain is None:
+        return
+    s = st.strain
+    if c.want("strain_maps"):
+        out["strain_maps"] = (F.strain_maps(m.points_mm, m.faces, m.normals, m.sample(s["principal"]),
+                                            m.sample(s["area_change"]), state=c.state, time_s=st.time_s,
+                                            iop_mmhg=st.iop_mmhg),
+                              "Max and min principal Green-Lagrange strain and area change.")
+    if c.want("strain_glyphs"):
+        out["strain_glyphs"] = (F.principal_glyphs(m.points_mm, m.faces, m.normals, m.sample(s["direction_max"]),
+                                                   m.sample(s["principal"]), grey=c.gd),
+                                "Principal strain directions on the 3D model.")
+    sc = {k: {kk: (1e6 * vv if kk.startswith("mean_") else vv) for kk, vv in cu.items()}
+          for k, cu in c.data.strain_curves.items()}
+    if c.want("strain_regions"):
+        out["strain_regions"] = (F.region_curves(sc, quantity="mean_max_principal", unit="microstrain",
+                                                 ylabel="mean max principal strain (microstrain)", title="strain by region"),
+                                 "Mean max principal strain by region against IOP.")
+
+
+def _quality_figures(c: _Context, out: dict, truth_dir) -> None:
+    """Per camera and state, per vertex, and the consistency checks."""
+    q = phase_quality(c.results.results_dir) if c.want("quality_cameras") else None
     if q:
         out["quality_cameras"] = (F.camera_quality(q), "Per camera and state: valid pixels, speckle correlation, noise.")
-    if want("quality_vertices"):
-        out["quality_vertices"] = (F.vertex_quality(m.points_mm, m.faces, m.normals, m.sample(st.sigma_nm),
-                                                    m.sample(results.tuple_size), state=state),
+    if c.want("quality_vertices"):
+        out["quality_vertices"] = (F.vertex_quality(c.m.points_mm, c.m.faces, c.m.normals, c.m.sample(c.st.sigma_nm),
+                                                    c.m.sample(c.results.tuple_size), state=c.state),
                                    "Per vertex: propagated uncertainty and tuple size.")
-    cons = results.attrs.get("consistency_json")
-    if isinstance(cons, dict) and want("consistency"):
+    cons = c.results.attrs.get("consistency_json")
+    if isinstance(cons, dict) and c.want("consistency"):
         out["consistency"] = (F.consistency_summary(cons), "Consistency check of the 4-tuple residuals.")
-    return out
