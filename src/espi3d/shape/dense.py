@@ -15,7 +15,9 @@ here from the registered images with OpenCV:
    disparity jump or an unmatched pixel are dropped (:func:`discontinuity_mask`: foreground
    fattening at occluding edges), then a slant-following sub-pixel refinement.
 4. Triangulation with the rectification's ``Q`` matrix, back to the common frame.
-5. Fusion (:class:`VoxelFusion`): points of all pairs averaged in a voxel grid, keeping only the
+5. Fusion (:class:`VoxelFusion`): points of all pairs averaged in a voxel grid sized in pixels
+   of the images (``voxel_px`` times the ground sample distance, :func:`ground_sample_mm`, so
+   that the same options suit the rig and a photograph of a room), keeping only the
    voxels that several pairs agree on (the multi-view consistency that removes outliers), then a
    statistical outlier removal on k-nearest-neighbour distances (``scipy.spatial.cKDTree``).
    Points keep the mean grey level of the images; normals come from a local PCA, oriented
@@ -40,7 +42,7 @@ from ..camera import Camera
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DenseOptions", "DenseView", "select_pairs", "stereo_pair_points", "discontinuity_mask", "VoxelFusion", "estimate_normals", "dense_cloud"]
+__all__ = ["DenseOptions", "DenseView", "ground_sample_mm", "select_pairs", "stereo_pair_points", "discontinuity_mask", "VoxelFusion", "estimate_normals", "dense_cloud"]
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,10 @@ class DenseOptions:
     speckle_range: int = 2  # speckle filter: disparity variation inside a blob (px)
     disparity_margin_px: float = 16.0  # added either side of the sparse points' disparity range
     max_disparities: int = 512  # a wider search than this skips the pair (bad geometry)
-    voxel_mm: float = 0.03  # fusion voxel size
+    voxel_mm: float | None = None
+    """Fusion voxel edge (mm); None: ``voxel_px`` times the ground sample distance of the images."""
+    voxel_px: float = 0.2
+    """Fusion voxel edge in pixels of the reference images (ground sample distances; 0.008 mm on the full-size rig)."""
     min_support: int = 2  # observations (pair pixels) a voxel neighbourhood needs to be kept
     outlier_k: int = 12  # neighbours of the statistical outlier removal
     outlier_std: float = 2.5  # points farther than mean + this * std of the k-NN distances are dropped
@@ -548,6 +553,31 @@ def estimate_normals(
     return (out, normals) if smooth else normals
 
 
+def ground_sample_mm(views: Sequence[DenseView], pairs: Sequence[tuple[int, int]], sparse: Sequence[np.ndarray]) -> float:
+    """Median ground sample distance (scene units per pixel) of the pairs' reference images.
+
+    For each pair the sparse points it shares are put in its first image's camera: depth over
+    focal length is the footprint of one pixel there. 1.0 when no pair has a point in front.
+
+    Parameters
+    ----------
+    views : sequence of DenseView
+    pairs : sequence of (int, int)
+    sparse : sequence of (M, 3) ndarray
+        The sparse points of each pair (world frame).
+    """
+    gs = []
+    for (i, _), pts in zip(pairs, sparse):
+        if len(pts) == 0:
+            continue
+        c = views[i].camera
+        z = (np.asarray(pts) - c.center_mm) @ c.optical_axis
+        f = np.sqrt(c.intrinsics["fx"] * c.intrinsics["fy"])
+        gs.append(z[z > 0] / f)
+    g = np.concatenate(gs) if gs else np.zeros(0)
+    return float(np.median(g)) if len(g) else 1.0
+
+
 def dense_cloud(
     views: Sequence[DenseView],
     pairs: Sequence[tuple[int, int]],
@@ -575,14 +605,17 @@ def dense_cloud(
     -------
     dict
         ``points`` (N, 3), ``grey`` (N,) uint8, ``normals`` (N, 3), ``support`` (N,),
-        ``pairs_used`` int, ``raw_points`` int.
+        ``pairs_used`` int, ``raw_points`` int, ``voxel_mm`` and ``ground_sample_mm`` floats.
     """
     prog = progress or (lambda f, m: None)
-    fusion = VoxelFusion(options.voxel_mm)
+    sparse = [shared_points(i, j) for i, j in pairs]
+    gsd = ground_sample_mm(views, pairs, sparse)
+    voxel = options.voxel_mm if options.voxel_mm is not None else options.voxel_px * gsd
+    fusion = VoxelFusion(voxel)
     used, raw = 0, 0
     for k, (i, j) in enumerate(pairs):
         prog(k / max(len(pairs), 1), f"dense stereo pair {k + 1} of {len(pairs)}")
-        out = stereo_pair_points(views[i], views[j], shared_points(i, j), options)
+        out = stereo_pair_points(views[i], views[j], sparse[k], options)
         if out is None:
             continue
         pts, grey, view = out
@@ -614,4 +647,6 @@ def dense_cloud(
         "support": support,
         "pairs_used": used,
         "raw_points": raw,
+        "voxel_mm": float(voxel),
+        "ground_sample_mm": float(gsd),
     }

@@ -1,17 +1,44 @@
 """Structure from motion with self-calibration through pycolmap (COLMAP).
 
-SIFT features, matching on pairs chosen from the rotary-table order (so the cost grows about
-linearly with the number of table positions), incremental mapping and bundle adjustment. One
-COLMAP camera per physical camera (``CameraMode.PER_FOLDER`` over ``multiview/<camera>/``), so
-each camera gets one set of intrinsics and distortion shared by all its images.
+SIFT features, matching on chosen pairs, incremental mapping and bundle adjustment. One COLMAP
+camera per image folder (``CameraMode.PER_FOLDER``: ``multiview/<camera>/`` on the rig, the
+one folder of a plain image set), so each camera gets one set of intrinsics and distortion.
 
-Pair selection (:func:`ring_pairs`): within a camera, every image with its ``overlap`` next
-neighbours along the table sequence (wrapping around when the sequence closes a ring). Across
-cameras the offset between table positions that see the specimen from the same side is unknown
-in advance; it is found by probing (:func:`cross_camera_offsets`): the measuring image of one
-camera is matched with every image of the other (linear in the number of positions), and the
-offset with the most verified inliers is used for all positions, with ``cross_window`` positions
-either side.
+Options that follow the images (:func:`resolve_options`): fields left ``None`` are set from the
+image size. Below 1000 px on the long side SIFT starts on the 2x upsampled image
+(``first_octave=-1``) and keeps 8192 features (4096 and the native octave above); the
+inlier counts that start a model and register an image scale with the square root of the image
+area against the rig's 1280 x 1024 (30 / 100 there, 15 / 50 at 640 x 480, clipped to those
+bounds); SIFT's contrast threshold is lowered (``texture_peak_factor``) when the median image
+gives fewer than ``min_features_per_image`` features (dark, low-texture specimens).
+
+Pair selection (``matching``):
+
+* ``'ring'`` (:func:`ring_pairs`): within a camera, every image with its ``overlap`` next
+  neighbours along the table sequence (wrapping around when it closes a ring). Across cameras
+  the offset between table positions that see the specimen from the same side is found by
+  probing (:func:`cross_camera_offsets`): the measuring image of one camera is matched with
+  every image of the other and the offset with the most verified inliers is used.
+* ``'similarity'`` (:func:`similarity_pairs`): the order is unknown (a folder of photographs,
+  file names not in ring order): a coarse all-pairs pass on the largest SIFT features (ratio
+  test and a RANSAC fundamental matrix) ranks every image against every other and each image
+  is matched with its ``similar_neighbours`` most similar ones, which on a ring are its ring
+  neighbours (the ring order recovered from the images).
+* ``'exhaustive'``: every pair.
+* ``'auto'`` (default): exhaustive up to ``exhaustive_max_images`` images, else ring when the
+  caller knows the order (``ordered=True``, the rig's table positions), else similarity.
+
+Final bundle adjustment (:func:`run_sfm`): one global adjustment with a Cauchy loss of
+``final_ba_loss_scale_px`` (0.5 px), which stops the few wrong matches that survive COLMAP's
+filters from pulling the poses (Middlebury temple ring, 47 views: mean camera-centre error
+0.28-0.34 % of the ring radius before, 0.12-0.14 % after).
+
+Recovery (:func:`run_sfm`): when mapping splits into several models or leaves images out, the
+steps COLMAP users take are tried in turn until every image is registered: relaxed initial-pair
+and registration thresholds with the largest model extended (mapping resumed from it, which
+merges what the other models held), exhaustive matching, more features (a lower contrast
+threshold, upsampled octave, twice the features). The largest model of all attempts is kept;
+the error names every step and what it gave.
 
 Lens model (measured on the default rig, ball, 80 images 1280x1024, whose true lenses are OPENCV
 with 11-14 px principal-point offsets; the same SfM model refined by a global bundle adjustment
@@ -26,11 +53,14 @@ RADIAL             refined            1.2-1.5 mm    <= 0.59 %   0.029 px
 OPENCV             refined            3.2-3.3 mm    <= 1.26 %   0.029 px
 =================  =================  ============  ==========  ============
 
-With a 7 deg half field of view the extra terms trade against focal length and distance (the
-OPENCV fit also bent the sparse ball by +119 um), so the default is SIMPLE_RADIAL with the
-principal point fixed, as the paper's VisualSFM (one radial coefficient). The fixed principal
-point is absorbed by the pose (rotation errors 0.14-0.19 deg), which leaves the projection of
-the GCPs at the measuring position at 0.05 px.
+With a 7 deg half field of view the extra terms trade against focal length and distance, so the
+default is SIMPLE_RADIAL, as the paper's VisualSFM (one radial coefficient). The principal point
+is refined in one final global bundle adjustment only when the half field of view across the
+image width is at least ``principal_point_min_half_fov_deg`` (10 deg): on the Middlebury temple
+ring (12 deg) a principal point fixed at the image centre tilts every view by 0.75-0.8 deg and
+refining it brings that to about 0.2 deg with the centres unchanged; on the rig (7 deg) it is
+absorbed by the pose (rotation errors 0.14-0.19 deg, GCPs at 0.05 px) and refining it moved the
+centres (table above), so it stays fixed there.
 
 COLMAP's own log goes to a file (its stderr is redirected there while it runs); the mapper's
 callbacks drive the ``progress`` callback.
@@ -39,16 +69,19 @@ callbacks drive the ``progress`` callback.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
+import shutil
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import cv2  # noqa: F401  (before pycolmap: its wheel exports zlib symbols that break cv2's PNG writer)
+import cv2
 import numpy as np
-import pycolmap
+import pycolmap  # after cv2: pycolmap's wheel exports zlib symbols that break cv2's PNG writer
 
 from ..errors import StageError
 
@@ -57,46 +90,84 @@ log = logging.getLogger(__name__)
 __all__ = [
     "SfmOptions",
     "SfmImage",
+    "resolve_options",
     "ring_pairs",
+    "similarity_pairs",
     "cross_camera_offsets",
     "run_sfm",
     "colmap_log_to",
+    "image_pose",
 ]
 
 CAMERA_MODEL_CHOICES = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE", "FULL_OPENCV")
-MATCHING_CHOICES = ("ring", "exhaustive")
+MATCHING_CHOICES = ("auto", "ring", "similarity", "exhaustive")
+_RIG_AREA_PX = 1280 * 1024  # the image area the fixed thresholds were measured at
 
 
 @dataclass(frozen=True)
 class SfmOptions:
-    """Options of the structure-from-motion step (defaults work on the paper's rig)."""
+    """Options of the structure-from-motion step (``None``: chosen from the images, see :func:`resolve_options`)."""
 
-    camera_model: str = "SIMPLE_RADIAL"  # COLMAP model shared by all images of a camera (measured choice, see docs)
-    max_image_size: int = 1280  # longest side (px) the SIFT extractor works on; keypoints come back in full-res pixels
-    max_num_features: int = 4096  # SIFT features kept per image (matching cost grows with its square)
-    first_octave: int = 0  # SIFT's first octave (-1 upsamples the image 2x: 4x the extraction cost)
-    peak_threshold: float = 0.004  # SIFT contrast threshold (COLMAP default 0.0067); lower finds more on plaster-like surfaces
-    abs_pose_min_num_inliers: int = 30  # 2D-3D inliers needed to register a new image
-    init_min_num_inliers: int = 100  # inliers needed by the initial image pair
-    matching: str = "ring"  # "ring": pairs from the table order (linear cost); "exhaustive": every pair
-    overlap: int = 2  # ring matching: neighbours along the table sequence matched with each image
-    closed_ring: bool | None = None  # the sequence wraps around (None: decided from the table angles, else False)
-    cross_window: int = 0  # ring matching: positions either side of the probed cross-camera offset
-    probe_step: int = 2  # ring matching: probe every probe_step-th position of the other cameras
-    min_cross_inliers: int = 30  # verified inliers that make a cross-camera probe count
-    refine_principal_point: bool = False  # let the mapper's bundle adjustments move cx, cy (unstable while growing)
-    final_ba_principal_point: bool = False  # one last global bundle adjustment that also refines cx, cy
-    num_threads: int = -1  # threads for COLMAP (-1: all cores)
-    seed: int = 0  # COLMAP's random seed, for repeatable runs
-    min_num_matches: int = 15  # verified matches for a pair to enter the mapper
+    camera_model: str = "SIMPLE_RADIAL"
+    """COLMAP model shared by all images of a camera (measured choice, see the module docstring)."""
+    max_image_size: int | None = None
+    """Longest side (px) the SIFT extractor works on (None: the images' own, at most 3200)."""
+    max_num_features: int | None = None
+    """SIFT features kept per image (None: 8192 below 1000 px on the long side, else 4096)."""
+    first_octave: int | None = None
+    """SIFT's first octave (-1 upsamples 2x; None: -1 below 1000 px on the long side, else 0)."""
+    peak_threshold: float = 0.004
+    """SIFT contrast threshold (COLMAP's default 0.0067); lower finds more on plaster-like surfaces."""
+    min_features_per_image: int = 1000
+    """A median image with fewer features than this is low-texture: SIFT is rerun with a lower threshold."""
+    texture_peak_factor: float = 0.33
+    """Factor on ``peak_threshold`` for low-texture images and for the 'more features' recovery step."""
+    abs_pose_min_num_inliers: int | None = None
+    """2D-3D inliers needed to register a new image (None: 15-30 from the image area)."""
+    init_min_num_inliers: int | None = None
+    """Inliers needed by the initial image pair (None: 50-100 from the image area)."""
+    matching: str = "auto"
+    """Pairs to match: 'auto', 'ring' (table order), 'similarity' (most similar images), 'exhaustive'."""
+    exhaustive_max_images: int = 24
+    """'auto' matches every pair up to this many images."""
+    similar_neighbours: int = 4
+    """'similarity': each image is matched with this many most similar images."""
+    overlap: int = 2
+    """'ring': neighbours along the table sequence matched with each image."""
+    closed_ring: bool | None = None
+    """'ring': the sequence wraps around (None: decided by the caller from the table angles)."""
+    cross_window: int = 0
+    """'ring': positions either side of the probed cross-camera offset."""
+    probe_step: int = 2
+    """'ring': probe every probe_step-th position of the other cameras."""
+    min_cross_inliers: int = 30
+    """Verified inliers that make a cross-camera probe count."""
+    refine_principal_point: bool = False
+    """Let the mapper's bundle adjustments move cx, cy (unstable while the model grows)."""
+    final_ba_principal_point: bool | None = None
+    """The final global bundle adjustment also refines cx, cy (None: when the half field of view >= 10 deg)."""
+    principal_point_min_half_fov_deg: float = 10.0
+    """Half field of view (across the width) from which ``final_ba_principal_point=None`` refines cx, cy."""
+    final_ba_loss_scale_px: float = 0.5
+    """Cauchy loss scale (px) of the final global bundle adjustment (0: plain least squares, no final BA unless cx, cy are refined)."""
+    recover: bool = True
+    """Try relaxed thresholds, exhaustive matching and more features when mapping splits or leaves images out."""
+    require_all: bool = True
+    """Fail unless every image is registered (False: return the largest model and list the rest)."""
+    num_threads: int = -1
+    """Threads for COLMAP (-1: all cores)."""
+    seed: int = 0
+    """COLMAP's random seed, for repeatable runs."""
+    min_num_matches: int = 15
+    """Verified matches for a pair to enter the mapper."""
 
     def __post_init__(self):
         if self.camera_model not in CAMERA_MODEL_CHOICES:
             raise ValueError(f"camera_model={self.camera_model!r}; allowed: {CAMERA_MODEL_CHOICES}")
         if self.matching not in MATCHING_CHOICES:
             raise ValueError(f"matching={self.matching!r}; allowed: {MATCHING_CHOICES}")
-        if self.overlap < 1:
-            raise ValueError(f"overlap={self.overlap}; must be >= 1")
+        if self.overlap < 1 or self.similar_neighbours < 1:
+            raise ValueError(f"overlap={self.overlap}, similar_neighbours={self.similar_neighbours}; must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -106,6 +177,55 @@ class SfmImage:
     name: str
     camera: str
     position: int
+
+
+def image_size_px(image_root: Path, images: Sequence[SfmImage]) -> tuple[int, int]:
+    """(width, height) of the largest first image of each camera (px), read from the files."""
+    first: dict[str, str] = {}
+    for im in images:
+        first.setdefault(im.camera, im.name)
+    best = (0, 0)
+    for name in first.values():
+        img = cv2.imread(str(Path(image_root) / name), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise StageError("unreadable image", Path(image_root) / name)
+        if img.shape[0] * img.shape[1] > best[0] * best[1]:
+            best = (int(img.shape[1]), int(img.shape[0]))
+    return best
+
+
+def resolve_options(options: SfmOptions, size_px: tuple[int, int], n_images: int, ordered: bool = True) -> SfmOptions:
+    """The options with every ``None``/``'auto'`` field chosen from the images.
+
+    Parameters
+    ----------
+    options : SfmOptions
+    size_px : (int, int)
+        Image width and height (px).
+    n_images : int
+    ordered : bool
+        The images' positions follow the table (ring) order.
+
+    Returns
+    -------
+    SfmOptions
+        Concrete options (``final_ba_principal_point`` stays None: it needs the focal length).
+    """
+    long_side = max(size_px)
+    small = long_side < 1000
+    s = float(np.sqrt(size_px[0] * size_px[1] / _RIG_AREA_PX))
+    matching = options.matching
+    if matching == "auto":
+        matching = "exhaustive" if n_images <= options.exhaustive_max_images else ("ring" if ordered else "similarity")
+    pick = {
+        "max_image_size": min(max(long_side, 1), 3200),
+        "max_num_features": 8192 if small else 4096,
+        "first_octave": -1 if small else 0,
+        "abs_pose_min_num_inliers": int(np.clip(round(30 * s), 15, 30)),
+        "init_min_num_inliers": int(np.clip(round(100 * s), 50, 100)),
+    }
+    change = {k: v for k, v in pick.items() if getattr(options, k) is None}
+    return dataclasses.replace(options, matching=matching, **change)
 
 
 @contextlib.contextmanager
@@ -259,6 +379,310 @@ def _probe_pairs(images: Sequence[SfmImage], step: int = 1) -> list[tuple[str, s
     return sorted(pairs)
 
 
+def similarity_pairs(
+    database_path: Path, names: Sequence[str], k: int, *, per_image: int = 512, seed: int = 0
+) -> list[tuple[str, str]]:
+    """Pairs of each image with its ``k`` most similar images, found without any image order.
+
+    A coarse all-pairs pass ranks the images: the ``per_image`` largest-scale SIFT features of
+    every image (already in the database) are matched with a ratio test and the matches
+    verified by a fundamental matrix (RANSAC); the number of inliers is the similarity. Large
+    features suffice to tell neighbouring views from distant ones, and the pass costs
+    ``(per_image / features)^2`` of exhaustive matching. (A bag of words was tried first: on
+    the Middlebury temple's repeated columns a quarter of its top-6 pairs were > 40 deg apart.)
+    Components of the resulting graph are joined by their most similar pair.
+
+    Parameters
+    ----------
+    database_path : Path
+        COLMAP database holding the images' SIFT keypoints and descriptors.
+    names : sequence of str
+    k : int
+        Most similar images matched with each image.
+    per_image : int
+        Largest-scale features per image used by the ranking pass.
+    seed : int
+        OpenCV's RANSAC seed.
+
+    Returns
+    -------
+    list of (str, str)
+        Unique unordered pairs, sorted.
+    """
+    feats = _read_features(database_path, names, per_image)
+    cv2.setRNGSeed(seed)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    n = len(names)
+    S = np.full((n, n), -np.inf)
+    for i in range(n):
+        for j in range(i + 1, n):
+            S[i, j] = S[j, i] = _verified_matches(matcher, feats[i], feats[j])
+    pairs = {(min(i, j), max(i, j)) for i in range(n) for j in np.argsort(-S[i], kind="stable")[: min(k, n - 1)]}
+    pairs |= _connect(S, pairs)
+    return sorted((min(names[i], names[j]), max(names[i], names[j])) for i, j in pairs)
+
+
+def _read_features(database_path: Path, names: Sequence[str], per_image: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(xy (K, 2), descriptors (K, 128) float32) of each image's ``per_image`` largest-scale features."""
+    db = pycolmap.Database.open(str(database_path))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        out = []
+        for name in names:
+            kp = np.asarray(db.read_keypoints(ids[name]))
+            d = np.asarray(db.read_descriptors(ids[name]).data, np.float32)
+            scale = np.abs(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4]) if len(kp) else np.zeros(0)
+            keep = np.argsort(-scale, kind="stable")[:per_image]
+            out.append((kp[keep, :2].astype(np.float32), d[keep]))
+        return out
+    finally:
+        db.close()
+
+
+def _verified_matches(matcher, a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> float:
+    """Ratio-test matches of two feature sets that a RANSAC fundamental matrix keeps (count)."""
+    if len(a[1]) < 8 or len(b[1]) < 8:
+        return 0.0
+    good = [m[0] for m in matcher.knnMatch(a[1], b[1], k=2) if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+    if len(good) < 8:
+        return float(len(good)) * 0.1
+    pa = a[0][[m.queryIdx for m in good]]
+    pb = b[0][[m.trainIdx for m in good]]
+    _, inl = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 2.0, 0.999)
+    return float(inl.sum()) if inl is not None else 0.0
+
+
+def _connect(S: np.ndarray, pairs: set[tuple[int, int]]) -> set[tuple[int, int]]:
+    """Extra pairs joining the components of the pair graph, each by its most similar link."""
+    n = len(S)
+    parent = list(range(n))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in pairs:
+        parent[root(i)] = root(j)
+    extra = set()
+    while len({root(i) for i in range(n)}) > 1:
+        comp = np.array([root(i) for i in range(n)])
+        cross = np.where(comp[:, None] != comp[None, :], S, -np.inf)
+        i, j = np.unravel_index(int(np.argmax(cross)), cross.shape)
+        extra.add((min(i, j), max(i, j)))
+        parent[root(i)] = root(j)
+    return extra
+
+
+def _mapper_options(opts: SfmOptions, relaxed: bool) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP's incremental mapper options; ``relaxed`` halves the inlier thresholds and angles."""
+    m = pycolmap.IncrementalPipelineOptions()
+    m.min_num_matches = opts.min_num_matches
+    m.num_threads = opts.num_threads
+    m.random_seed = opts.seed
+    m.ba_refine_principal_point = opts.refine_principal_point
+    m.multiple_models = True
+    m.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
+    m.mapper.init_min_num_inliers = opts.init_min_num_inliers
+    if relaxed:
+        m.min_num_matches = max(8, opts.min_num_matches // 2)
+        m.min_model_size = 3
+        m.init_num_trials = 400
+        m.mapper.abs_pose_min_num_inliers = max(8, opts.abs_pose_min_num_inliers // 2)
+        m.mapper.init_min_num_inliers = max(15, opts.init_min_num_inliers // 2)
+        m.mapper.abs_pose_min_inlier_ratio = 0.1
+        m.mapper.init_min_tri_angle = 4.0
+        m.mapper.max_reg_trials = 6
+    return m
+
+
+def _largest(models: dict) -> pycolmap.Reconstruction | None:
+    if not models:
+        return None
+    return max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
+
+
+class _SfmRun:
+    """The state of one SfM run: database, matching mode, attempts made (see :func:`run_sfm`)."""
+
+    def __init__(self, image_root, images, work_dir, opts: SfmOptions, closed: bool, prog):
+        self.root, self.images, self.work, self.opts, self.closed = Path(image_root), list(images), Path(work_dir), opts, closed
+        self.prog = prog
+        self.names = [im.name for im in images]
+        self.db = self.work / "database.db"
+        self.cross: dict[tuple[str, str], int] = {}
+        self.tried: list[str] = []
+        self.matched: set[str] = set()
+        self.sec: dict[str, float] = {}
+
+    def _time(self, key, t0):
+        self.sec[key] = self.sec.get(key, 0.0) + time.perf_counter() - t0
+
+    def extract(self, peak: float, first_octave: int, n_features: int) -> float:
+        """SIFT into a fresh database; returns the median number of features per image."""
+        t0 = time.perf_counter()
+        if self.db.exists():
+            self.db.unlink()
+        self.matched = set()
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = self.opts.camera_model
+        ex = pycolmap.FeatureExtractionOptions()
+        ex.max_image_size = self.opts.max_image_size
+        ex.num_threads = self.opts.num_threads
+        ex.sift.max_num_features = n_features
+        ex.sift.peak_threshold = peak
+        ex.sift.first_octave = first_octave
+        self.prog(0.0, "SIFT features")
+        pycolmap.extract_features(self.db, self.root, image_names=self.names, camera_mode=pycolmap.CameraMode.PER_FOLDER,
+                                  reader_options=reader, extraction_options=ex, device=pycolmap.Device.cpu)
+        db = pycolmap.Database.open(str(self.db))
+        try:
+            n = [db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()]
+        finally:
+            db.close()
+        self._time("features", t0)
+        return float(np.median(n))
+
+    def match(self, mode: str) -> None:
+        """Match the pairs of ``mode`` ('ring', 'similarity', 'exhaustive'); pairs already matched are skipped."""
+        t0 = time.perf_counter()
+        mo = pycolmap.FeatureMatchingOptions()
+        mo.num_threads = self.opts.num_threads
+        if mode == "exhaustive":
+            self.prog(0.2, "matching (exhaustive)")
+            pycolmap.match_exhaustive(self.db, matching_options=mo, device=pycolmap.Device.cpu)
+        elif mode == "similarity":
+            pairs = similarity_pairs(self.db, self.names, self.opts.similar_neighbours, seed=self.opts.seed)
+            self.prog(0.2, f"matching ({len(pairs)} pairs of similar images)")
+            _match_pairs(self.db, self.work / "pairs_similar.txt", pairs, mo, pycolmap.Device.cpu)
+        else:
+            self._match_ring(mo)
+        self.matched.add(mode)
+        self._time("matching", t0)
+
+    def _match_ring(self, mo) -> None:
+        o, images, dev = self.opts, self.images, pycolmap.Device.cpu
+        pairs = ring_pairs(images, o.overlap, self.closed)
+        if len({im.camera for im in images}) == 1:
+            self.prog(0.2, f"matching ({len(pairs)} ring pairs)")
+            _match_pairs(self.db, self.work / "pairs_ring.txt", pairs, mo, dev)
+            return
+        probes = [p for p in _probe_pairs(images, o.probe_step) if p not in set(pairs)]
+        self.prog(0.2, f"matching ({len(pairs)} ring pairs, {len(probes)} cross-camera probes)")
+        _match_pairs(self.db, self.work / "pairs_ring.txt", pairs + probes, mo, dev)
+        self.cross = cross_camera_offsets(images, _pair_inliers(self.db), self.closed, o.min_cross_inliers)
+        done = set(pairs) | set(probes)
+        extra = [p for p in ring_pairs(images, 0, self.closed, self.cross, o.cross_window) if p not in done]
+        self.prog(0.35, f"matching ({len(extra)} cross-camera pairs, offsets {self.cross})")
+        if extra:
+            _match_pairs(self.db, self.work / "pairs_cross.txt", extra, mo, dev)
+
+    def map(self, relaxed: bool, tag: str, input_model: pycolmap.Reconstruction | None = None) -> dict:
+        """Incremental mapping into ``sparse_<tag>/`` (resumed from ``input_model`` when given)."""
+        t0 = time.perf_counter()
+        n_total, state = len(self.names), {"n": 0}
+
+        def _next():
+            state["n"] += 1
+            self.prog(0.4 + 0.6 * min(state["n"], n_total) / n_total, f"mapping: {state['n']} of {n_total} images")
+
+        out = self.work / f"sparse_{tag}"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        inp = ""
+        if input_model is not None:
+            inp = self.work / f"input_{tag}"
+            inp.mkdir(exist_ok=True)
+            input_model.write(str(inp))
+        self.prog(0.4, f"incremental mapping ({tag})")
+        models = pycolmap.incremental_mapping(self.db, self.root, out, options=_mapper_options(self.opts, relaxed),
+                                              input_path=str(inp), initial_image_pair_callback=_next,
+                                              next_image_callback=_next)
+        self._time("mapping", t0)
+        return dict(models)
+
+    def attempt(self, label: str, relaxed: bool, best):
+        """Map once (and, relaxed, extend the largest model by resuming from it); the larger of it and ``best``."""
+        tag = f"{len(self.tried)}"
+        models = self.map(relaxed, tag)
+        rec = _largest(models)
+        sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+        note = f"{label}: models of {sizes} images" if sizes else f"{label}: no model"
+        if relaxed and rec is not None and 0 < rec.num_reg_images() < len(self.names):
+            ext = _largest(self.map(True, tag + "x", rec))
+            if ext is not None and ext.num_reg_images() > rec.num_reg_images():
+                rec = ext
+            note += f", largest extended to {rec.num_reg_images()}"
+        self.tried.append(note)
+        log.info("SfM attempt %s", note)
+        return rec if best is None or (rec is not None and rec.num_reg_images() > best.num_reg_images()) else best
+
+    def complete(self, rec) -> bool:
+        return rec is not None and rec.num_reg_images() == len(self.names)
+
+    def solve(self):
+        """Features, matching and mapping, then the recovery steps until every image is registered."""
+        o = self.opts
+        median = self.extract(o.peak_threshold, o.first_octave, o.max_num_features)
+        peak, octave, feats = o.peak_threshold, o.first_octave, o.max_num_features
+        if median < o.min_features_per_image:
+            peak *= o.texture_peak_factor
+            median = self.extract(peak, octave, feats)
+            self.tried.append(f"low texture: peak_threshold {peak:.2g} ({median:.0f} features per image)")
+        self.match(o.matching)
+        best = self.attempt(f"{o.matching} matching", False, None)
+        if self.complete(best) or not o.recover:
+            return best
+        steps = [("relaxed thresholds", None)]
+        if "exhaustive" not in self.matched:
+            steps.append(("relaxed + exhaustive matching", lambda: self.match("exhaustive")))
+        mode = "exhaustive"  # every recovery step from here on has matched all pairs
+
+        def more():
+            self.extract(peak * o.texture_peak_factor, -1, 2 * feats)
+            self.match(mode)
+
+        steps.append((f"relaxed + more features (peak_threshold {peak * o.texture_peak_factor:.2g}, first_octave -1, "
+                      f"{2 * feats} features) + {mode} matching", more))
+        for label, prepare in steps:
+            if prepare is not None:
+                prepare()
+            best = self.attempt(label, True, best)
+            if self.complete(best):
+                break
+        return best
+
+
+def _principal_point_refined(rec: pycolmap.Reconstruction, opts: SfmOptions) -> bool:
+    """Decide ``final_ba_principal_point`` (None: from the half field of view of the widest camera)."""
+    if opts.final_ba_principal_point is not None:
+        return opts.final_ba_principal_point
+    half_fov = max(np.degrees(np.arctan(c.width / (2 * c.mean_focal_length()))) for c in rec.cameras.values())
+    return bool(half_fov >= opts.principal_point_min_half_fov_deg)
+
+
+def _finish(rec: pycolmap.Reconstruction, opts: SfmOptions) -> bool:
+    """The final global bundle adjustment: robust (Cauchy) and, where chosen, with the principal point.
+
+    The mapper's bundle adjustments are plain least squares, so the few wrong matches that
+    survive its filters (repeated structures of a real object) pull the poses; a final Cauchy
+    loss of 0.5 px reduced the temple ring's mean centre error from 0.28-0.34 % to 0.12-0.14 %
+    of the ring radius (four mapped models; 1 px: 0.16-0.17 %, 2 px: 0.21-0.23 %). Returns
+    whether the principal point was refined.
+    """
+    refine = _principal_point_refined(rec, opts)
+    if refine or opts.final_ba_loss_scale_px > 0:
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_principal_point = refine
+        ba.print_summary = False
+        if opts.final_ba_loss_scale_px > 0:
+            ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+            ba.ceres.loss_function_scale = float(opts.final_ba_loss_scale_px)
+        pycolmap.bundle_adjustment(rec, ba)
+    return refine
+
+
 def run_sfm(
     image_root: Path,
     images: Sequence[SfmImage],
@@ -266,10 +690,11 @@ def run_sfm(
     options: SfmOptions = SfmOptions(),
     *,
     closed_ring: bool = False,
+    ordered: bool = True,
     log_path: Path | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> tuple[pycolmap.Reconstruction, dict]:
-    """Run SIFT extraction, pair matching and incremental mapping.
+    """Run SIFT extraction, pair matching and incremental mapping, recovering from splits.
 
     Parameters
     ----------
@@ -279,10 +704,13 @@ def run_sfm(
     images : sequence of SfmImage
         The images, with camera and table-position index.
     work_dir : Path
-        Empty or new folder for ``database.db``, pair lists and the ``sparse/`` models.
+        Empty or new folder for ``database.db``, pair lists and the ``sparse_*/`` models.
     options : SfmOptions
+        ``None`` fields are chosen from the images (:func:`resolve_options`).
     closed_ring : bool
         The table sequence closes a full turn (used when ``options.closed_ring`` is None).
+    ordered : bool
+        The positions follow the ring order ('auto' matching may then use 'ring').
     log_path : Path, optional
         COLMAP's log file.
     progress : callable(fraction, message), optional
@@ -290,151 +718,70 @@ def run_sfm(
     Returns
     -------
     reconstruction : pycolmap.Reconstruction
-        The single model holding all images.
+        The largest model (with ``require_all``, the one holding every image).
     info : dict
         ``pairs`` (matched pairs), ``cross_offsets``, ``registered_images``, ``total_images``,
-        ``mean_reprojection_error_px``, ``num_points3D``.
+        ``unregistered`` (names), ``attempts`` (what was tried), ``options`` (the resolved ones),
+        ``principal_point_refined``, ``mean_reprojection_error_px``, ``num_points3D``, ``seconds``.
 
     Raises
     ------
     StageError
-        Too few images, no model, a split into several models, or images left unregistered.
+        Too few images, no model, or (``require_all``) images left unregistered after every
+        recovery step; the message lists the steps.
     """
     prog = progress or (lambda f, m: None)
-    work_dir = Path(work_dir)
-    work_dir.mkdir(parents=True, exist_ok=True)
     if len(images) < 3:
         raise StageError(f"structure from motion needs at least 3 images, got {len(images)}", image_root)
-    closed = options.closed_ring if options.closed_ring is not None else closed_ring
-    db_path = work_dir / "database.db"
-    if db_path.exists():
-        db_path.unlink()
-    pycolmap.set_random_seed(options.seed)
-    names = [im.name for im in images]
-
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = options.camera_model
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = options.max_image_size
-    extraction.num_threads = options.num_threads
-    extraction.sift.max_num_features = options.max_num_features
-    extraction.sift.peak_threshold = options.peak_threshold
-    extraction.sift.first_octave = options.first_octave
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = options.num_threads
-    device = pycolmap.Device.cpu
-
-    import time
-
-    sec: dict[str, float] = {}
-    t0 = time.perf_counter()
+    opts = resolve_options(options, image_size_px(image_root, images), len(images), ordered)
+    closed = opts.closed_ring if opts.closed_ring is not None else closed_ring
+    Path(work_dir).mkdir(parents=True, exist_ok=True)
+    pycolmap.set_random_seed(opts.seed)
+    run = _SfmRun(image_root, images, work_dir, opts, closed, prog)
     with colmap_log_to(log_path):
-        prog(0.0, "SIFT features")
-        pycolmap.extract_features(
-            db_path,
-            image_root,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.PER_FOLDER,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=device,
-        )
-        sec["features"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        cross: dict[tuple[str, str], int] = {}
-        if options.matching == "exhaustive":
-            prog(0.2, "matching (exhaustive)")
-            pycolmap.match_exhaustive(db_path, matching_options=matching, device=device)
-            n_pairs = len(names) * (len(names) - 1) // 2
-        else:
-            cams = {im.camera for im in images}
-            pairs = ring_pairs(images, options.overlap, closed)
-            if len(cams) > 1:
-                probes = [p for p in _probe_pairs(images, options.probe_step) if p not in set(pairs)]
-                prog(0.2, f"matching ({len(pairs)} ring pairs, {len(probes)} cross-camera probes)")
-                _match_pairs(db_path, work_dir / "pairs_ring.txt", pairs + probes, matching, device)
-                cross = cross_camera_offsets(images, _pair_inliers(db_path), closed, options.min_cross_inliers)
-                done = set(pairs) | set(probes)
-                extra = [p for p in ring_pairs(images, 0, closed, cross, options.cross_window) if p not in done]
-                prog(0.35, f"matching ({len(extra)} cross-camera pairs, offsets {cross})")
-                if extra:
-                    _match_pairs(db_path, work_dir / "pairs_cross.txt", extra, matching, device)
-                n_pairs = len(done) + len(extra)
-            else:
-                prog(0.2, f"matching ({len(pairs)} ring pairs)")
-                _match_pairs(db_path, work_dir / "pairs_ring.txt", pairs, matching, device)
-                n_pairs = len(pairs)
-
-        sec["matching"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        mapper = pycolmap.IncrementalPipelineOptions()
-        mapper.min_num_matches = options.min_num_matches
-        mapper.num_threads = options.num_threads
-        mapper.random_seed = options.seed
-        mapper.ba_refine_principal_point = options.refine_principal_point
-        mapper.multiple_models = True
-        mapper.mapper.abs_pose_min_num_inliers = options.abs_pose_min_num_inliers
-        mapper.mapper.init_min_num_inliers = options.init_min_num_inliers
-        n_total = len(names)
-        state = {"n": 0}
-
-        def _next():
-            state["n"] += 1
-            prog(0.4 + 0.6 * min(state["n"], n_total) / n_total, f"mapping: {state['n']} of {n_total} images")
-
-        sparse = work_dir / "sparse"
-        sparse.mkdir(exist_ok=True)
-        prog(0.4, "incremental mapping")
-        models = pycolmap.incremental_mapping(
-            db_path,
-            image_root,
-            sparse,
-            options=mapper,
-            initial_image_pair_callback=_next,
-            next_image_callback=_next,
-        )
-    sec["mapping"] = time.perf_counter() - t0
-    if not models:
-        raise StageError(
-            "structure from motion found no model: the images share too few features "
-            "(textureless specimen? too large a table step?); add texture or table positions",
-            image_root,
-        )
-    sizes = sorted(((m.num_reg_images(), k) for k, m in models.items()), reverse=True)
-    rec = models[sizes[0][1]]
-    if len(models) > 1 and sizes[0][0] < len(names):
-        raise StageError(
-            f"structure from motion split into {len(models)} models of "
-            f"{[s for s, _ in sizes]} images (of {len(names)}); the sequence has a gap: use smaller "
-            f"table steps, more overlap (overlap={options.overlap}) or matching='exhaustive'",
-            image_root,
-        )
+        rec = run.solve()
+        _check_result(rec, run)
+        refined = _finish(rec, opts)
     registered = {rec.image(i).name for i in rec.reg_image_ids()}
-    missing = [n for n in names if n not in registered]
-    if missing:
-        cams_missing = sorted({im.camera for im in images if im.name in missing})
-        raise StageError(
-            f"{len(missing)} of {len(names)} images were not registered ({', '.join(missing[:4])}"
-            f"{', ...' if len(missing) > 4 else ''}; cameras {cams_missing}): too little overlap or texture",
-            image_root,
-        )
-    if options.final_ba_principal_point:
-        ba = pycolmap.BundleAdjustmentOptions()
-        ba.refine_principal_point = True
-        ba.print_summary = False
-        with colmap_log_to(log_path):
-            pycolmap.bundle_adjustment(rec, ba)
+    db = pycolmap.Database.open(str(run.db))
+    try:
+        n_pairs = db.num_matched_image_pairs()
+    finally:
+        db.close()
     info = {
         "pairs": int(n_pairs),
-        "cross_offsets": {f"{a}-{b}": int(d) for (a, b), d in cross.items()},
+        "cross_offsets": {f"{a}-{b}": int(d) for (a, b), d in run.cross.items()},
         "registered_images": len(registered),
-        "total_images": len(names),
+        "total_images": len(run.names),
+        "unregistered": [n for n in run.names if n not in registered],
+        "attempts": run.tried,
+        "options": dataclasses.asdict(opts),
+        "principal_point_refined": refined,
         "num_points3D": int(rec.num_points3D()),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
-        "seconds": sec,
+        "seconds": run.sec,
     }
-    prog(1.0, f"registered {len(registered)} of {len(names)} images")
+    prog(1.0, f"registered {len(registered)} of {len(run.names)} images")
     return rec, info
+
+
+def _check_result(rec, run: _SfmRun) -> None:
+    """No model, or (``require_all``) images left out: one StageError naming what was tried."""
+    tried = "; ".join(run.tried)
+    if rec is None or rec.num_reg_images() == 0:
+        raise StageError(f"structure from motion found no model (tried: {tried}): the images share too few "
+                         "features (textureless specimen? too large a step between views?)", run.root)
+    names = run.names
+    registered = {rec.image(i).name for i in rec.reg_image_ids()}
+    missing = [n for n in names if n not in registered]
+    if missing and run.opts.require_all:
+        cams = sorted({im.camera for im in run.images if im.name in missing})
+        raise StageError(
+            f"{len(missing)} of {len(names)} images were not registered ({', '.join(missing[:4])}"
+            f"{', ...' if len(missing) > 4 else ''}; cameras {cams}) after trying {tried}: too little overlap "
+            "or texture (add texture or views, or require_all=False for the largest model)", run.root)
+    if missing:
+        log.warning("SfM registered %d of %d images (tried: %s)", len(registered), len(names), tried)
 
 
 def _match_pairs(db_path, pairs_file, pairs, matching, device) -> None:

@@ -8,7 +8,9 @@
 * :func:`camera_errors`: camera centre (mm) and rotation (deg) errors, focal length (%) and a
   lens error (px: how far the estimated intrinsics + distortion put the true rays).
 * :func:`load_middlebury` and :func:`align_cameras`: real data without markers (Middlebury
-  sparse rings) aligned to the true camera centres by a similarity.
+  rings) aligned to the true camera centres by a similarity; :func:`plain_colmap` is the
+  baseline (pycolmap's defaults) they are compared with; :func:`silhouette_fraction` checks a
+  dense cloud against the object's silhouettes in the true cameras.
 
 ``e_mu`` and ``e_sigma`` are relative to the specimen size: the ball's diameter (23.90 mm, as
 the paper: 0.12 % of 23.9 mm = 29 um), the pyramid's base diameter, the sclera's or cornea's
@@ -34,6 +36,9 @@ __all__ = [
     "rotation_error_deg",
     "load_middlebury",
     "align_cameras",
+    "plain_colmap",
+    "reconstruction_poses",
+    "silhouette_fraction",
 ]
 
 
@@ -274,4 +279,62 @@ def validate_experiment(exp_root: Path, results_dir: Path) -> dict:
             "seconds": summary["seconds"],
         }
     )
+    return out
+
+
+def plain_colmap(image_root: str | Path, names: list[str], work_dir: str | Path) -> "pycolmap.Reconstruction":
+    """The baseline a lab would otherwise run: pycolmap's defaults end to end, largest model.
+
+    SIFT with pycolmap's default options, exhaustive matching, incremental mapping, nothing
+    tuned; used by the tests and benchmarks to compare :func:`espi3d.shape.sfm.run_sfm` with.
+    """
+    import cv2  # noqa: F401  (before pycolmap, see espi3d.shape.sfm)
+    import pycolmap
+
+    work = Path(work_dir)
+    (work / "sparse").mkdir(parents=True, exist_ok=True)
+    db = work / "database.db"
+    if db.exists():
+        db.unlink()
+    pycolmap.extract_features(db, Path(image_root), image_names=list(names), device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    models = pycolmap.incremental_mapping(db, Path(image_root), work / "sparse")
+    return max(models.values(), key=lambda m: m.num_reg_images()) if models else None
+
+
+def reconstruction_poses(rec) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``cam_from_world`` (R, t) of every registered image of a pycolmap reconstruction, by name."""
+    out = {}
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        T = im.cam_from_world()
+        out[im.name] = (np.asarray(T.rotation.matrix()), np.asarray(T.translation))
+    return out
+
+
+def silhouette_fraction(points: np.ndarray, truth: dict, images: dict[str, np.ndarray], *, level_dn: float = 20.0,
+                        dilate_px: int = 3) -> dict[str, float]:
+    """Per view, the fraction of points (truth frame) that project inside the object's silhouette.
+
+    ``truth`` maps names to Middlebury ``(K, R, t)``; ``images`` to grey images (H, W) in which
+    the object is brighter than ``level_dn`` against a dark background (Middlebury's
+    temple and dino), dilated by ``dilate_px`` for the calibration's own error. Points behind the
+    camera or outside the image count as outside.
+    """
+    import cv2
+
+    out = {}
+    X = np.asarray(points, float)
+    k = 2 * dilate_px + 1
+    for name, img in images.items():
+        K, R, t = truth[name]
+        xc = X @ R.T + t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (xc @ K.T)[:, :2] / xc[:, 2:3]
+        sil = cv2.dilate((img > level_dn).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ok = (xc[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < img.shape[1]) & (v < img.shape[0])
+        inside = np.zeros(len(X), bool)
+        inside[ok] = sil[v[ok], u[ok]]
+        out[name] = float(inside.mean()) if len(X) else 0.0
     return out

@@ -1,0 +1,49 @@
+"""``espi3d reconstruct IMAGES_FOLDER --out DIR``: cameras, dense cloud and mesh of any image set."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..options import add_arguments, from_args
+from .reconstruct import ReconstructConfig
+
+
+def _run(args) -> int:
+    from ..progress import Progress
+    from .reconstruct import run_reconstruct
+
+    config = from_args(ReconstructConfig, args)
+    if (config.scale_images is None) != (config.scale_distance_mm is None):
+        from ..errors import Espi3dError
+
+        raise Espi3dError("--scale-images and --scale-distance-mm go together")
+    out = args.out or Path(args.images).with_name(Path(args.images).name + "_reconstruction")
+    with Progress(quiet=args.quiet) as prog:
+        path = run_reconstruct(args.images, out, config, overwrite=args.overwrite, progress=prog.stage("reconstruct"))
+    summary = json.loads((path / "summary.json").read_text())
+    brief = {"out": str(path), "registered_images": summary["registered_images"], "images": summary["images"],
+             "unregistered": summary["unregistered"], "frame": summary["frame"],
+             "dense_points": summary.get("dense", {}).get("n_points"), "attempts": summary["sfm"]["attempts"]}
+    if args.json:
+        print(json.dumps(brief, indent=1))
+    elif not args.quiet:
+        print(f"{path}: {brief['registered_images']} of {brief['images']} images registered, "
+              f"{brief['dense_points']} dense points; frame: {brief['frame']}")
+    return 0
+
+
+def register(subparsers, common) -> None:
+    p = subparsers.add_parser(
+        "reconstruct", parents=[common],
+        help="reconstruct cameras, a dense cloud and a mesh from any folder of photographs",
+        description="Structure from motion (order-free matching, recovery from split models), CPU dense stereo and a "
+        "Poisson mesh of a plain image folder (sub-folders: one camera each); no experiment.toml or markers needed. "
+        "The result is in COLMAP's frame unless a known distance between two camera centres is given.",
+    )
+    p.add_argument("images", type=Path, help="folder of images")
+    p.add_argument("--out", type=Path, help="output folder (default: IMAGES_reconstruction beside the folder)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    add_arguments(p, ReconstructConfig)
+    p.set_defaults(func=_run)
