@@ -49,7 +49,7 @@ def experiment(tmp_path_factory):
         h["time_s"] = np.arange(cfg.n_states, dtype=float)
         h["iop_mmhg"] = np.linspace(5, 30, cfg.n_states)
         h.attrs["complete"] = 1
-    run_strain(None, res, StrainConfig(gauge_mm=1.0))
+    run_strain(SimpleNamespace(root=root, results_dir=res), res, StrainConfig(gauge_mm=1.0))
     return SimpleNamespace(root=root, truth_dir=root / "truth", results_dir=res)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -17,6 +18,11 @@ from espi3d.visibility import vertex_areas
 R = 12.0  # mm, cap radius
 N_STATES = 4
 SIGMA_NM = np.array([3.0, 3.0, 1.0])
+
+
+def _exp(root):
+    """The experiment as the stage sees it: a root for the stage record and a results folder."""
+    return SimpleNamespace(root=root, results_dir=root)
 
 
 def _write_displacement(path, *, rigid=False, seed=0):
@@ -53,7 +59,7 @@ def results(tmp_path_factory):
     d = tmp_path_factory.mktemp("res")
     v, eps = _write_displacement(d / "displacement.h5")
     cfg = StrainConfig(gauge_mm=0.8, chunk_mb=0.5)  # small chunks: several chunks of states
-    path = run_strain(None, d, cfg)
+    path = run_strain(_exp(d), d, cfg)
     return d, v, eps, cfg, path
 
 
@@ -103,23 +109,24 @@ def test_inflation_accuracy_and_sigma(results):
 def test_skips_complete_output_and_overwrites(results):
     d, v, eps, cfg, path = results
     mtime = path.stat().st_mtime_ns
-    assert run_strain(None, d, cfg) == path
+    assert (d / ".stages" / "strain.json").is_file()  # the record espi3d run reads
+    assert run_strain(_exp(d), d, cfg) == path
     assert path.stat().st_mtime_ns == mtime
     # a different option is a different result: recomputed
-    run_strain(None, d, StrainConfig(gauge_mm=0.9))
+    run_strain(_exp(d), d, StrainConfig(gauge_mm=0.9))
     with h5py.File(path, "r") as f:
         assert float(f.attrs["gauge_mm"]) == 0.9
-    run_strain(None, d, cfg, overwrite=True)
+    run_strain(_exp(d), d, cfg, overwrite=True)
     with h5py.File(path, "r") as f:
         assert float(f.attrs["gauge_mm"]) == 0.8
 
 
 def test_rigid_body_removal_does_not_change_strain(tmp_path):
     _write_displacement(tmp_path / "displacement.h5", rigid=True)
-    a = run_strain(None, tmp_path, StrainConfig(gauge_mm=0.8))
+    a = run_strain(_exp(tmp_path), tmp_path, StrainConfig(gauge_mm=0.8))
     with h5py.File(a, "r") as f:
         E0 = f["E"][...]
-    b = run_strain(None, tmp_path, StrainConfig(gauge_mm=0.8, remove_rigid_body=True))
+    b = run_strain(_exp(tmp_path), tmp_path, StrainConfig(gauge_mm=0.8, remove_rigid_body=True))
     with h5py.File(b, "r") as f:
         E1 = f["E"][...]
         assert int(f.attrs["rigid_body_removed"]) == 1
@@ -129,16 +136,16 @@ def test_rigid_body_removal_does_not_change_strain(tmp_path):
 
 def test_errors(tmp_path):
     with pytest.raises(StageError, match="no displacement.h5"):
-        run_strain(None, tmp_path)
+        run_strain(_exp(tmp_path), tmp_path)
     with h5py.File(tmp_path / "displacement.h5", "w") as h:
         h["points_mm"] = np.zeros((3, 3))
     with pytest.raises(StageError, match="missing dataset"):
-        run_strain(None, tmp_path)
+        run_strain(_exp(tmp_path), tmp_path)
     _write_displacement(tmp_path / "displacement.h5")
     with h5py.File(tmp_path / "displacement.h5", "a") as h:
         h.attrs["complete"] = 0
     with pytest.raises(StageError, match="incomplete"):
-        run_strain(None, tmp_path)
+        run_strain(_exp(tmp_path), tmp_path)
     with pytest.raises(ValueError, match="gauge_mm"):
         StrainConfig(gauge_mm=0.0)
 

@@ -34,6 +34,7 @@ import numpy as np
 from .. import __version__
 from ..errors import StageError
 from ..io import atomic_path
+from ..records import recorded
 from .core import build_gauge_operator, gauge_strain, remove_rigid_body
 
 __all__ = ["StrainConfig", "run_strain", "strain_inputs", "strain_outputs", "STRAIN_UNITS"]
@@ -119,6 +120,7 @@ def _is_complete(path: Path, config: StrainConfig, n_vertices: int | None = None
         return False
 
 
+@recorded("strain", inputs=strain_inputs, outputs=strain_outputs)
 def run_strain(
     experiment,
     results_dir: Path | None = None,
@@ -131,8 +133,9 @@ def run_strain(
 
     Parameters
     ----------
-    experiment : Experiment or None
-        The experiment (only its ``results_dir`` is used when ``results_dir`` is None).
+    experiment : Experiment
+        The experiment (its ``root`` for the stage record, its ``results_dir`` when
+        ``results_dir`` is None). The call writes ``results/.stages/strain.json``.
     results_dir : Path, optional
         Folder with ``displacement.h5``; ``strain.h5`` is written beside it.
     config : StrainConfig, optional
