@@ -94,10 +94,10 @@ def test_temple_dense_points_inside_silhouettes(middlebury_temple, tmp_path):
     grey = {n: cv2.imread(str(middlebury_temple / n), cv2.IMREAD_GRAYSCALE) for n in names}
     frac = silhouette_fraction(pts, truth, grey)
     # The fused cloud lies on the temple: >= 99 % of it inside every true silhouette (3 px of
-    # slack for the calibration; measured 99.9 %); the same cloud 1.2x too large has 71 % in
-    # the worst view, points uniform in its bounding box 65 %.
+    # slack for the calibration; measured 99.6 %); the same cloud 1.2x too large has 70 % in
+    # the worst view, points uniform in its bounding box 54 %.
     assert min(frac.values()) >= 0.99
-    # Fusion keeps most stereo points: a 0.75 px voxel (measured 90 %; 15 % at 0.2 px and a
+    # Fusion keeps most stereo points: a 0.75 px voxel (measured 88 %; 15 % at 0.2 px and a
     # few % at the rig's former 0.03 mm, 0.1 px here, where the support test finds no partner).
     d = res["summary"]["dense"]
     assert d["n_points"] >= 0.5 * d["raw_points"]

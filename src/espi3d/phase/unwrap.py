@@ -226,35 +226,34 @@ def _quality_guided(wrapped, quality, valid, seeds, nbins):
 
     A pixel is unwrapped when it joins the adjoin list, against the pixel being processed
     (the best one of the list); then the list's best pixel is processed next. Works on a
-    one-pixel zero-padded copy so that neighbours need no bounds checks.
+    one-pixel padded copy so that neighbours need no bounds checks; each pixel's quality bin
+    (int16, -1 once taken or invalid) doubles as its state, one array read per neighbour.
     """
     h, w = wrapped.shape
     wp = w + 2
     n = (h + 2) * wp
     ph = np.zeros(n, np.float32)
-    q = np.zeros(n, np.float32)
-    state = np.ones(n, np.uint8)  # 0 = to visit; padding and invalid pixels start 'done'
+    b_of = np.full(n, -1, np.int16)  # padding and invalid pixels start 'done'
+    scale = np.float32(nbins - 1)
     for i in range(h):
         for j in range(w):
             k = (i + 1) * wp + j + 1
             ph[k] = wrapped[i, j]
-            q[k] = quality[i, j]
             if valid[i, j]:
-                state[k] = 0
+                b_of[k] = min(np.int32(quality[i, j] * scale), nbins - 1)
     out = np.zeros(n, np.float32)
     nxt = np.empty(n, np.int32)
     head = np.full(nbins, -1, np.int32)
     two_pi = np.float32(2 * np.pi)
     inv = np.float32(1 / (2 * np.pi))
-    scale = np.float32(nbins - 1)
     offs = np.array([1, -1, wp, -wp], np.int32)
     for si in range(seeds.shape[0]):
         r0 = seeds[si] // w
         s = np.int32((r0 + 1) * wp + seeds[si] - r0 * w + 1)
-        if state[s] != 0:
+        if b_of[s] < 0:
             continue
         out[s] = ph[s]
-        state[s] = 1
+        b_of[s] = -1
         top = -1
         cur = s
         while True:
@@ -262,11 +261,11 @@ def _quality_guided(wrapped, quality, valid, seeds, nbins):
             oc = out[cur]
             for k in range(4):
                 m = cur + offs[k]
-                if state[m] == 0:
-                    state[m] = 1
+                b = b_of[m]
+                if b >= 0:
+                    b_of[m] = -1
                     d = ph[m] - pc
                     out[m] = oc + d - two_pi * np.floor(d * inv + np.float32(0.5))
-                    b = min(np.int32(q[m] * scale), nbins - 1)
                     nxt[m] = head[b]
                     head[b] = m
                     if b > top:

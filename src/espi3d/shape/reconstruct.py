@@ -16,7 +16,7 @@ this entry reconstructs a plain image set with the same SfM, dense stereo and Po
   robust bounding box. The voxel is 0.75 px rather than the rig's 0.2 px: a voxel is kept
   when its neighbourhood (3 voxels across) holds two observations, and with the few pairs
   that overlap in a sparse set of photographs a 0.2 px voxel keeps 15 % of the stereo points
-  (Middlebury temple, 16 views, 12 pairs), 0.75 px 90 % (both >= 99.9 % inside every true
+  (Middlebury temple, 16 views, 12 pairs), 0.75 px 88 % (99.6 % of it inside every true
   silhouette); the rig's 40 overlapping pairs fill the finer grid.
 
 Outputs (``DIR``, one folder written at once): ``cameras.json`` (every registered image),
