@@ -10,7 +10,11 @@
   ``.shape.<random>/``) are removed when the lock is taken: no other writer can own them then.
   The phase stage's resume files (``.<camera>.h5.part``, ``.<camera>.resume.npz``) are kept.
 * :func:`require_space`: a stage that knows the size of what it will write checks the free space
-  first, so that a full disk is one line before the work, not a crash inside HDF5 in the middle.
+  (and the file-size limit, ``ulimit -f``) first, so that a full disk is one line before the
+  work, not a crash inside HDF5 in the middle (HDF5 can end the process with SIGSEGV when a
+  write fails half-way; should the disk still fill during the write, because another process
+  filled it, the temporary file is removed by the next run and the stage, never recorded, is
+  redone).
 * :func:`disk_full_message`: the one line for an ``OSError`` of a full disk or a file-size limit
   met anyway.
 * :class:`Terminated`: raised by the CLI's SIGTERM handler (what job schedulers and ``docker
@@ -127,6 +131,20 @@ def require_space(folder: str | Path, nbytes: float, what: str) -> None:
     if free < need:
         raise StageError(f"not enough disk space for {what}: it needs about {need / 1e9:.2f} GB, "
                          f"{free / 1e9:.2f} GB are free", folder)
+    limit = _file_size_limit()
+    if limit is not None and nbytes * 1.05 > limit:
+        # HDF5 can crash (SIGSEGV) when a write fails in the middle of a file: refuse before.
+        raise StageError(f"the file-size limit (ulimit -f) is {limit / 1e6:.1f} MB, below the about "
+                         f"{nbytes * 1.05 / 1e6:.1f} MB of {what}; raise it (ulimit -f unlimited)", folder)
+
+
+def _file_size_limit() -> int | None:
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - Windows
+        return None
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    return None if soft == resource.RLIM_INFINITY else int(soft)
 
 
 _FULL = {errno.ENOSPC: "no space left on the device", errno.EFBIG: "file too large (a file-size limit)"}

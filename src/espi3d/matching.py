@@ -27,6 +27,7 @@ from numba import njit
 from . import __version__
 from .camera import Camera, load_cameras
 from .errors import StageError
+from .faults import require_space
 from .io import atomic_path, read_ply
 from .records import recorded
 from .visibility import (MAX_VIEW_ANGLE_DEG, orient_normals, smooth_normals, vertex_areas, vertex_normals,
@@ -543,6 +544,7 @@ def run_matching(exp, out_dir: Path, config: MatchingConfig = MatchingConfig(), 
                  cam.name, 100 * mm.matching.visible[j].mean(), 100 * mm.matching.matched[j].mean())
     if mm.coverage["coverage_pct"] < config.min_coverage_pct:
         log.warning("only %.1f%% of the surface is seen by 3 or more cameras", mm.coverage["coverage_pct"])
+    require_space(out_dir, len(verts) * (56 + len(cameras) * 38), "matching.h5")
     write_matching(out_path, mm, sources, asdict(config))
     report(1.0, "matching done")
     return out_path

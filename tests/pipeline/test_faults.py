@@ -124,15 +124,38 @@ def _fsize_limit(nbytes):
     return limit
 
 
-def test_a_file_size_limit_met_while_writing_is_one_line_and_leaves_nothing(tiny, tmp_path):
+@pytest.mark.parametrize("stage", ["match", "displacement"])
+def test_a_file_size_limit_is_one_line_and_leaves_nothing(tiny, tmp_path, stage):
+    """ulimit -f below a stage's output: refused before the write (HDF5 can crash when a write fails)."""
     out = tmp_path / "results"
     assert espi3d("phase", tiny, "--out", out, "-q").returncode == 0
-    r = espi3d("displacement", tiny, "--out", out, "--shape-from", "truth", "-q", preexec_fn=_fsize_limit(3_000_000))
+    if stage == "displacement":
+        assert espi3d("match", tiny, "--out", out, "--shape-from", "truth", "-q").returncode == 0
+    limit = (out / "matching.h5").stat().st_size + 500_000 if stage == "displacement" else 3_000_000
+    r = espi3d(stage, tiny, "--out", out, "--shape-from", "truth", "-q", preexec_fn=_fsize_limit(limit))
     assert r.returncode == 2, r.stderr[-2000:]
     line = _one_line(r.stderr)
-    assert "file too large" in line and "nothing half-written was kept" in line
-    assert f"{out / 'matching.h5'}:" in line  # the final name, not the removed temporary
-    assert _no_temporaries(out) == [] and not (out / "matching.h5").exists()
+    assert "file-size limit (ulimit -f)" in line, line
+    assert _no_temporaries(out) == [] and not (out / "displacement.h5").exists()
+
+
+def test_a_write_that_fails_half_way_is_one_line_naming_the_file(tmp_path, monkeypatch):
+    """The limit met anyway (the estimate too low): the line names the file by its final name."""
+    import espi3d.faults as faults
+
+    monkeypatch.setattr(faults, "_file_size_limit", lambda: None)
+    from espi3d.io import atomic_path
+
+    target = tmp_path / "out.bin"
+    code = ("import resource, sys\n"
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))\n"
+            "from pathlib import Path\nfrom espi3d.io import atomic_path\nfrom espi3d.faults import disk_full_message\n"
+            f"try:\n    with atomic_path(Path({str(target)!r})) as tmp:\n        tmp.write_bytes(b'x' * 1_000_000)\n"
+            "except OSError as exc:\n    print(disk_full_message(exc))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "file too large" in r.stdout and "nothing half-written was kept" in r.stdout, r.stdout
+    assert not target.exists() and _no_temporaries(tmp_path) == []
 
 
 def test_a_full_disk_is_one_line(tiny, tmp_path):
