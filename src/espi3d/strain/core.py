@@ -317,6 +317,22 @@ class GaugeOperator:
     """Vertices whose gauge held more support points than the query kept (their gauge is the nearest ones)."""
 
 
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot products over a last axis of length 3 (broadcast), without a batched matmul."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _gram(X: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(B, m, m) weighted Gram matrices ``sum_k w X_ki X_kj`` of (B, k, m) rows."""
+    m = X.shape[-1]
+    wX = X * w[..., None]
+    G = np.empty(X.shape[:1] + (m, m))
+    for i in range(m):
+        for j in range(i, m):
+            G[:, i, j] = G[:, j, i] = np.sum(wX[..., i] * X[..., j], axis=1)
+    return G
+
+
 def _subsample(points: np.ndarray, idx: np.ndarray, spacing: float) -> np.ndarray:
     """One index per occupied voxel of size ``spacing`` (the first in ``idx`` order)."""
     if spacing <= 0:
@@ -443,7 +459,8 @@ def build_gauge_operator(
             nbc = np.where(found, nb, 0)
             off = Ps[nbc] - P[ci][:, None, :]
             n_mesh = nrm[ci]
-            side = found & ((Ns[nbc] @ n_mesh[:, :, None])[..., 0] >= cos_max)
+            # batched products of tiny matrices are slow in NumPy: the sums are written out
+            side = found & (_dot3(Ns[nbc], n_mesh[:, None, :]) >= cos_max)
             wp = pw[nbc]
             if fit_normal:
                 # the tangent plane at the gauge's scale: the weighted least-squares plane of the
@@ -452,9 +469,9 @@ def build_gauge_operator(
                 d2 = np.sum(off * off, axis=2) / (r * r * plane_fraction * plane_fraction)
                 w0 = np.where(side & (d2 < 1.0), (1.0 - d2) ** 2 * wp, 0.0)
                 sw0 = np.maximum(w0.sum(axis=1), 1e-300)
-                c0 = (w0[:, None, :] @ off)[:, 0] / sw0[:, None]
+                c0 = np.stack([np.sum(w0 * off[..., c], axis=1) for c in range(3)], axis=1) / sw0[:, None]
                 oc = off - c0[:, None, :]
-                cov3 = np.swapaxes(oc * w0[:, :, None], 1, 2) @ oc
+                cov3 = _gram(oc, w0)
                 _, vec = np.linalg.eigh(cov3)
                 n0 = vec[:, :, 0]
                 n0 *= np.where(np.sum(n0 * n_mesh, axis=1) < 0, -1.0, 1.0)[:, None]
@@ -464,14 +481,13 @@ def build_gauge_operator(
                 e1, e2 = bb[:, 0], bb[:, 1]
             else:
                 e1, e2, n0 = basis[ci, 0], basis[ci, 1], n_mesh
-            loc = off @ (np.stack([e1, e2, n0], axis=2) / r)  # tangent coordinates and height, in gauge radii
-            a1, a2, hh = loc[..., 0], loc[..., 1], loc[..., 2]
+            # tangent coordinates and height, in gauge radii
+            a1, a2, hh = (_dot3(off, v[:, None, :]) / r for v in (e1, e2, n0))
             rho2 = a1 * a1 + a2 * a2
             ok = side & (rho2 < 1.0) & (np.abs(hh) < 1.0) & (wp > 0)
             w = np.where(ok, (1.0 - rho2) ** 2 * wp, 0.0)
             X = np.stack([np.ones_like(a1), a1, a2, hh if height_term else np.zeros_like(a1)], axis=2)
-            XtW = np.swapaxes(X * w[:, :, None], 1, 2)  # (b, 4, k)
-            M = XtW @ X
+            M = _gram(X, w)
             cnt = ok.sum(axis=1)
             # tangent second moments about the weighted centroid: a strip gauge is rejected
             sw = np.maximum(M[:, 0, 0], 1e-300)
@@ -485,7 +501,7 @@ def build_gauge_operator(
             M[~good] = np.eye(4)
             Minv = np.linalg.inv(M)
             # d/da_k rows of (X^T W X)^-1 X^T W, back to 1/mm (the columns were scaled by 1/r)
-            Lk = (Minv[:, 1:3, :] @ XtW) / r
+            Lk = np.stack([sum(Minv[:, i, j, None] * X[..., j] for j in range(4)) * w for i in (1, 2)], axis=1) / r
             good_rows = np.flatnonzero(good)
             okg = ok[good_rows]
             rr, kk = np.nonzero(okg)
