@@ -379,7 +379,10 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
     res = _summary(path, truth, states, pooled, median_sigma, tsize, areas, near, beyond, area_weighted, n_s,
                    consistency)
     if (results_dir / "strain.h5").is_file():
-        res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
+        try:
+            res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)
+        except StageError as exc:  # no truth/rig.json (an older simulation): the displacement figures stand
+            res["strain"] = {"error": str(exc)}
     return res
 
 
