@@ -97,10 +97,14 @@ def _evaluate_cli(args) -> int:
     for msg in res["consistency_flags"]:
         print(f"  flag: {msg}")
     strain = res.get("strain")
-    if isinstance(strain, dict):
-        for k, v in strain.items():
-            if isinstance(v, (int, float)):
-                print(f"strain.{k:<19} {v:.3f}")
+    if isinstance(strain, dict) and "last_state" in strain:
+        for key in ("last_state", "last_state_away_from_creases"):
+            row = strain.get(key)
+            if not row:
+                continue
+            print(f"strain.{key}: max {row['rms_max_err_ue']:.1f} ue ({row['max_err_pct_of_rms_true']:.1f} % of "
+                  f"{row['rms_true_max_ue']:.1f}), min {row['rms_min_err_ue']:.1f} ue, direction "
+                  f"{row['rms_direction_err_3sigma_deg']:.1f} deg, pass {row['pass']}")
     return 0
 
 

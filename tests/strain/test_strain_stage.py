@@ -151,11 +151,9 @@ def test_errors(tmp_path):
 
 
 def test_cli_registers():
-    import argparse
+    from espi3d.cli import build_parser
+    from espi3d.options import from_args
 
-    from espi3d.strain.cli import register
-
-    ap = argparse.ArgumentParser()
-    register(ap.add_subparsers())
-    a = ap.parse_args(["strain", "EXP", "--gauge-mm", "0.7", "--json", "--overwrite"])
-    assert a.gauge_mm == 0.7 and a.json and a.overwrite and a.out is None and callable(a.func)
+    a = build_parser().parse_args(["strain", "EXP", "--gauge-mm", "0.7", "--json", "--overwrite"])
+    assert from_args(StrainConfig, a).gauge_mm == 0.7 and a.json and a.overwrite and a.out is None
+    assert callable(a.func)

@@ -2,33 +2,27 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
+
+from ..options import add_arguments, from_args
+from .stage import StrainConfig
 
 
 def _strain_cli(args) -> int:
     import h5py
 
     from ..experiment import load_experiment
-    from .stage import StrainConfig, run_strain
+    from .stage import run_strain
 
+    from ..progress import Progress
+
+    cfg = from_args(StrainConfig, args)
     exp = load_experiment(args.experiment, results_dir=args.out)
-    cfg = StrainConfig()
-    changes = {}
-    if args.gauge_mm is not None:
-        changes["gauge_mm"] = args.gauge_mm
-    if args.remove_rigid_body:
-        changes["remove_rigid_body"] = True
-    try:
-        cfg = dataclasses.replace(cfg, **changes)
-    except ValueError as exc:
-        from ..errors import Espi3dError
-
-        raise Espi3dError(f"strain options: {exc}") from None
-    path = run_strain(exp, Path(exp.results_dir), cfg, overwrite=args.overwrite)
+    with Progress(quiet=args.quiet) as prog:
+        path = run_strain(exp, Path(exp.results_dir), cfg, overwrite=args.overwrite, progress=prog.stage("strain"))
     with h5py.File(path, "r") as f:
         n_gauge = f["n_gauge"][...]
         last = f["principal"][-1]
@@ -49,6 +43,9 @@ def _strain_cli(args) -> int:
         }
     if args.json:
         print(json.dumps(summary, indent=1))
+        return 0
+    if args.quiet:
+        print(path)
         return 0
     print(f"{path}: strain at {summary['n_vertices_with_strain']} of {summary['n_vertices']} vertices "
           f"(gauge {summary['gauge_mm']:g} mm, {summary['mean_gauge_points']:.0f} points per gauge)")
@@ -71,16 +68,7 @@ def register(subparsers, common=None) -> None:
     p.add_argument("experiment", type=Path, help="the experiment folder")
     p.add_argument("--out", type=Path, default=None,
                    help="results folder holding displacement.h5 (default EXPERIMENT/results)")
-    p.add_argument("--gauge-mm", type=float, default=None,
-                   help="gauge radius in the tangent plane, mm (default %g)" % _default_gauge())
-    p.add_argument("--remove-rigid-body", action="store_true",
-                   help="remove each state's rigid-body motion first (strain does not change)")
     p.add_argument("--overwrite", action="store_true", help="recompute even if a complete strain.h5 exists")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    add_arguments(p, StrainConfig)
     p.set_defaults(func=_strain_cli)
-
-
-def _default_gauge() -> float:
-    from .stage import StrainConfig
-
-    return StrainConfig().gauge_mm
