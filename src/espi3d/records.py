@@ -219,7 +219,7 @@ def recorded(stage: str, *, inputs, outputs):
                 res = fn(exp, results, config, **kw)
                 files = {k: v for k, v in kw.items() if k not in ("overwrite", "progress")}
                 write_record(results, stage, to_mapping(config), inputs=inputs(exp, results, **files),
-                             outputs=outputs(exp, results, **files), experiment_root=exp.root,
+                             outputs=outputs(exp, results, **files), experiment_root=getattr(exp, "root", None),
                              seconds=time.perf_counter() - t0, started_by=_started_by.get())
             return res
 

@@ -169,98 +169,119 @@ def run_strain(
     src = results_dir / "displacement.h5"
     out_path = results_dir / "strain.h5"
     report = progress or (lambda frac, msg: None)
+    with _open_displacement(src, h5py) as fin:
+        pts = fin["points_mm"][...].astype(np.float64)
+        n_p = len(pts)
+        if out_path.exists() and not overwrite and _is_complete(out_path, config, n_p):
+            log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
+            return out_path
+        du, dsg = fin["u_nm"], fin["sigma_nm"]
+        n_s = du.shape[0]
+        if du.shape != (n_s, n_p, 3) or dsg.shape != du.shape:
+            raise StageError(f"u_nm {du.shape} / sigma_nm {dsg.shape} do not match {n_p} vertices", src)
+        cs = int(max(1, min(n_s, config.chunk_mb * 1e6 // (n_p * 3 * 4 * 2))))
+        report(0.0, "strain: coverage of the states")
+        finite_all, finite_any = _measured_vertices(du, fin["tuple_size"][...] if "tuple_size" in fin else None, cs)
+        report(0.05, "strain: gauge operator")
+        op = _gauge_operator(pts, fin["normals"][...].astype(np.float64), finite_all, finite_any, config)
+        areas = fin["vertex_area_mm2"][...] if "vertex_area_mm2" in fin else None
+        weights = None if areas is None else np.where(finite_all, areas, 0)
+        with atomic_path(out_path, suffix=".h5") as tmp:
+            with h5py.File(tmp, "w") as out:
+                _write_strain(out, fin, op, pts, weights, config, cs, report)
+                out.attrs["source"] = str(src)
+                out.attrs["complete"] = 1
+    report(1.0, "strain done")
+    return out_path
+
+
+def _open_displacement(src: Path, h5py):
+    """``displacement.h5`` opened and checked (one-line errors naming it)."""
     if not src.is_file():
         raise StageError("no displacement.h5 (run espi3d displacement first)", src)
     try:
         fin = h5py.File(src, "r")
     except OSError as exc:
         raise StageError(f"cannot read ({exc})", src) from None
-    with fin:
-        missing = [k for k in ("points_mm", "normals", "u_nm", "sigma_nm", "time_s", "iop_mmhg") if k not in fin]
-        if missing:
-            raise StageError(f"missing dataset(s) {', '.join(missing)}", src)
-        if int(fin.attrs.get("complete", 0)) != 1:
-            raise StageError("displacement.h5 is incomplete (attribute complete != 1); rerun the displacement stage",
-                             src)
-        pts = fin["points_mm"][...].astype(np.float64)
-        n_p = len(pts)
-        if out_path.exists() and not overwrite and _is_complete(out_path, config, n_p):
-            log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
-            return out_path
-        normals = fin["normals"][...].astype(np.float64)
-        du, dsg = fin["u_nm"], fin["sigma_nm"]
-        n_s = du.shape[0]
-        if du.shape != (n_s, n_p, 3) or dsg.shape != du.shape:
-            raise StageError(f"u_nm {du.shape} / sigma_nm {dsg.shape} do not match {n_p} vertices", src)
-        areas = fin["vertex_area_mm2"][...] if "vertex_area_mm2" in fin else None
-        tsize = fin["tuple_size"][...] if "tuple_size" in fin else None
-        cs = int(max(1, min(n_s, config.chunk_mb * 1e6 // (n_p * 3 * 4 * 2))))
+    missing = [k for k in ("points_mm", "normals", "u_nm", "sigma_nm", "time_s", "iop_mmhg") if k not in fin]
+    if missing:
+        fin.close()
+        raise StageError(f"missing dataset(s) {', '.join(missing)}", src)
+    if int(fin.attrs.get("complete", 0)) != 1:
+        fin.close()
+        raise StageError("displacement.h5 is incomplete (attribute complete != 1); rerun the displacement stage", src)
+    return fin
 
-        report(0.0, "strain: coverage of the states")
-        finite_all = np.ones(n_p, dtype=bool)
-        finite_any = np.zeros(n_p, dtype=bool)
-        for s0 in range(0, n_s, cs):
-            fu = np.isfinite(du[s0:s0 + cs]).all(axis=2)
-            finite_all &= fu.all(axis=0)
-            finite_any |= fu.any(axis=0)
-        if tsize is not None:
-            finite_all &= tsize >= 3
-            finite_any &= tsize >= 3
-        intermittent = int(finite_any.sum() - finite_all.sum())
-        if finite_any.any() and intermittent > 0.2 * finite_any.sum():
-            log.warning("%d of %d measured vertices lack a displacement in some state and are left out of every "
-                        "gauge", intermittent, int(finite_any.sum()))
-        report(0.05, "strain: gauge operator")
-        op = build_gauge_operator(
-            pts, normals, config.gauge_mm, support_mask=finite_all, centre_mask=finite_any,
-            target_points=config.target_points, min_points=config.min_points,
-            max_normal_angle_deg=config.max_normal_angle_deg, min_isotropy=config.min_isotropy,
-            height_term=config.height_term, workers=config.workers,
-        )
-        if op.truncated:
-            log.info("%d gauges held more than the queried support points (their nearest ones were used)",
-                     op.truncated)
-        log.info("strain: %d of %d vertices with a gauge fit (gauge %.3g mm, %d support points, %.1f per gauge)",
-                 int(op.valid.sum()), n_p, config.gauge_mm, len(op.support),
-                 float(op.n_gauge[op.valid].mean()) if op.valid.any() else 0.0)
-        chunks_n = int(min(n_p, 65536))
-        with atomic_path(out_path, suffix=".h5") as tmp:
-            with h5py.File(tmp, "w") as out:
-                comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
-                out.create_dataset("basis", data=op.basis.astype(np.float32), **comp)
-                out.create_dataset("n_gauge", data=op.n_gauge.astype(np.int32), **comp)
-                out["time_s"] = fin["time_s"][...].astype(np.float64)
-                out["iop_mmhg"] = fin["iop_mmhg"][...].astype(np.float64)
-                dsets = {}
-                for name, tail in (("E", (3,)), ("E_sigma", (3,)), ("principal", (2,)), ("principal_sigma", (2,)),
-                                   ("direction_max", (3,)), ("area_change", ()), ("equivalent", ()),
-                                   ("max_shear", ())):
-                    dsets[name] = out.create_dataset(name, (n_s, n_p) + tail, np.float32,
-                                                     chunks=(1, chunks_n) + tail, fillvalue=np.nan, **comp)
-                rigid = []
-                for s0 in range(0, n_s, cs):
-                    s1 = min(s0 + cs, n_s)
-                    u = du[s0:s1].astype(np.float64)
-                    sg = dsg[s0:s1].astype(np.float64)
-                    for b in range(s1 - s0):
-                        ub = u[b]
-                        if config.remove_rigid_body:
-                            ub, R, t = remove_rigid_body(pts, ub, None if areas is None else np.where(finite_all, areas, 0))
-                            rigid.append({"state": s0 + b, "rotation": R.tolist(), "translation_nm": t.tolist()})
-                        res = gauge_strain(op, ub, sg[b])
-                        for name, ds in dsets.items():
-                            ds[s0 + b] = res[name].astype(np.float32)
-                    report(0.1 + 0.9 * s1 / n_s, f"strain: state {s1}/{n_s}")
-                out.attrs["gauge_mm"] = float(config.gauge_mm)
-                out.attrs["rigid_body_removed"] = int(config.remove_rigid_body)
-                if rigid:
-                    out.attrs["rigid_body_json"] = json.dumps(rigid)
-                out.attrs["units_json"] = json.dumps(STRAIN_UNITS)
-                out.attrs["config_json"] = json.dumps(_result_config(config))
-                out.attrs["support_spacing_mm"] = float(op.support_spacing_mm)
-                out.attrs["n_support"] = int(len(op.support))
-                out.attrs["source"] = str(src)
-                out.attrs["version"] = __version__
-                out.attrs["complete"] = 1
-    report(1.0, "strain done")
-    return out_path
+
+def _measured_vertices(du, tsize, cs: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) masks: a displacement in every state (the gauges' support) and in some state (their centres)."""
+    n_s, n_p = du.shape[:2]
+    finite_all = np.ones(n_p, dtype=bool)
+    finite_any = np.zeros(n_p, dtype=bool)
+    for s0 in range(0, n_s, cs):
+        fu = np.isfinite(du[s0:s0 + cs]).all(axis=2)
+        finite_all &= fu.all(axis=0)
+        finite_any |= fu.any(axis=0)
+    if tsize is not None:
+        finite_all &= tsize >= 3
+        finite_any &= tsize >= 3
+    intermittent = int(finite_any.sum() - finite_all.sum())
+    if finite_any.any() and intermittent > 0.2 * finite_any.sum():
+        log.warning("%d of %d measured vertices lack a displacement in some state and are left out of every "
+                    "gauge", intermittent, int(finite_any.sum()))
+    return finite_all, finite_any
+
+
+def _gauge_operator(pts, normals, finite_all, finite_any, config: StrainConfig):
+    op = build_gauge_operator(
+        pts, normals, config.gauge_mm, support_mask=finite_all, centre_mask=finite_any,
+        target_points=config.target_points, min_points=config.min_points,
+        max_normal_angle_deg=config.max_normal_angle_deg, min_isotropy=config.min_isotropy,
+        height_term=config.height_term, workers=config.workers,
+    )
+    if op.truncated:
+        log.info("%d gauges held more than the queried support points (their nearest ones were used)", op.truncated)
+    log.info("strain: %d of %d vertices with a gauge fit (gauge %.3g mm, %d support points, %.1f per gauge)",
+             int(op.valid.sum()), len(pts), config.gauge_mm, len(op.support),
+             float(op.n_gauge[op.valid].mean()) if op.valid.any() else 0.0)
+    return op
+
+
+def _write_strain(out, fin, op, pts, weights, config: StrainConfig, cs: int, report) -> None:
+    """Every state's gauge strain into the open ``strain.h5``, by chunks of states."""
+    du, dsg = fin["u_nm"], fin["sigma_nm"]
+    n_s, n_p = du.shape[:2]
+    chunks_n = int(min(n_p, 65536))
+    comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+    out.create_dataset("basis", data=op.basis.astype(np.float32), **comp)
+    out.create_dataset("n_gauge", data=op.n_gauge.astype(np.int32), **comp)
+    out["time_s"] = fin["time_s"][...].astype(np.float64)
+    out["iop_mmhg"] = fin["iop_mmhg"][...].astype(np.float64)
+    dsets = {}
+    for name, tail in (("E", (3,)), ("E_sigma", (3,)), ("principal", (2,)), ("principal_sigma", (2,)),
+                       ("direction_max", (3,)), ("area_change", ()), ("equivalent", ()), ("max_shear", ())):
+        dsets[name] = out.create_dataset(name, (n_s, n_p) + tail, np.float32, chunks=(1, chunks_n) + tail,
+                                         fillvalue=np.nan, **comp)
+    rigid = []
+    for s0 in range(0, n_s, cs):
+        s1 = min(s0 + cs, n_s)
+        u = du[s0:s1].astype(np.float64)
+        sg = dsg[s0:s1].astype(np.float64)
+        for b in range(s1 - s0):
+            ub = u[b]
+            if config.remove_rigid_body:
+                ub, R, t = remove_rigid_body(pts, ub, weights)
+                rigid.append({"state": s0 + b, "rotation": R.tolist(), "translation_nm": t.tolist()})
+            res = gauge_strain(op, ub, sg[b])
+            for name, ds in dsets.items():
+                ds[s0 + b] = res[name].astype(np.float32)
+        report(0.1 + 0.9 * s1 / n_s, f"strain: state {s1}/{n_s}")
+    out.attrs["gauge_mm"] = float(config.gauge_mm)
+    out.attrs["rigid_body_removed"] = int(config.remove_rigid_body)
+    if rigid:
+        out.attrs["rigid_body_json"] = json.dumps(rigid)
+    out.attrs["units_json"] = json.dumps(STRAIN_UNITS)
+    out.attrs["config_json"] = json.dumps(_result_config(config))
+    out.attrs["support_spacing_mm"] = float(op.support_spacing_mm)
+    out.attrs["n_support"] = int(len(op.support))
+    out.attrs["version"] = __version__
