@@ -420,8 +420,45 @@ def build_gauge_operator(
     sup_all = np.flatnonzero(np.ones(N, bool) if support_mask is None else np.asarray(support_mask, bool))
     cen = np.flatnonzero(np.ones(N, bool) if centre_mask is None else np.asarray(centre_mask, bool))
     r = float(gauge_mm)
-    # support subsample: start from the voxel size whose density gives target_points per gauge
-    # disc and correct it once by the measured count
+    spacing, support = _support_subsample(P, sup_all, cen, r, target_points, workers)
+    kq = int(min(max(2 * target_points, 2 * min_points), max(len(support), 1)))
+    fit = dict(r=r, kq=kq, cos_max=math.cos(math.radians(max_normal_angle_deg)), min_points=min_points,
+               min_isotropy=min_isotropy, height_term=height_term, fit_normal=fit_normal,
+               plane_fraction=plane_fraction, workers=workers)
+    parts = []
+    n_gauge = np.zeros(N, dtype=np.int32)
+    valid = np.zeros(N, dtype=bool)
+    truncated = 0
+    if len(support) >= min_points:
+        tree = cKDTree(P[support])
+        Ps, Ns = P[support], nrm[support]
+        pw = np.ones(len(support)) if point_weights is None else np.asarray(point_weights, np.float64)[support]
+        if not np.all(np.isfinite(pw) & (pw >= 0)):
+            raise ValueError("point_weights must be finite and >= 0")
+        for b0 in range(0, len(cen), block):
+            ci = cen[b0:b0 + block]
+            rows_b, cols_b, v1_b, v2_b, centres, counts, trunc = _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, **fit)
+            parts.append((rows_b, cols_b, v1_b, v2_b))
+            n_gauge[centres] = counts
+            valid[centres] = True
+            truncated += trunc
+    cols_a, indptr, d1, d2 = _csr_arrays(parts, N)
+    # the five matrices share one sparsity pattern (same index arrays, no copies)
+    shape = (N, max(len(support), 1))
+    L1, L2, P11, P22, P12 = (csr_matrix((d, cols_a, indptr), shape=shape, copy=False)
+                             for d in (d1, d2, d1 * d1, d2 * d2, d1 * d2))
+    return GaugeOperator(L1=L1, L2=L2, P11=P11, P22=P22, P12=P12, support=support, basis=basis, valid=valid, n_gauge=n_gauge,
+                         gauge_mm=r, support_spacing_mm=float(spacing), truncated=truncated)
+
+
+def _support_subsample(P, sup_all, cen, r: float, target_points: int, workers: int):
+    """(voxel size, support indices): a mesh denser than ``target_points`` per gauge disc is thinned.
+
+    The voxel size starts from the density that gives ``target_points`` and is corrected twice by
+    the count measured at 500 probe centres.
+    """
+    from scipy.spatial import cKDTree
+
     spacing = 0.0
     support = sup_all
     if len(sup_all) and len(cen):
@@ -437,98 +474,87 @@ def build_gauge_operator(
                 support = _subsample(P, sup_all, spacing)
                 spacing *= math.sqrt(max(mean_count(support), 1.0) / target_points)
             support = _subsample(P, sup_all, spacing)
-    kq = int(min(max(2 * target_points, 2 * min_points), max(len(support), 1)))
-    cos_max = math.cos(math.radians(max_normal_angle_deg))
-    rows, cols, v1, v2 = [], [], [], []
-    n_gauge = np.zeros(N, dtype=np.int32)
-    valid = np.zeros(N, dtype=bool)
-    truncated = 0
-    if len(support) >= min_points:
-        tree = cKDTree(P[support])
-        Ps, Ns = P[support], nrm[support]
-        pw = np.ones(len(support)) if point_weights is None else np.asarray(point_weights, np.float64)[support]
-        if not np.all(np.isfinite(pw) & (pw >= 0)):
-            raise ValueError("point_weights must be finite and >= 0")
-        for b0 in range(0, len(cen), block):
-            ci = cen[b0:b0 + block]
-            dist, nb = tree.query(P[ci], k=kq, distance_upper_bound=r * 1.01, workers=workers)
-            if kq == 1:
-                dist, nb = dist[:, None], nb[:, None]
-            found = np.isfinite(dist)
-            truncated += int(np.sum(found[:, -1]))
-            nbc = np.where(found, nb, 0)
-            off = Ps[nbc] - P[ci][:, None, :]
-            n_mesh = nrm[ci]
-            # batched products of tiny matrices are slow in NumPy: the sums are written out
-            side = found & (_dot3(Ns[nbc], n_mesh[:, None, :]) >= cos_max)
-            wp = pw[nbc]
-            if fit_normal:
-                # the tangent plane at the gauge's scale: the weighted least-squares plane of the
-                # neighbours (a mesh's vertex normal is off by degrees, which would tilt the
-                # tangent coordinates and correlate the height term with them)
-                d2 = np.sum(off * off, axis=2) / (r * r * plane_fraction * plane_fraction)
-                w0 = np.where(side & (d2 < 1.0), (1.0 - d2) ** 2 * wp, 0.0)
-                sw0 = np.maximum(w0.sum(axis=1), 1e-300)
-                c0 = np.stack([np.sum(w0 * off[..., c], axis=1) for c in range(3)], axis=1) / sw0[:, None]
-                oc = off - c0[:, None, :]
-                cov3 = _gram(oc, w0)
-                _, vec = np.linalg.eigh(cov3)
-                n0 = vec[:, :, 0]
-                n0 *= np.where(np.sum(n0 * n_mesh, axis=1) < 0, -1.0, 1.0)[:, None]
-                n0 = np.where((side.sum(axis=1) >= 3)[:, None], n0, n_mesh)
-                bb = tangent_basis(n0)
-                basis[ci] = bb
-                e1, e2 = bb[:, 0], bb[:, 1]
-            else:
-                e1, e2, n0 = basis[ci, 0], basis[ci, 1], n_mesh
-            # tangent coordinates and height, in gauge radii
-            a1, a2, hh = (_dot3(off, v[:, None, :]) / r for v in (e1, e2, n0))
-            rho2 = a1 * a1 + a2 * a2
-            ok = side & (rho2 < 1.0) & (np.abs(hh) < 1.0) & (wp > 0)
-            w = np.where(ok, (1.0 - rho2) ** 2 * wp, 0.0)
-            X = np.stack([np.ones_like(a1), a1, a2, hh if height_term else np.zeros_like(a1)], axis=2)
-            M = _gram(X, w)
-            cnt = ok.sum(axis=1)
-            # tangent second moments about the weighted centroid: a strip gauge is rejected
-            sw = np.maximum(M[:, 0, 0], 1e-300)
-            mu = M[:, 0, 1:3] / sw[:, None]
-            S = M[:, 1:3, 1:3] / sw[:, None, None] - np.einsum("bi,bj->bij", mu, mu)
-            ev = np.linalg.eigvalsh(S)
-            good = (cnt >= min_points) & (ev[:, 1] > 0) & (ev[:, 0] >= min_isotropy * np.maximum(ev[:, 1], 1e-300))
-            # a vanishing height column (a plane) must not make M singular; the ridge is far
-            # below the column's weight on any curved surface (h/r ~ r/2R ~ 1e-2)
-            M[:, 3, 3] += 1e-14 * sw + (0.0 if height_term else 1.0)
-            M[~good] = np.eye(4)
-            Minv = np.linalg.inv(M)
-            # d/da_k rows of (X^T W X)^-1 X^T W, back to 1/mm (the columns were scaled by 1/r)
-            Lk = np.stack([sum(Minv[:, i, j, None] * X[..., j] for j in range(4)) * w for i in (1, 2)], axis=1) / r
-            good_rows = np.flatnonzero(good)
-            okg = ok[good_rows]
-            rr, kk = np.nonzero(okg)
-            rows.append(ci[good_rows][rr])
-            cols.append(nb[good_rows][rr, kk])
-            v1.append(Lk[good_rows, 0][rr, kk])
-            v2.append(Lk[good_rows, 1][rr, kk])
-            n_gauge[ci[good_rows]] = cnt[good_rows]
-            valid[ci[good_rows]] = True
-    if rows:
-        rows_a = np.concatenate(rows)
-        cols_a = np.concatenate(cols).astype(np.int32)
-        order = np.argsort(rows_a, kind="stable")
-        rows_a, cols_a = rows_a[order], cols_a[order]
-        indptr = np.zeros(N + 1, dtype=np.int64)
-        np.add.at(indptr, rows_a + 1, 1)
-        indptr = np.cumsum(indptr)
-        d1, d2 = np.concatenate(v1)[order], np.concatenate(v2)[order]
+    return spacing, support
+
+
+def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r, kq, cos_max, min_points, min_isotropy, height_term,
+               fit_normal, plane_fraction, workers):
+    """The gauge fits of the centres ``ci``: the operator's entries, the fitted centres and counts.
+
+    ``Ps``, ``Ns``: the support points and their normals. Writes each fitted gauge's tangent basis
+    into ``basis`` (when ``fit_normal``).
+    """
+    dist, nb = tree.query(P[ci], k=kq, distance_upper_bound=r * 1.01, workers=workers)
+    if kq == 1:
+        dist, nb = dist[:, None], nb[:, None]
+    found = np.isfinite(dist)
+    truncated = int(np.sum(found[:, -1]))
+    nbc = np.where(found, nb, 0)
+    off = Ps[nbc] - P[ci][:, None, :]
+    n_mesh = nrm[ci]
+    # batched products of tiny matrices are slow in NumPy: the sums are written out
+    side = found & (_dot3(Ns[nbc], n_mesh[:, None, :]) >= cos_max)
+    wp = pw[nbc]
+    if fit_normal:
+        # the tangent plane at the gauge's scale: the weighted least-squares plane of the
+        # neighbours (a mesh's vertex normal is off by degrees, which would tilt the
+        # tangent coordinates and correlate the height term with them)
+        d2 = np.sum(off * off, axis=2) / (r * r * plane_fraction * plane_fraction)
+        w0 = np.where(side & (d2 < 1.0), (1.0 - d2) ** 2 * wp, 0.0)
+        sw0 = np.maximum(w0.sum(axis=1), 1e-300)
+        c0 = np.stack([np.sum(w0 * off[..., c], axis=1) for c in range(3)], axis=1) / sw0[:, None]
+        oc = off - c0[:, None, :]
+        cov3 = _gram(oc, w0)
+        _, vec = np.linalg.eigh(cov3)
+        n0 = vec[:, :, 0]
+        n0 *= np.where(np.sum(n0 * n_mesh, axis=1) < 0, -1.0, 1.0)[:, None]
+        n0 = np.where((side.sum(axis=1) >= 3)[:, None], n0, n_mesh)
+        bb = tangent_basis(n0)
+        basis[ci] = bb
+        e1, e2 = bb[:, 0], bb[:, 1]
     else:
-        cols_a, indptr = np.zeros(0, np.int32), np.zeros(N + 1, np.int64)
-        d1 = d2 = np.zeros(0)
-    # the five matrices share one sparsity pattern (same index arrays, no copies)
-    shape = (N, max(len(support), 1))
-    L1, L2, P11, P22, P12 = (csr_matrix((d, cols_a, indptr), shape=shape, copy=False)
-                             for d in (d1, d2, d1 * d1, d2 * d2, d1 * d2))
-    return GaugeOperator(L1=L1, L2=L2, P11=P11, P22=P22, P12=P12, support=support, basis=basis, valid=valid, n_gauge=n_gauge,
-                         gauge_mm=r, support_spacing_mm=float(spacing), truncated=truncated)
+        e1, e2, n0 = basis[ci, 0], basis[ci, 1], n_mesh
+    # tangent coordinates and height, in gauge radii
+    a1, a2, hh = (_dot3(off, v[:, None, :]) / r for v in (e1, e2, n0))
+    rho2 = a1 * a1 + a2 * a2
+    ok = side & (rho2 < 1.0) & (np.abs(hh) < 1.0) & (wp > 0)
+    w = np.where(ok, (1.0 - rho2) ** 2 * wp, 0.0)
+    X = np.stack([np.ones_like(a1), a1, a2, hh if height_term else np.zeros_like(a1)], axis=2)
+    M = _gram(X, w)
+    cnt = ok.sum(axis=1)
+    # tangent second moments about the weighted centroid: a strip gauge is rejected
+    sw = np.maximum(M[:, 0, 0], 1e-300)
+    mu = M[:, 0, 1:3] / sw[:, None]
+    S = M[:, 1:3, 1:3] / sw[:, None, None] - np.einsum("bi,bj->bij", mu, mu)
+    ev = np.linalg.eigvalsh(S)
+    good = (cnt >= min_points) & (ev[:, 1] > 0) & (ev[:, 0] >= min_isotropy * np.maximum(ev[:, 1], 1e-300))
+    # a vanishing height column (a plane) must not make M singular; the ridge is far
+    # below the column's weight on any curved surface (h/r ~ r/2R ~ 1e-2)
+    M[:, 3, 3] += 1e-14 * sw + (0.0 if height_term else 1.0)
+    M[~good] = np.eye(4)
+    Minv = np.linalg.inv(M)
+    # d/da_k rows of (X^T W X)^-1 X^T W, back to 1/mm (the columns were scaled by 1/r)
+    Lk = np.stack([sum(Minv[:, i, j, None] * X[..., j] for j in range(4)) * w for i in (1, 2)], axis=1) / r
+    good_rows = np.flatnonzero(good)
+    rr, kk = np.nonzero(ok[good_rows])
+    return (ci[good_rows][rr], nb[good_rows][rr, kk], Lk[good_rows, 0][rr, kk], Lk[good_rows, 1][rr, kk],
+            ci[good_rows], cnt[good_rows], truncated)
+
+
+def _csr_arrays(parts, N: int):
+    """Column indices, row pointers and the two derivative rows' values of the operator, rows sorted."""
+    if not parts:
+        return np.zeros(0, np.int32), np.zeros(N + 1, np.int64), np.zeros(0), np.zeros(0)
+    rows_a = np.concatenate([p[0] for p in parts])
+    cols_a = np.concatenate([p[1] for p in parts]).astype(np.int32)
+    order = np.argsort(rows_a, kind="stable")
+    rows_a, cols_a = rows_a[order], cols_a[order]
+    indptr = np.zeros(N + 1, dtype=np.int64)
+    np.add.at(indptr, rows_a + 1, 1)
+    indptr = np.cumsum(indptr)
+    d1 = np.concatenate([p[2] for p in parts])[order]
+    d2 = np.concatenate([p[3] for p in parts])[order]
+    return cols_a, indptr, d1, d2
 
 
 def gauge_gradient(op: GaugeOperator, u_nm: np.ndarray) -> np.ndarray:
