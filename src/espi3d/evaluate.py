@@ -541,39 +541,6 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
     Gu, bt, _, _ = true_gradient(cfg, pts)
     wv = np.where(np.isfinite(areas) & (areas > 0), areas, 0.0)
 
-    def rms(x, m):
-        return _rms(x[m], wv[m]) if m.any() else float("nan")
-
-    def angle_deg(a, b):
-        return np.degrees(np.arccos(np.clip(np.abs(np.sum(a * b, axis=1)), 0.0, 1.0)))
-
-    def figures(s, m, err, ps, dsig, diff_t, ang, within, t):
-        m1 = m & (diff_t > dsig)
-        m3 = m & (diff_t > 3 * dsig)
-        a3 = ang[m3]
-        row = {
-            "state": s,
-            "vertices": int(m.sum()),
-            "rms_max_err_ue": 1e6 * rms(err[:, 0], m),
-            "rms_min_err_ue": 1e6 * rms(err[:, 1], m),
-            "rms_true_max_ue": 1e6 * rms(t["principal"][:, 0], m),
-            "rms_true_min_ue": 1e6 * rms(t["principal"][:, 1], m),
-            "median_principal_sigma_ue": [1e6 * float(np.median(ps[m, k])) if m.any() else float("nan")
-                                          for k in range(2)],
-            "rms_direction_err_deg": rms(ang, m1),
-            "direction_area_pct": float(100 * wv[m1].sum() / wv[m].sum()) if m.any() else float("nan"),
-            "rms_direction_err_3sigma_deg": rms(ang, m3),
-            "direction_p95_3sigma_deg": float(np.percentile(a3, 95)) if a3.size else float("nan"),
-            "direction_within_10deg_3sigma_pct": (float(100 * np.average(a3 <= 10.0, weights=wv[m3]))
-                                                 if a3.size else float("nan")),
-            "direction_area_3sigma_pct": float(100 * wv[m3].sum() / wv[m].sum()) if m.any() else float("nan"),
-            "principal_sigma_coverage_pct": (float(100 * np.average(within[m].mean(axis=1), weights=wv[m]))
-                                             if m.any() else float("nan")),
-        }
-        row["max_err_pct_of_rms_true"] = (100 * row["rms_max_err_ue"] / row["rms_true_max_ue"]
-                                          if row["rms_true_max_ue"] > 0 else float("nan"))
-        return row, m1, m3
-
     # running weighted sums over the deformed states (the pooled arrays would be S x N)
     acc = dict.fromkeys(("emax", "emin", "tmax", "w", "ang1", "w1", "ang3", "w3", "cov"), 0.0)
     states, away = [], {}
@@ -588,45 +555,16 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
             raise StageError(f"truth has {len(iop)} states, strain.h5 {n_s}", spath)
         g = load_factor(cfg, iop)
         for s in range(1, n_s):
-            res_t = strain_from_gradient(g[s] * Gu, bt)
-            tE = tensor_to_basis(tensor_from_basis(res_t["E"], bt), basis)
-            t = strain_from_components(tE, basis)
-            pm = f["principal"][s].astype(np.float64)
-            ps = f["principal_sigma"][s].astype(np.float64)
-            dm = f["direction_max"][s].astype(np.float64)
-            m = near & np.isfinite(pm).all(axis=1) & (wv > 0)
-            err = pm - t["principal"]
-            dsig = np.hypot(ps[:, 0], ps[:, 1])
-            diff_t = t["principal"][:, 0] - t["principal"][:, 1]
-            ang = angle_deg(dm, t["direction_max"])
-            within = (np.abs(err) <= ps).astype(np.float64)
-            row, m1, m3 = figures(s, m, err, ps, dsig, diff_t, ang, within, t)
+            t = strain_from_components(tensor_to_basis(tensor_from_basis(strain_from_gradient(g[s] * Gu, bt)["E"], bt),
+                                                       basis), basis)
+            arrays = _strain_errors(f, s, t, near, wv)
+            row, m1, m3 = _strain_figures(s, *arrays, t, wv)
             if s == n_s - 1:
-                away = figures(s, m & ~creased, err, ps, dsig, diff_t, ang, within, t)[0]
+                away = _strain_figures(s, arrays[0] & ~creased, *arrays[1:], t, wv)[0]
             states.append(row)
-            acc["w"] += wv[m].sum()
-            acc["emax"] += np.sum(wv[m] * err[m, 0] ** 2)
-            acc["emin"] += np.sum(wv[m] * err[m, 1] ** 2)
-            acc["tmax"] += np.sum(wv[m] * t["principal"][m, 0] ** 2)
-            acc["cov"] += np.sum(wv[m] * within[m].mean(axis=1))
-            acc["w1"] += wv[m1].sum()
-            acc["ang1"] += np.sum(wv[m1] * ang[m1] ** 2)
-            acc["w3"] += wv[m3].sum()
-            acc["ang3"] += np.sum(wv[m3] * ang[m3] ** 2)
+            _accumulate(acc, arrays[0], m1, m3, arrays[1], arrays[5], arrays[6], t, wv)
 
-    def pooled(key, wkey, scale=1.0):
-        return float(scale * np.sqrt(acc[key] / acc[wkey])) if acc[wkey] > 0 else float("nan")
-
-    overall = {
-        "rms_max_err_ue": pooled("emax", "w", 1e6),
-        "rms_min_err_ue": pooled("emin", "w", 1e6),
-        "rms_true_max_ue": pooled("tmax", "w", 1e6),
-        "rms_direction_err_deg": pooled("ang1", "w1"),
-        "rms_direction_err_3sigma_deg": pooled("ang3", "w3"),
-        "principal_sigma_coverage_pct": float(100 * acc["cov"] / acc["w"]) if acc["w"] > 0 else float("nan"),
-    }
-    overall["max_err_pct_of_rms_true"] = (100 * overall["rms_max_err_ue"] / overall["rms_true_max_ue"]
-                                          if overall["rms_true_max_ue"] > 0 else float("nan"))
+    overall = _strain_overall(acc)
     last = dict(states[-1]) if states else {}
     for row in (last, away):
         if row:
@@ -644,3 +582,84 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
         "crease_area_pct": float(100 * wv[near & creased].sum() / wv[near].sum()) if wv[near].sum() > 0 else None,
         "last_state_away_from_creases": away,
     }
+
+
+def _angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.abs(np.sum(a * b, axis=1)), 0.0, 1.0)))
+
+
+def _strain_errors(f, s: int, t: dict, near, wv):
+    """One state's measured-minus-true principal strains and what the figures select them by."""
+    pm = f["principal"][s].astype(np.float64)
+    ps = f["principal_sigma"][s].astype(np.float64)
+    dm = f["direction_max"][s].astype(np.float64)
+    m = near & np.isfinite(pm).all(axis=1) & (wv > 0)
+    err = pm - t["principal"]
+    dsig = np.hypot(ps[:, 0], ps[:, 1])
+    diff_t = t["principal"][:, 0] - t["principal"][:, 1]
+    ang = _angle_deg(dm, t["direction_max"])
+    within = (np.abs(err) <= ps).astype(np.float64)
+    return m, err, ps, dsig, diff_t, ang, within
+
+
+def _strain_figures(s, m, err, ps, dsig, diff_t, ang, within, t, wv):
+    """The figures of one state over the vertices ``m``; also the 1- and 3-sigma direction masks."""
+    def rms(x, mm):
+        return _rms(x[mm], wv[mm]) if mm.any() else float("nan")
+
+    m1 = m & (diff_t > dsig)
+    m3 = m & (diff_t > 3 * dsig)
+    a3 = ang[m3]
+    row = {
+        "state": s,
+        "vertices": int(m.sum()),
+        "rms_max_err_ue": 1e6 * rms(err[:, 0], m),
+        "rms_min_err_ue": 1e6 * rms(err[:, 1], m),
+        "rms_true_max_ue": 1e6 * rms(t["principal"][:, 0], m),
+        "rms_true_min_ue": 1e6 * rms(t["principal"][:, 1], m),
+        "median_principal_sigma_ue": [1e6 * float(np.median(ps[m, k])) if m.any() else float("nan")
+                                      for k in range(2)],
+        "rms_direction_err_deg": rms(ang, m1),
+        "direction_area_pct": float(100 * wv[m1].sum() / wv[m].sum()) if m.any() else float("nan"),
+        "rms_direction_err_3sigma_deg": rms(ang, m3),
+        "direction_p95_3sigma_deg": float(np.percentile(a3, 95)) if a3.size else float("nan"),
+        "direction_within_10deg_3sigma_pct": (float(100 * np.average(a3 <= 10.0, weights=wv[m3]))
+                                             if a3.size else float("nan")),
+        "direction_area_3sigma_pct": float(100 * wv[m3].sum() / wv[m].sum()) if m.any() else float("nan"),
+        "principal_sigma_coverage_pct": (float(100 * np.average(within[m].mean(axis=1), weights=wv[m]))
+                                         if m.any() else float("nan")),
+    }
+    row["max_err_pct_of_rms_true"] = (100 * row["rms_max_err_ue"] / row["rms_true_max_ue"]
+                                      if row["rms_true_max_ue"] > 0 else float("nan"))
+    return row, m1, m3
+
+
+def _accumulate(acc: dict, m, m1, m3, err, ang, within, t, wv) -> None:
+    """Running weighted sums over the deformed states (the pooled arrays would be S x N)."""
+    acc["w"] += wv[m].sum()
+    acc["emax"] += np.sum(wv[m] * err[m, 0] ** 2)
+    acc["emin"] += np.sum(wv[m] * err[m, 1] ** 2)
+    acc["tmax"] += np.sum(wv[m] * t["principal"][m, 0] ** 2)
+    acc["cov"] += np.sum(wv[m] * within[m].mean(axis=1))
+    acc["w1"] += wv[m1].sum()
+    acc["ang1"] += np.sum(wv[m1] * ang[m1] ** 2)
+    acc["w3"] += wv[m3].sum()
+    acc["ang3"] += np.sum(wv[m3] * ang[m3] ** 2)
+
+
+def _strain_overall(acc: dict) -> dict:
+    """The pooled figures over all deformed states."""
+    def pooled(key, wkey, scale=1.0):
+        return float(scale * np.sqrt(acc[key] / acc[wkey])) if acc[wkey] > 0 else float("nan")
+
+    overall = {
+        "rms_max_err_ue": pooled("emax", "w", 1e6),
+        "rms_min_err_ue": pooled("emin", "w", 1e6),
+        "rms_true_max_ue": pooled("tmax", "w", 1e6),
+        "rms_direction_err_deg": pooled("ang1", "w1"),
+        "rms_direction_err_3sigma_deg": pooled("ang3", "w3"),
+        "principal_sigma_coverage_pct": float(100 * acc["cov"] / acc["w"]) if acc["w"] > 0 else float("nan"),
+    }
+    overall["max_err_pct_of_rms_true"] = (100 * overall["rms_max_err_ue"] / overall["rms_true_max_ue"]
+                                          if overall["rms_true_max_ue"] > 0 else float("nan"))
+    return overall
