@@ -57,11 +57,11 @@ def test_temple_ring_defaults_beat_plain_colmap(temple_ring, tmp_path):
     base = plain_colmap(temple_ring, names, tmp_path / "plain")
     assert base.num_reg_images() == 47
     _, base_pct = _errors(base, truth)
-    # Camera centres, % of the ring radius (measured: espi3d 0.26-0.28, plain pycolmap 0.87).
+    # Camera centres, % of the ring radius (measured: espi3d 0.135, plain pycolmap 0.874).
     assert np.mean(pct) <= 0.5 * np.mean(base_pct)
-    assert np.mean(pct) <= 0.30
-    # Rotations: the refined principal point (true one 18 px off centre) leaves ~0.23 deg
-    # (measured 0.22-0.23; plain pycolmap 0.79).
+    assert np.mean(pct) <= 0.25
+    # Rotations: the principal point (true one 18 px off centre) refined in the final robust
+    # adjustment (measured mean 0.135 deg, max 0.39; plain pycolmap 0.79, max 1.11).
     assert np.mean(res["rotation_errors_deg"]) <= 0.3
 
 
