@@ -25,10 +25,11 @@ from .phase import cli as phase_cli
 from .report import cli as report_cli
 from .rig import cli as rig_cli
 from .shape import cli as shape_cli
+from .shape import reconstruct_cli
 from .strain import cli as strain_cli
 
 # In the order of the pipeline.
-COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, displacement_cli, strain_cli, export_cli, report_cli,
+COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, reconstruct_cli, displacement_cli, strain_cli, export_cli, report_cli,
                    pipeline_cli)
 
 

@@ -223,3 +223,25 @@ def test_sigterm_during_shape_is_one_line_without_a_native_stack_dump(tiny, tmp_
     assert rc == 143, (rc, err[-2000:])
     assert "terminated" in _one_line(err)
     assert _no_temporaries(out) == []
+
+
+@pytest.mark.slow
+def test_shape_killed_then_rerun_gives_the_same_bytes(tiny, tmp_path):
+    """The shape stage is repeatable (one COLMAP thread by default): a kill -9 and a rerun give the
+    same cameras, cloud and mesh as an uninterrupted run."""
+    ref = tmp_path / "ref"
+    assert espi3d("shape", tiny, "--out", ref, "-q").returncode == 0
+    out = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-m", "espi3d.cli", "shape", str(tiny), "--out", str(out), "-q"],
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(out.glob(".shape.*")):
+        time.sleep(0.05)
+    time.sleep(3.0)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=60)
+    r = espi3d("shape", tiny, "--out", out, "-q")
+    assert r.returncode == 0, r.stderr[-2000:]
+    for f in ("cameras.json", "shape/mesh.ply", "shape/points.ply"):
+        assert (ref / f).read_bytes() == (out / f).read_bytes(), f
+    assert _no_temporaries(out) == []

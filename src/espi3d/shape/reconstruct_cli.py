@@ -42,7 +42,7 @@ def register(subparsers, common) -> None:
         "The result is in COLMAP's frame unless a known distance between two camera centres is given.",
     )
     p.add_argument("images", type=Path, help="folder of images")
-    p.add_argument("--out", type=Path, help="output folder (default: IMAGES_reconstruction beside the folder)")
+    p.add_argument("--out", type=Path, help="results folder of the reconstruction (default: IMAGES_reconstruction beside the images)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     add_arguments(p, ReconstructConfig)

@@ -154,8 +154,11 @@ class SfmOptions:
     """Try relaxed thresholds, exhaustive matching and more features when mapping splits or leaves images out."""
     require_all: bool = True
     """Fail unless every image is registered (False: return the largest model and list the rest)."""
-    num_threads: int = -1
-    """Threads for COLMAP (-1: all cores)."""
+    num_threads: int = 1
+    """Threads for COLMAP. 1 (the default) gives bit-identical results for the same images and
+    options; -1 (all cores) is faster on a many-core machine, but COLMAP's multi-threaded mapper
+    is then not repeatable (docs/measurements.md: 17 runs on byte-identical inputs gave 13
+    different meshes, focal lengths 2.9 px apart)."""
     seed: int = 0
     """COLMAP's random seed, for repeatable runs."""
     min_num_matches: int = 15
