@@ -1,4 +1,4 @@
-"""A tiny simulated experiment shared by the pipeline tests (4 states, 4 table positions)."""
+"""A tiny simulated experiment shared by the pipeline tests (the small rig with 4 states)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,6 @@ def espi3d(*args, **kw):
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny") / "exp"
-    r = espi3d("simulate", "--small", "--states", "4", "--positions", "4", "--out", root, "-q")
+    r = espi3d("simulate", "--small", "--states", "4", "--out", root, "-q")
     assert r.returncode == 0, r.stderr[-2000:]
     return root

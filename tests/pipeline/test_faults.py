@@ -230,7 +230,8 @@ def test_shape_killed_then_rerun_gives_the_same_bytes(tiny, tmp_path):
     """The shape stage is repeatable (one COLMAP thread by default): a kill -9 and a rerun give the
     same cameras, cloud and mesh as an uninterrupted run."""
     ref = tmp_path / "ref"
-    assert espi3d("shape", tiny, "--out", ref, "-q").returncode == 0
+    r = espi3d("shape", tiny, "--out", ref, "-q")
+    assert r.returncode == 0, r.stderr[-2000:]
     out = tmp_path / "killed"
     p = subprocess.Popen([sys.executable, "-m", "espi3d.cli", "shape", str(tiny), "--out", str(out), "-q"],
                          stderr=subprocess.PIPE, text=True)
