@@ -334,7 +334,33 @@ def stereo_pair_points(
         return None
     if rect["swap"]:
         return None if _swapped else stereo_pair_points(right, left, sparse_points, options, True)
-    Rn, f, cx1, cx2, cy, size, B = (rect[k] for k in ("Rn", "f", "cx1", "cx2", "cy", "size", "baseline_mm"))
+    window = _disparity_window(rect, c1, c2, sparse_points, options)
+    if window is None:
+        log.info("pair %s-%s skipped: disparity range too wide", left.name, right.name)
+        return None
+    min_disp, num = window
+    im1, im2, valid1, cx1p, cx2p = _rectified_images(left, right, rect, min_disp, num, options)
+    disp, ok = _sgbm_disparity(im1, im2, valid1, min_disp, num, options)
+    rows, cols = np.nonzero(ok)
+    if rows.size == 0:
+        return None
+    f, cy, B, Rn = rect["f"], rect["cy"], rect["baseline_mm"], rect["Rn"]
+    dv = disp[rows, cols].astype(np.float64)
+    # x1 - x2 = f B / Z + (cx1 - cx2)
+    Z = f * B / (dv - (cx1p - cx2p))
+    good = Z > 0
+    rows, cols, Z = rows[good], cols[good], Z[good]
+    Xr = np.stack([(cols - cx1p) * Z / f, (rows - cy) * Z / f, Z], axis=1)
+    Xw = Xr @ Rn + c1.center_mm
+    grey = im1[rows, cols].astype(np.float32)
+    view = c1.center_mm[None, :] - Xw
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    return Xw, grey, view.astype(np.float32)
+
+
+def _disparity_window(rect, c1, c2, sparse_points, options: DenseOptions) -> tuple[int, int] | None:
+    """(minimum disparity, number of disparities) of SGBM from the sparse points, or None (too wide)."""
+    Rn, f, cx1, cx2 = rect["Rn"], rect["f"], rect["cx1"], rect["cx2"]
     X1 = (sparse_points - c1.center_mm) @ Rn.T
     X2 = (sparse_points - c2.center_mm) @ Rn.T
     ok = (X1[:, 2] > 0) & (X2[:, 2] > 0)
@@ -343,8 +369,14 @@ def stereo_pair_points(
     min_disp = int(np.floor(lo - options.disparity_margin_px))
     num = int(np.ceil((hi - lo + 2 * options.disparity_margin_px) / 16.0)) * 16
     if num > options.max_disparities or num <= 0:
-        log.info("pair %s-%s skipped: disparity range %d..%d px", left.name, right.name, min_disp, min_disp + num)
         return None
+    return min_disp, num
+
+
+def _rectified_images(left: DenseView, right: DenseView, rect, min_disp: int, num: int, options: DenseOptions):
+    """The pair rectified (and padded on the left when SGBM's search would not fit); the left's valid pixels."""
+    c1, c2 = left.camera, right.camera
+    Rn, f, cx1, cx2, cy, size = (rect[k] for k in ("Rn", "f", "cx1", "cx2", "cy", "size"))
     P1 = np.array([[f, 0, cx1, 0], [0, f, cy, 0], [0, 0, 1, 0]], dtype=np.float64)
     P2 = np.array([[f, 0, cx2, 0], [0, f, cy, 0], [0, 0, 1, 0]], dtype=np.float64)
     R1 = Rn @ c1.rotation.T  # camera 1 frame -> rectified
@@ -354,16 +386,18 @@ def stereo_pair_points(
     im1 = cv2.remap(left.image, m1x, m1y, cv2.INTER_LINEAR, borderValue=0)
     im2 = cv2.remap(right.image, m2x, m2y, cv2.INTER_LINEAR, borderValue=0)
     valid1 = cv2.remap(np.full(left.image.shape, 255, np.uint8), m1x, m1y, cv2.INTER_NEAREST, borderValue=0) > 0
-    w = size[0]
-    if w - (min_disp + num) <= options.block_size // 2 + 1:
+    if size[0] - (min_disp + num) <= options.block_size // 2 + 1:
         # SGBM needs the search to fit in the image: pad on the left.
         pad = int(min_disp + num + options.block_size)
         im1 = cv2.copyMakeBorder(im1, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
         im2 = cv2.copyMakeBorder(im2, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
         valid1 = np.pad(valid1, ((0, 0), (pad, 0)))
-        cx1p, cx2p = cx1 + pad, cx2 + pad
-    else:
-        cx1p, cx2p = cx1, cx2
+        return im1, im2, valid1, cx1 + pad, cx2 + pad
+    return im1, im2, valid1, cx1, cx2
+
+
+def _sgbm_disparity(im1, im2, valid1, min_disp: int, num: int, options: DenseOptions):
+    """SGBM disparities (px) and the pixels kept: matched, off discontinuities, textured, on the stride."""
     bs = options.block_size
     sgbm = cv2.StereoSGBM_create(
         minDisparity=min_disp,
@@ -391,20 +425,7 @@ def stereo_pair_points(
         sub = np.zeros_like(ok)
         sub[:: options.stride, :: options.stride] = True
         ok &= sub
-    rows, cols = np.nonzero(ok)
-    if rows.size == 0:
-        return None
-    dv = disp[rows, cols].astype(np.float64)
-    # x1 - x2 = f B / Z + (cx1 - cx2)
-    Z = f * B / (dv - (cx1p - cx2p))
-    good = Z > 0
-    rows, cols, Z = rows[good], cols[good], Z[good]
-    Xr = np.stack([(cols - cx1p) * Z / f, (rows - cy) * Z / f, Z], axis=1)
-    Xw = Xr @ Rn + c1.center_mm
-    grey = im1[rows, cols].astype(np.float32)
-    view = c1.center_mm[None, :] - Xw
-    view /= np.linalg.norm(view, axis=1, keepdims=True)
-    return Xw, grey, view.astype(np.float32)
+    return disp, ok
 
 
 class VoxelFusion:
