@@ -75,8 +75,14 @@ def test_shape_end_to_end_small_ball(small_ball, tmp_path):
     assert (out / "colmap" / "cameras.bin").exists()
     cams = load_cameras(tmp_path / "results" / "cameras.json")
     assert sorted(cams) == exp.camera_names
+    # The same options and images again: current, kept as it is; other options: refused unless overwrite.
+    made = (out / "mesh.ply").stat().st_mtime_ns
+    assert run_shape(exp, tmp_path / "results", cfg) == out
+    assert (out / "mesh.ply").stat().st_mtime_ns == made
+    import dataclasses
+
     with pytest.raises(StageError, match="exist"):
-        run_shape(exp, tmp_path / "results", cfg)
+        run_shape(exp, tmp_path / "results", dataclasses.replace(cfg, plate_margin_mm=0.6))
     r = validate_experiment(small_ball, tmp_path / "results")
     assert r["registered_images"] == r["total_images"] == 32
     # Small rig (0.16 mm pixels, 45 deg table steps): measured 0.09 px, 0.6 mm, 82 um.
