@@ -83,8 +83,11 @@ def _evaluate_cli(args) -> int:
     from .evaluate import evaluate
     from .experiment import load_experiment
 
+    from .progress import Progress
+
     exp = load_experiment(args.experiment, results_dir=args.out)
-    res = evaluate(exp, exp.results_dir)
+    with Progress(quiet=args.quiet) as prog:
+        res = evaluate(exp, exp.results_dir, progress=prog.stage("evaluate"))
     if args.json:
         print(json.dumps(res, indent=1))
         return 0

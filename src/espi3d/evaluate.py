@@ -318,7 +318,8 @@ def _median_of_positive(values, n_states: int, n_comp: int = 3) -> list[float]:
     return out
 
 
-def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5) -> dict:
+def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5,
+             progress=None) -> dict:
     """Compare ``results/displacement.h5`` with the truth of a simulated experiment.
 
     The states are read one at a time, so the memory is a few per-vertex arrays whatever the
@@ -336,12 +337,15 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
     edge_tol : float, optional
         Vertices whose 8 nearest truth points are centred more than this many truth spacings
         away in the tangent plane are past the specimen's edge (clamp, plate) and left out too.
+    progress : callable, optional
+        ``progress(fraction, message)`` after each state.
 
     Returns
     -------
     dict
         The figures defined in the module docstring (JSON-serialisable).
     """
+    report = progress or (lambda frac, msg: None)
     results_dir = Path(results_dir) if results_dir else Path(exp.results_dir)
     path = results_dir / "displacement.h5"
     if not path.is_file():
@@ -364,6 +368,7 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         for s in range(1, n_s):
             states.append(_state_figures(s, f["u_nm"][s].astype(np.float64), f["sigma_nm"][s].astype(np.float64),
                                          truth.state(s), truth.normals, near, wv, pooled))
+            report(0.6 * s / n_s, f"evaluate: state {s + 1}/{n_s}")
 
         cache: dict = {}
 
@@ -375,6 +380,7 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
             return sg[cache["ok"] & np.isfinite(sg)]
 
         median_sigma = _median_of_positive(sigma_values, n_s - 1)
+        report(0.8, "evaluate: strain" if (results_dir / "strain.h5").is_file() else "evaluate: done")
 
     res = _summary(path, truth, states, pooled, median_sigma, tsize, areas, near, beyond, area_weighted, n_s,
                    consistency)

@@ -14,7 +14,7 @@ from ..options import add_arguments, from_args
 
 
 def validate(specimen: str = "ball", *, small: bool = False, experiment: Path | None = None, config=None,
-             work: Path | None = None) -> dict:
+             work: Path | None = None, progress=None) -> dict:
     """Simulate (unless ``experiment``), reconstruct and compare with the truth (Table 1 and cameras)."""
     from ..experiment import load_experiment
     from ..shape import ShapeConfig, run_shape
@@ -26,11 +26,12 @@ def validate(specimen: str = "ball", *, small: bool = False, experiment: Path | 
         work = Path(work or tempfile.mkdtemp(prefix="espi3d-validate-"))
         experiment = work / f"{specimen}{'-small' if small else ''}"
         # The shape stage needs the multi-view images; two ESPI states keep the simulation short.
-        simulate(experiment, RigConfig.preset(specimen, small=small, states=2), force=True)
+        simulate(experiment, RigConfig.preset(specimen, small=small, states=2), force=True,
+                 progress=(lambda f, m: progress(0.25 * f, m)) if progress else None)
     exp = load_experiment(experiment)
     cfg = config or ShapeConfig()
     results = Path(tempfile.mkdtemp(prefix="results-", dir=work)) if work else exp.results_dir
-    run_shape(exp, results, cfg, overwrite=True)
+    run_shape(exp, results, cfg, overwrite=True, progress=(lambda f, m: progress(0.25 + 0.75 * f, m)) if progress else None)
     out = validate_experiment(exp.root, results)
     out["marker_identity"] = (
         "layout match" if cfg.marker_nearest_first_camera is None
@@ -57,7 +58,11 @@ def _print(res: dict) -> None:
 def validate_cli(args) -> int:
     from ..shape import ShapeConfig
 
-    res = validate(args.specimen, small=args.small, experiment=args.experiment, config=from_args(ShapeConfig, args))
+    from ..progress import Progress
+
+    with Progress(quiet=args.quiet) as prog:
+        res = validate(args.specimen, small=args.small, experiment=args.experiment, config=from_args(ShapeConfig, args),
+                       progress=prog.stage("validate-shape"))
     if args.json:
         print(json.dumps(res, indent=2))
     else:
