@@ -276,11 +276,12 @@ def run(
     results = Path(out_dir) if out_dir is not None else Path(exp.results_dir)
     config = config or RunConfig()
     outcomes: list[StageOutcome] = []
+    defaults = RunConfig()  # run's own defaults: an option differing from them counts as asked for
     token = records._started_by.set("by espi3d run")
     try:
         with results_lock(results, "espi3d run"):
             for spec in stage_specs():
-                outcome = _run_stage(spec, exp, results, config, explicit, overwrite, progress)
+                outcome = _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progress)
                 outcomes.append(outcome)
                 if announce:
                     announce(outcome)
@@ -298,7 +299,7 @@ def run(
     return res
 
 
-def _run_stage(spec, exp, results, config, explicit, overwrite, progress) -> StageOutcome:
+def _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progress) -> StageOutcome:
     if spec.name == "shape" and config.shape_from == "truth":
         return StageOutcome("shape", "from truth", "cameras and mesh of truth/ (--shape-from truth)")
     runner, _ = spec.load()
@@ -307,7 +308,7 @@ def _run_stage(spec, exp, results, config, explicit, overwrite, progress) -> Sta
     ins = runner.stage_inputs(exp, results, **files)
     outs = runner.stage_outputs(exp, results, **files)
     chk = records.check(results, spec.name, to_mapping(cfg), inputs=ins, outputs=outs, experiment_root=exp.root)
-    asked = set(explicit[spec.name]) if explicit is not None and spec.name in explicit else _non_default_keys(cfg, getattr(RunConfig(), spec.name))
+    asked = set(explicit[spec.name]) if explicit is not None and spec.name in explicit else _non_default_keys(cfg, getattr(defaults, spec.name))
     action, reason = _decide(spec, chk, asked, overwrite)
     if action == "keep":
         if progress:

@@ -21,10 +21,9 @@ def _config(args):
     changes = {}
     for s in stage_specs():
         _, cls = s.load()
-        given = {k[len("cfg:") + len(s.name) + 1:] for k in vars(args) if k.startswith(f"cfg:{s.name}.")}
         sub = _Sub(args, s.name)
         changes[s.name] = from_args(cls, sub, base=getattr(cfg, s.name), source=f"--{s.name}.* flags")
-        named[s.name] = named[s.name] | given
+        named[s.name] = named[s.name] | {k[len("cfg:"):] for k in vars(sub)}
     import dataclasses
 
     cfg = dataclasses.replace(cfg, **changes)
