@@ -85,6 +85,7 @@ def unit_field(specimen: Specimen, points_mm: np.ndarray) -> np.ndarray:
     w = np.cos(0.5 * math.pi * xi) ** 2 * (1.0 + 0.2 * np.sin(math.pi * xi) * np.cos(phi - 0.5))
     v = 0.25 * np.sin(math.pi * xi)
     R = specimen.shell_radius_mm
+    U = v[:, None] * e_theta
     onh = specimen.features.get("onh")
     if onh is not None:
         ox, oy = onh["center_xy_mm"]
@@ -92,7 +93,13 @@ def unit_field(specimen: Specimen, points_mm: np.ndarray) -> np.ndarray:
         d = np.hypot(P[:, 0] - ox, P[:, 1] - oy)
         # The nerve head bulges out and its rim (peripapillary sclera) carries a sharp ring.
         w = w + 0.45 * np.exp(-((d / (1.1 * r0)) ** 2)) + 0.25 * np.exp(-(((d - r0) / 0.35) ** 2))
-        v = v + 0.15 * (d / r0) * np.exp(-((d / (1.3 * r0)) ** 2))
+        # ... and stretches the tissue radially from its centre. The direction is taken from the
+        # nerve head's centre, not the shell's meridians: e_theta turns once around the apex,
+        # which lies on the nerve head, and a term along it that does not vanish there would
+        # make the field discontinuous at the apex (an unbounded strain).
+        h = np.stack([P[:, 0] - ox, P[:, 1] - oy, np.zeros(len(P))], axis=1)
+        h -= np.sum(h * n, axis=1)[:, None] * n
+        U += (0.15 / r0) * np.exp(-((d / (1.3 * r0)) ** 2))[:, None] * h
     limbus = specimen.features.get("limbus")
     if limbus is not None:
         th_l = math.atan2(limbus["radius_mm"], limbus["z_mm"] - c[2])
@@ -100,7 +107,7 @@ def unit_field(specimen: Specimen, points_mm: np.ndarray) -> np.ndarray:
         dphi = np.angle(np.exp(1j * (phi - math.radians(limbus["muscle_azimuth_deg"]))))
         ring = np.exp(-((((theta - th_l) * R) / 0.3) ** 2)) * (1.0 + 1.5 * np.exp(-((dphi / 0.4) ** 2)))
         w = w + 0.35 * ring
-    return w[:, None] * n + v[:, None] * e_theta
+    return w[:, None] * n + U
 
 
 @lru_cache(maxsize=16)
