@@ -404,6 +404,7 @@ def identify_markers(
     nearest_to_first_camera: str | None = None,
     camera_centers: np.ndarray | None = None,
     ambiguity_ratio: float = 3.0,
+    source: str = "experiment.toml",
 ) -> tuple[dict[str, int], Similarity, float]:
     """Assign triangulated markers to the known layout.
 
@@ -424,6 +425,8 @@ def identify_markers(
         removes the mirror solutions of a planar layout.
     ambiguity_ratio : float
         The best assignment's RMS residual must be this many times smaller than the next one.
+    source : str
+        The file that lists ``layout_mm``, named in the error messages.
 
     Returns
     -------
@@ -437,14 +440,15 @@ def identify_markers(
     Raises
     ------
     StageError
-        Fewer than 3 markers, a count that does not match, or an ambiguous assignment.
+        Fewer than 3 markers, a count that does not match, an ambiguous assignment, or none
+        with the cameras above the markers.
     """
     ids = sorted(layout_mm)
     n = len(recon_points)
     if n < 3:
-        raise StageError(f"found {n} markers in the images, need at least 3 of the {len(ids)} in experiment.toml")
+        raise StageError(f"found {n} markers in the images, need at least 3 of the {len(ids)} in {source}")
     if n > len(ids):
-        raise StageError(f"found {n} markers in the images but experiment.toml lists {len(ids)} ({', '.join(ids)})")
+        raise StageError(f"found {n} markers in the images but {source} lists {len(ids)} ({', '.join(ids)})")
     P = np.asarray(recon_points, float)
     results = []
     for perm in itertools.permutations(ids, n):
@@ -456,6 +460,9 @@ def identify_markers(
         if camera_centers is not None and np.median(S.apply(camera_centers)[:, 2]) < W[:, 2].mean():
             continue
         results.append((rms, perm, S))
+    if not results:
+        raise StageError(f"no assignment of the {n} markers to {source} puts the cameras above the markers "
+                         "(world Z up, towards the cameras)")
     results.sort(key=lambda r: r[0])
     best = results[0]
     size = float(np.sqrt(np.mean(np.sum((np.array(list(layout_mm.values())) - np.mean(list(layout_mm.values()), 0)) ** 2, 1))))
@@ -464,12 +471,12 @@ def identify_markers(
     if len(ties) > 1:
         if nearest_to_first_camera is None or first_camera_center is None:
             raise StageError(
-                f"the marker layout of experiment.toml is symmetric: {len(ties)} assignments of the "
+                f"the marker layout of {source} is symmetric: {len(ties)} assignments of the "
                 f"{n} markers fit equally well (RMS {best[0]:.3f} mm); make the layout asymmetric "
                 "or name the marker nearest to the first camera (--marker-nearest-first-camera)"
             )
         if nearest_to_first_camera not in layout_mm:
-            raise StageError(f"marker {nearest_to_first_camera!r} is not in experiment.toml ({', '.join(ids)})")
+            raise StageError(f"marker {nearest_to_first_camera!r} is not in {source} ({', '.join(ids)})")
         near = int(np.argmin(np.linalg.norm(P - first_camera_center, axis=1)))
         ties = [r for r in ties if r[1][near] == nearest_to_first_camera]
         if len(ties) != 1:
