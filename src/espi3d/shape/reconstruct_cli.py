@@ -36,8 +36,8 @@ def _run(args) -> int:
     if args.json:
         print(json.dumps(brief, indent=1))
     elif not args.quiet:
-        line = (f"{path}: {brief['registered_images']} of {brief['images']} images registered, "
-                f"{brief['dense_points']} dense points; frame: {brief['frame']}")
+        dense = f", {brief['dense_points']} dense points" if brief["dense_points"] is not None else ""
+        line = f"{path}: {brief['registered_images']} of {brief['images']} images registered{dense}; frame: {brief['frame']}"
         if gcp:
             res = f"GCP residual {gcp['rms_residual_mm']:.4f} mm RMS, " if gcp["rms_residual_mm"] is not None else ""
             line += (f"; {res}reprojection {gcp['reprojection_px']:.3f} px RMS, scale {gcp['scale']:.6g} mm per SfM "
