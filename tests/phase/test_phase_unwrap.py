@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from espi3d.phase import residues, unwrap_spatial, unwrap_temporal, wrap
+from espi3d.phase import phase_quality, residues, unwrap_spatial, unwrap_temporal, wrap
 
 TWO_PI = 2 * np.pi
 
@@ -72,6 +72,73 @@ def test_tiny_regions_are_kept_unless_a_minimum_is_asked_for():
         assert _fraction_correct(u, truth, np.pad(np.ones((4, 4), bool), ((0, 236), (0, 296)))) == 1.0
     u = unwrap_spatial(wrapped, mask=m, min_region_px=64)
     assert np.isnan(u[:4, :4]).all()
+
+
+def _reference_quality_guided(wrapped, quality, valid):
+    """Plain quality-guided flood fill: one last-in-first-out list per quality bin (1024 bins),
+    the best non-empty bin found by a linear scan, neighbours right, left, down, up; each
+    region of ``valid`` (scipy's labelling) from its best pixel. Returns the 2-pi multiples."""
+    from scipy import ndimage
+
+    h, w = wrapped.shape
+    n_bins = 1024
+    bins = np.minimum((quality * np.float32(n_bins - 1)).astype(np.int64), n_bins - 1)
+    inv, half = np.float32(1 / TWO_PI), np.float32(0.5)
+
+    def turns(a, b):  # round((a - b) / 2 pi) as float32 arithmetic gives it
+        return int(np.floor((np.float32(a) - np.float32(b)) * inv + half))
+
+    unset = np.iinfo(np.int64).min
+    k = np.full((h, w), unset)
+    labels, n = ndimage.label(valid)
+    for lab in range(1, n + 1):
+        idx = np.flatnonzero(labels.ravel() == lab)
+        seed = divmod(int(idx[np.argmax(quality.ravel()[idx])]), w)
+        k[seed] = 0
+        lists = [[] for _ in range(n_bins)]
+        top, cur = -1, seed
+        while True:
+            i, j = cur
+            for m in ((i, j + 1), (i, j - 1), (i + 1, j), (i - 1, j)):
+                if 0 <= m[0] < h and 0 <= m[1] < w and valid[m] and k[m] == unset:
+                    # an edge's count is taken from its left/upper end, so that it is the same both ways
+                    n_turns = turns(wrapped[m], wrapped[cur]) if m > cur else -turns(wrapped[cur], wrapped[m])
+                    k[m] = k[cur] - n_turns
+                    lists[bins[m]].append(m)
+                    top = max(top, bins[m])
+            while top >= 0 and not lists[top]:
+                top -= 1
+            if top < 0:
+                break
+            cur = lists[top].pop()
+    return np.where(valid, k, 0)
+
+
+def test_quality_guided_follows_the_reference_flood_fill_exactly():
+    # residue-rich (noise 1 rad) and cut into regions: every bucket-queue path is taken
+    truth, wrapped, mask, modulation = _test_map(shape=(48, 64), noise=1.0, seed=3)
+    mask[:, 30:32] = False
+    mask[5:9, 5:9] = False
+    mask[20, :] = False
+    u = unwrap_spatial(wrapped, weights=modulation, mask=mask)
+    assert np.abs(residues(wrapped, mask)).sum() > 50
+    q = phase_quality(wrapped, weights=modulation, mask=mask)
+    k = np.where(mask, np.rint((u - wrapped) / TWO_PI), 0)
+    np.testing.assert_array_equal(k, _reference_quality_guided(wrapped, q, mask))
+    np.testing.assert_array_equal(unwrap_spatial(wrapped, weights=modulation, mask=mask), u)  # bit-identical rerun
+    np.testing.assert_allclose((u - wrapped)[mask] / TWO_PI, k[mask], atol=1e-5)  # exactly congruent
+
+
+def test_phase_outside_pi_is_unwrapped_as_its_wrap():
+    truth, wrapped, mask, modulation = _test_map()
+    rng = np.random.default_rng(5)
+    shifted = (wrapped + TWO_PI * rng.integers(-3, 4, wrapped.shape)).astype(np.float32)
+    u = unwrap_spatial(shifted, weights=modulation, mask=mask)
+    assert _fraction_correct(u, truth, mask) > 0.999
+    k = (u - shifted)[mask] / TWO_PI
+    np.testing.assert_allclose(k, np.rint(k), atol=1e-4)  # congruent with the input as given
+    u0 = unwrap_spatial(wrapped, weights=modulation, mask=mask)
+    np.testing.assert_allclose(u[mask], u0[mask], atol=1e-4)  # rad: float32 rounding of the shifts
 
 
 def _real_residue_rich_maps(factor=48.0, crop=(slice(300, 556), slice(600, 856))):
