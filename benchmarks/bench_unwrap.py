@@ -12,7 +12,10 @@ the same 2-pi multiple as at the map's median, on the valid pixels.
 phase times ``--factor`` (48) wrapped again: real noise and fringe shapes made residue-rich;
 correct = the right 2-pi multiple against that truth, on every pixel.
 
-Run: ``python benchmarks/bench_unwrap.py --json [--real]`` (medians of ``--repeat`` runs after a warm-up).
+Run: ``python benchmarks/bench_unwrap.py --json [--real]``: medians of ``--repeat`` runs after a
+warm-up, the methods taking turns run by run, so that a change in the machine's load falls on
+all of them alike and the speed ratios hold even on a loaded machine. ``real_summary`` gives the
+slowest ratio and the smallest correctness margin over the real maps.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+
+from espi3d.phase import SPATIAL_METHODS as METHODS  # noqa: E402  (every spatial unwrapper espi3d offers)
 
 
 def make_map(shape=(1024, 1280), seed=0):
@@ -53,15 +58,27 @@ def fraction_correct(u, truth, mask):
     return float(np.sum(k == 0) / mask.sum())
 
 
-def _time(fn, repeat):
-    fn()  # warm-up (JIT)
-    times = []
-    out = None
+def _time(fns: dict, repeat: int) -> dict:
+    """Median wall time (s) and last output of each function, taking turns; ``{name: (t, out)}``."""
+    outs = {name: fn() for name, fn in fns.items()}  # warm-up (JIT)
+    times = {name: [] for name in fns}
     for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times)), out
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            outs[name] = fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: (float(np.median(times[name])), outs[name]) for name in fns}
+
+
+def _rows(timed: dict, score) -> dict:
+    """The JSON entry of each method: time, fraction correct, speed ratio against skimage."""
+    t_sk = timed["skimage"][0]
+    rows = {}
+    for name, (t, u) in timed.items():
+        rows[name] = {"time_s": round(t, 4), "fraction_correct": score(u)}
+        if name != "skimage":
+            rows[name]["speedup_vs_skimage"] = round(t_sk / t, 2)
+    return rows
 
 
 def real_maps(factor: float, repeat: int) -> list[dict]:
@@ -84,14 +101,19 @@ def real_maps(factor: float, repeat: int) -> list[dict]:
         w = wrap(truth).astype(np.float32)
         ok = np.ones(w.shape, bool)
         row = {"map": Path(f).name, "residues": int(np.abs(residues(w)).sum())}
-        t_sk, u = _time(lambda: unwrap_phase(w), repeat)
-        row["skimage"] = {"time_s": round(t_sk, 4), "fraction_correct": fraction_correct(u, truth, ok)}
-        for method in ("quality", "wls"):
-            t, u = _time(lambda m=method: unwrap_spatial(w, method=m), repeat)
-            row[method] = {"time_s": round(t, 4), "fraction_correct": fraction_correct(u, truth, ok),
-                           "speedup_vs_skimage": round(t_sk / t, 2)}
+        fns = {"skimage": lambda: unwrap_phase(w)}
+        fns.update({m: (lambda m=m: unwrap_spatial(w, method=m)) for m in METHODS})
+        row.update(_rows(_time(fns, repeat), lambda u: fraction_correct(u, truth, ok)))
         out.append(row)
     return out
+
+
+def real_summary(rows: list[dict]) -> dict:
+    """Per method, the slowest speed ratio against skimage and the smallest correctness margin."""
+    return {m: {"min_speedup_vs_skimage": min(r[m]["speedup_vs_skimage"] for r in rows),
+                "min_fraction_correct_minus_skimage": min(r[m]["fraction_correct"] - r["skimage"]["fraction_correct"]
+                                                          for r in rows)}
+            for m in METHODS}
 
 
 def main(argv=None) -> int:
@@ -109,15 +131,13 @@ def main(argv=None) -> int:
     truth, wrapped, mask, modulation = make_map()
     res = {"benchmark": "bench_unwrap", "shape": list(wrapped.shape), "valid_fraction": float(mask.mean()),
            "python": platform.python_version(), "cpus": os.cpu_count(), "load_avg_before": os.getloadavg()}
-    t_sk, u_sk = _time(lambda: unwrap_phase(np.ma.array(wrapped, mask=~mask)), args.repeat)
-    res["skimage"] = {"time_s": round(t_sk, 4), "fraction_correct": fraction_correct(np.ma.filled(u_sk, np.nan), truth, mask)}
-    for method in ("quality", "wls"):
-        t, u = _time(lambda m=method: unwrap_spatial(wrapped, weights=modulation, mask=mask, method=m), args.repeat)
-        res[method] = {"time_s": round(t, 4), "fraction_correct": fraction_correct(u, truth, mask),
-                       "speedup_vs_skimage": round(t_sk / t, 2)}
+    fns = {"skimage": lambda: np.ma.filled(unwrap_phase(np.ma.array(wrapped, mask=~mask)), np.nan)}
+    fns.update({m: (lambda m=m: unwrap_spatial(wrapped, weights=modulation, mask=mask, method=m)) for m in METHODS})
+    res.update(_rows(_time(fns, args.repeat), lambda u: fraction_correct(u, truth, mask)))
     res["speedup_vs_skimage"] = res["quality"]["speedup_vs_skimage"]
     if args.real:
         res["real"] = real_maps(args.factor, args.repeat)
+        res["real_summary"] = real_summary(res["real"])
     res["load_avg_after"] = os.getloadavg()
     if args.json:
         print(json.dumps(res, indent=1))
