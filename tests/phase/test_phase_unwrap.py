@@ -141,6 +141,25 @@ def test_phase_outside_pi_is_unwrapped_as_its_wrap():
     np.testing.assert_allclose(u[mask], u0[mask], atol=1e-4)  # rad: float32 rounding of the shifts
 
 
+def test_wls_kernels_match_their_numpy_forms_bit_for_bit():
+    from espi3d.phase.unwrap import _divergence, _wrapped_differences
+
+    rng = np.random.default_rng(2)
+    p = rng.uniform(-np.pi, np.pi, (9, 11))
+    p[0, :4] = [np.pi, -np.pi, 0.0, -0.0]
+    p[1, :3] = [5 * np.pi, -7.5 * np.pi, 3e5]  # not wrapped: the general modulo
+    gx, gy = _wrapped_differences(p)
+    np.testing.assert_array_equal(gx, wrap(p[:, 1:] - p[:, :-1]))
+    np.testing.assert_array_equal(gy, wrap(p[1:, :] - p[:-1, :]))
+    fx, fy = rng.normal(size=(9, 10)), rng.normal(size=(8, 11))
+    ref = np.zeros((9, 11))
+    ref[:, :-1] -= fx
+    ref[:, 1:] += fx
+    ref[:-1, :] -= fy
+    ref[1:, :] += fy
+    np.testing.assert_array_equal(_divergence(fx, fy, np.empty((9, 11))), ref)
+
+
 def _real_residue_rich_maps(factor=48.0, crop=(slice(300, 556), slice(600, 856))):
     """Real shearography phase maps made residue-rich, with their exact unwrapped phase.
 

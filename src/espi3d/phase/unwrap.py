@@ -514,17 +514,79 @@ def _quality_guided(p, keep, weights):
     return _flood_result(p, st, kk, keep)
 
 
-def _dct_poisson(rhs: np.ndarray) -> np.ndarray:
-    """Solve the Neumann Laplacian ``L phi = rhs`` (5-point, unit weights) by DCT-II."""
-    h, w = rhs.shape
+def _dct_poisson(rhs: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """Solve the Neumann Laplacian ``L phi = rhs`` (5-point, unit weights) by DCT-II;
+    ``den`` from :func:`_dct_laplacian`."""
     d = scipy.fft.dctn(rhs, type=2, norm="ortho", workers=1)
+    d /= den
+    d[0, 0] = 0.0
+    return scipy.fft.idctn(d, type=2, norm="ortho", workers=1)
+
+
+def _dct_laplacian(h: int, w: int) -> np.ndarray:
+    """(H, W) eigenvalues of the Neumann 5-point Laplacian in the DCT-II basis (1 at the
+    constant mode, which :func:`_dct_poisson` sets to 0)."""
     ci = np.cos(np.pi * np.arange(h) / h)[:, None]
     cj = np.cos(np.pi * np.arange(w) / w)[None, :]
     den = 2 * ci + 2 * cj - 4
     den[0, 0] = 1.0
-    d /= den
-    d[0, 0] = 0.0
-    return scipy.fft.idctn(d, type=2, norm="ortho", workers=1)
+    return den
+
+
+@nb.njit(cache=True)
+def _wrap64(d):
+    """:func:`wrap` of a float64, bit for bit: ``(d + pi) % 2 pi - pi``, the modulo done by one
+    exact subtraction or the same addition where ``d + pi`` is within (-2 pi, 4 pi)."""
+    tp = 2 * np.pi
+    y = d + np.pi
+    if 0 <= y < tp:
+        pass
+    elif -tp < y < 0:
+        y += tp
+    elif tp <= y < 2 * tp:
+        y -= tp
+    else:
+        y %= tp
+    return y - np.pi
+
+
+@nb.njit(cache=True)
+def _wrapped_differences(p):
+    """Wrapped row and column differences of a float64 map, (H, W-1) and (H-1, W)."""
+    h, w = p.shape
+    gx = np.empty((h, w - 1))
+    gy = np.empty((max(h - 1, 0), w))
+    for i in range(h):
+        for j in range(w - 1):
+            gx[i, j] = _wrap64(p[i, j + 1] - p[i, j])
+    for i in range(h - 1):
+        for j in range(w):
+            gy[i, j] = _wrap64(p[i + 1, j] - p[i, j])
+    return gx, gy
+
+
+@nb.njit(cache=True)
+def _divergence(fx, fy, out):
+    """``out = D^T f`` for edge fluxes ``fx`` (H, W-1), ``fy`` (H-1, W): minus the flux out of
+    each pixel plus the flux into it, in this order at every pixel (row terms, then column
+    terms) whatever the pixel's place, so that the sum is rounded the same everywhere."""
+    h, w = out.shape
+    for i in range(h):
+        o = out[i]
+        if w == 1:
+            o[0] = 0.0
+        else:
+            o[0] = -fx[i, 0]
+            for j in range(1, w - 1):
+                o[j] = fx[i, j - 1] - fx[i, j]
+            o[w - 1] = fx[i, w - 2]
+        if i < h - 1:
+            for j in range(w):
+                o[j] -= fy[i, j]
+        if i > 0:
+            for j in range(w):
+                o[j] += fy[i - 1, j]
+    return out
 
 
 def _wls(wrapped, weights, valid, tol, max_iter):
@@ -532,35 +594,31 @@ def _wls(wrapped, weights, valid, tol, max_iter):
     wv = np.where(valid, weights, 0).astype(np.float64)
     wx = np.minimum(wv[:, 1:], wv[:, :-1]) ** 2  # edge weights, 0 if either end is masked
     wy = np.minimum(wv[1:, :], wv[:-1, :]) ** 2
-    gx = wrap(p[:, 1:] - p[:, :-1])
-    gy = wrap(p[1:, :] - p[:-1, :])
+    gx, gy = _wrapped_differences(p)
+    fx, fy = gx * wx, gy * wy  # edge fluxes, reused by apply
+    den = _dct_laplacian(*p.shape)
+    b = _divergence(fx, fy, np.empty_like(p))
 
-    def div(fx, fy):
-        out = np.zeros_like(p)
-        out[:, :-1] -= fx
-        out[:, 1:] += fx
-        out[:-1, :] -= fy
-        out[1:, :] += fy
-        return out  # D^T f, so that A = D^T W D is positive semidefinite
+    def apply(x, out):  # A x = D^T W D x, positive semidefinite
+        np.multiply(np.subtract(x[:, 1:], x[:, :-1], out=fx), wx, out=fx)
+        np.multiply(np.subtract(x[1:, :], x[:-1, :], out=fy), wy, out=fy)
+        return _divergence(fx, fy, out)
 
-    def apply(x):
-        return div(wx * (x[:, 1:] - x[:, :-1]), wy * (x[1:, :] - x[:-1, :]))
-
-    b = div(wx * gx, wy * gy)
+    ad = np.empty_like(p)
     x = np.zeros_like(p)
     r = b.copy()
     bn = np.linalg.norm(b) or 1.0
-    z = -_dct_poisson(r)  # the DCT Laplacian is negative semidefinite
+    z = -_dct_poisson(r, den)  # the DCT Laplacian is negative semidefinite
     d = z.copy()
     rz = np.vdot(r, z)
     for _ in range(max_iter):
-        ad = apply(d)
+        apply(d, ad)
         alpha = rz / max(np.vdot(d, ad), 1e-300)
         x += alpha * d
         r -= alpha * ad
         if np.linalg.norm(r) < tol * bn:
             break
-        z = -_dct_poisson(r)
+        z = -_dct_poisson(r, den)
         rz_new = np.vdot(r, z)
         d = z + (rz_new / rz) * d
         rz = rz_new
