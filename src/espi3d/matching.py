@@ -236,6 +236,7 @@ def match_vertices(
     max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG,
     depth_tol_px: float = 2.0,
     border_px: float = 1.0,
+    occlusion_margin_px: float = 0.0,
     progress: Callable[[float, str], None] | None = None,
 ) -> Matching:
     """Evaluate the matching function M (Eq. 5) on a mesh.
@@ -250,7 +251,7 @@ def match_vertices(
         Per camera, the fringe modulation (0..1) of the reference state; None treats it as 1.
     min_modulation : float, optional
         A camera's phase enters a vertex's tuple only where the modulation is at least this.
-    max_view_angle_deg, depth_tol_px, border_px
+    max_view_angle_deg, depth_tol_px, border_px, occlusion_margin_px
         Passed to :func:`espi3d.visibility.visible_vertices`.
     progress : callable, optional
         ``progress(fraction, message)`` after each camera.
@@ -266,6 +267,7 @@ def match_vertices(
         vis[j], xy[j], cosv[j] = visible_vertices(
             cam, vertices, faces, normals,
             max_view_angle_deg=max_view_angle_deg, depth_tol_px=depth_tol_px, border_px=border_px,
+            occlusion_margin_px=occlusion_margin_px,
         )
         plan = sampling_plan(xy[j], (cam.height, cam.width))
         plans.append(plan)
@@ -334,6 +336,9 @@ class MatchingConfig:
     """Visibility depth tolerance, in pixel footprints (x (1 + tan view angle))."""
     border_px: float = 1.0
     """Vertices closer than this to the image border are not matched."""
+    occlusion_margin_px: float = 3.0
+    """Vertices within this many pixels of an occluding contour are not matched in that camera
+    (about half the phase filter's window, over which the filter mixes the occluder's phase in)."""
     min_coverage_pct: float = 50.0
     """Warn when less of the surface than this has a tuple of 3 or more cameras."""
 
@@ -381,7 +386,8 @@ def match_mesh(cameras: list[Camera], vertices: np.ndarray, faces: np.ndarray, n
     normals = orient_normals(smooth_normals(normals, faces, config.normal_smoothing), vertices, cameras)
     match = match_vertices(cameras, vertices, faces, normals, modulation_maps,
                            min_modulation=config.tuple_min_modulation, max_view_angle_deg=config.max_view_angle_deg,
-                           depth_tol_px=config.depth_tol_px, border_px=config.border_px, progress=progress)
+                           depth_tol_px=config.depth_tol_px, border_px=config.border_px,
+                           occlusion_margin_px=config.occlusion_margin_px, progress=progress)
     areas = vertex_areas(vertices, faces)
     return MeshMatching(vertices, faces, normals, areas, match, list(cameras),
                         coverage(match.tuple_size, areas), coverage(match.tuple_size))

@@ -219,6 +219,7 @@ def visible_vertices(
     max_view_angle_deg: float = MAX_VIEW_ANGLE_DEG,
     depth_tol_px: float = 2.0,
     border_px: float = 1.0,
+    occlusion_margin_px: float = 0.0,
     zbuf: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertices of a mesh that ``camera`` really sees.
@@ -241,6 +242,13 @@ def visible_vertices(
     border_px : float, optional
         Vertices closer than this to the image border are not counted as seen (the phase
         cannot be interpolated there).
+    occlusion_margin_px : float, optional
+        Vertices within this many pixels of an occluding contour (a nearer part of the mesh,
+        e.g. the optic-nerve stump seen edge-on) are not counted as seen: there the filtered
+        phase mixes the occluder's speckle with the hidden surface's, and a mesh that rounds the
+        occluder's edge lets points just behind it through the depth test. The test is the
+        depth test against the nearest depth within the margin, its tolerance widened by the
+        margin (a smooth slope stays visible). 0: the vertex's own pixel only.
     zbuf : (H, W) ndarray, optional
         A depth buffer from :func:`depth_buffer` (computed when not given).
 
@@ -276,5 +284,12 @@ def visible_vertices(
     tol = depth_tol_px * footprint_mm * (1.0 + tan_view)
     # zb = inf: the vertex's own pixel centre is not covered (a vertex on the mesh border) -> nothing in front
     unoccluded = z <= zb + tol
+    m = int(np.ceil(occlusion_margin_px))
+    if m > 0:
+        from scipy.ndimage import minimum_filter
+
+        znear = minimum_filter(zbuf, size=2 * m + 1, mode="nearest")
+        zn = np.where(inside, znear[row, col], np.inf)
+        unoccluded &= z <= zn + (depth_tol_px + m) * footprint_mm * (1.0 + tan_view)
     visible = inside & unoccluded & (cos_view >= cos_lim)
     return visible, xy, cos_view

@@ -167,3 +167,26 @@ def test_precision_recall_against_the_rig_ray_caster():
         # measured: precision >= 0.9990, recall >= 0.9983 for the four cameras
         assert tp / vis.sum() > 0.997, cam.name
         assert tp / truth.sum() > 0.995, cam.name
+
+
+def test_occlusion_margin_keeps_smooth_surfaces_and_drops_what_a_shrunk_occluder_lets_through(bump):
+    V, F, N, cam = bump
+    # the mesh of a reconstruction rounds the stump: depth-test against a stump 5 % lower
+    low = V.copy()
+    low[:, 2] *= 0.95
+    zb = depth_buffer(cam, low, F)
+    truth = _truth_unoccluded(cam, V)
+    plain, xy, cosv = visible_vertices(cam, V, F, N, max_view_angle_deg=80.0, zbuf=zb)
+    margin, _, _ = visible_vertices(cam, V, F, N, max_view_angle_deg=80.0, zbuf=zb, occlusion_margin_px=3.0)
+    assert not np.any(margin & ~plain)  # the margin only removes
+    leaked = plain & ~truth  # just behind the stump's true silhouette
+    assert leaked.sum() > 10
+    assert np.sum(margin & ~truth) <= 0.1 * leaked.sum()
+    # what it costs: a thin band along the contour (3 px of the stump's silhouette)
+    assert np.sum(plain & ~margin) < 0.05 * plain.sum()
+    # a convex cap has no occluding contour inside the image: nothing is dropped
+    Vc, Fc, Nc = cap_mesh(30)
+    for c in rig_cameras():
+        a = visible_vertices(c, Vc, Fc, Nc, max_view_angle_deg=75.0)[0]
+        b = visible_vertices(c, Vc, Fc, Nc, max_view_angle_deg=75.0, occlusion_margin_px=3.0)[0]
+        assert np.mean(a == b) > 0.999
