@@ -15,6 +15,7 @@ from .core import (
     gauge_strain,
     principal_2x2,
     remove_rigid_body,
+    select_gauge,
     strain_from_gradient,
     tangent_basis,
     triangle_deformation,
@@ -23,6 +24,6 @@ from .stage import StrainConfig, run_strain
 
 __all__ = [
     "GaugeOperator", "build_gauge_operator", "gauge_gradient", "gauge_strain", "principal_2x2",
-    "remove_rigid_body", "strain_from_gradient", "tangent_basis", "triangle_deformation",
+    "remove_rigid_body", "select_gauge", "strain_from_gradient", "tangent_basis", "triangle_deformation",
     "StrainConfig", "run_strain",
 ]

@@ -55,6 +55,7 @@ __all__ = [
     "build_gauge_operator",
     "gauge_gradient",
     "gauge_strain",
+    "select_gauge",
     "remove_rigid_body",
     "strain_from_components",
     "tensor_from_basis",
@@ -310,11 +311,14 @@ class GaugeOperator:
     n_gauge: np.ndarray
     """(N,) int: support points in the vertex's gauge (0 without a fit)."""
     gauge_mm: float
-    """Gauge radius in the tangent plane, mm."""
+    """Gauge radius in the tangent plane, mm (the largest, with per-vertex radii)."""
     support_spacing_mm: float
-    """Voxel size of the support subsample, mm (0: every vertex is a support point)."""
+    """Voxel size of the support subsample, mm (0: every vertex is a support point; the finest
+    with per-vertex radii)."""
     truncated: int
     """Vertices whose gauge held more support points than the query kept (their gauge is the nearest ones)."""
+    radius_mm: np.ndarray | None = None
+    """(N,) float: each vertex's gauge radius, mm (NaN without a fit)."""
 
 
 def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -345,7 +349,7 @@ def _subsample(points: np.ndarray, idx: np.ndarray, spacing: float) -> np.ndarra
 def build_gauge_operator(
     points_mm: np.ndarray,
     normals: np.ndarray,
-    gauge_mm: float,
+    gauge_mm,
     *,
     support_mask: np.ndarray | None = None,
     centre_mask: np.ndarray | None = None,
@@ -368,8 +372,10 @@ def build_gauge_operator(
         Vertex positions, mm.
     normals : (N, 3) ndarray
         Vertex normals (outward; need not be unit).
-    gauge_mm : float
-        Gauge radius in the tangent plane, mm.
+    gauge_mm : float or (N,) ndarray
+        Gauge radius in the tangent plane, mm; per vertex (a few distinct values, e.g. from
+        :func:`select_gauge`) for an adaptive gauge: each radius gets its own support subsample,
+        so every gauge holds about ``target_points`` support points.
     support_mask : (N,) bool ndarray, optional
         Vertices whose displacement may enter a fit (measured in every state). Default all.
     centre_mask : (N,) bool ndarray, optional
@@ -411,44 +417,57 @@ def build_gauge_operator(
     from scipy.sparse import csr_matrix
     from scipy.spatial import cKDTree
 
-    if not gauge_mm > 0:
-        raise ValueError(f"gauge_mm must be > 0, got {gauge_mm}")
     P = np.asarray(points_mm, dtype=np.float64)
     N = len(P)
+    radius = np.broadcast_to(np.asarray(gauge_mm, dtype=np.float64), (N,))
+    if not np.all(radius > 0):
+        raise ValueError(f"gauge_mm must be > 0, got {np.min(radius)}")
     basis = tangent_basis(normals)
     nrm = np.cross(basis[:, 0], basis[:, 1])
     sup_all = np.flatnonzero(np.ones(N, bool) if support_mask is None else np.asarray(support_mask, bool))
     cen = np.flatnonzero(np.ones(N, bool) if centre_mask is None else np.asarray(centre_mask, bool))
-    r = float(gauge_mm)
-    spacing, support = _support_subsample(P, sup_all, cen, r, target_points, workers)
-    kq = int(min(max(2 * target_points, 2 * min_points), max(len(support), 1)))
-    fit = dict(r=r, kq=kq, cos_max=math.cos(math.radians(max_normal_angle_deg)), min_points=min_points,
+    pw_all = None if point_weights is None else np.asarray(point_weights, np.float64)
+    if pw_all is not None and not np.all(np.isfinite(pw_all[sup_all]) & (pw_all[sup_all] >= 0)):
+        raise ValueError("point_weights must be finite and >= 0")
+    fit = dict(cos_max=math.cos(math.radians(max_normal_angle_deg)), min_points=min_points,
                min_isotropy=min_isotropy, height_term=height_term, fit_normal=fit_normal,
                plane_fraction=plane_fraction, workers=workers)
-    parts = []
+    parts, supports, spacings = [], [], []
     n_gauge = np.zeros(N, dtype=np.int32)
     valid = np.zeros(N, dtype=bool)
     truncated = 0
-    if len(support) >= min_points:
+    levels = np.unique(radius[cen]) if len(cen) else np.atleast_1d(np.max(np.asarray(gauge_mm, np.float64)))
+    for r in levels:
+        r = float(r)
+        cen_r = cen[radius[cen] == r]
+        spacing, support = _support_subsample(P, sup_all, cen_r, r, target_points, workers)
+        supports.append(support)
+        spacings.append(spacing)
+        kq = int(min(max(2 * target_points, 2 * min_points), max(len(support), 1)))
+        if len(support) < min_points:
+            continue
         tree = cKDTree(P[support])
         Ps, Ns = P[support], nrm[support]
-        pw = np.ones(len(support)) if point_weights is None else np.asarray(point_weights, np.float64)[support]
-        if not np.all(np.isfinite(pw) & (pw >= 0)):
-            raise ValueError("point_weights must be finite and >= 0")
-        for b0 in range(0, len(cen), block):
-            ci = cen[b0:b0 + block]
-            rows_b, cols_b, v1_b, v2_b, centres, counts, trunc = _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, **fit)
-            parts.append((rows_b, cols_b, v1_b, v2_b))
+        pw = np.ones(len(support)) if pw_all is None else pw_all[support]
+        for b0 in range(0, len(cen_r), block):
+            ci = cen_r[b0:b0 + block]
+            rows_b, cols_b, v1_b, v2_b, centres, counts, trunc = _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis,
+                                                                            r=r, kq=kq, **fit)
+            # columns as vertex indices until every radius's support is known
+            parts.append((rows_b, support[cols_b], v1_b, v2_b))
             n_gauge[centres] = counts
             valid[centres] = True
             truncated += trunc
+    support = supports[0] if len(supports) == 1 else np.unique(np.concatenate(supports))
+    parts = [(rw, np.searchsorted(support, cl), v1, v2) for rw, cl, v1, v2 in parts]
     cols_a, indptr, d1, d2 = _csr_arrays(parts, N)
     # the five matrices share one sparsity pattern (same index arrays, no copies)
     shape = (N, max(len(support), 1))
     L1, L2, P11, P22, P12 = (csr_matrix((d, cols_a, indptr), shape=shape, copy=False)
                              for d in (d1, d2, d1 * d1, d2 * d2, d1 * d2))
     return GaugeOperator(L1=L1, L2=L2, P11=P11, P22=P22, P12=P12, support=support, basis=basis, valid=valid, n_gauge=n_gauge,
-                         gauge_mm=r, support_spacing_mm=float(spacing), truncated=truncated)
+                         gauge_mm=float(levels.max()), support_spacing_mm=float(min(spacings)), truncated=truncated,
+                         radius_mm=np.where(valid, radius, np.nan))
 
 
 def _support_subsample(P, sup_all, cen, r: float, target_points: int, workers: int):
@@ -621,6 +640,88 @@ def gauge_strain(op: GaugeOperator, u_nm: np.ndarray, sigma_nm: np.ndarray | Non
     if single:
         out = {k: v[0] for k, v in out.items()}
     return out
+
+
+def select_gauge(points_mm: np.ndarray, normals: np.ndarray, u_nm: np.ndarray, sigma_nm: np.ndarray,
+                 radii_mm, *, threshold: float = 2.0, sample_spacing_mm: float | None = None,
+                 **operator_options) -> np.ndarray:
+    """Per-vertex gauge radius by the intersection of confidence intervals (LPA-ICI).
+
+    A large gauge averages the noise and a small one follows fast changes of the strain (the
+    cornea's limbal ring is 0.3 mm wide). For each vertex the strain is fitted at every radius,
+    from the smallest up; the radius kept is the largest whose interval ``E +- threshold *
+    sigma`` (each component of ``E``) still meets the intervals of all the smaller ones: where
+    the strain is smooth at the gauge's scale the estimates agree and the gauge grows; where a
+    larger gauge smooths a feature, its estimate leaves the smaller ones' intervals and the growth
+    stops (Katkovnik's rule for local polynomial fits). Done on one state (the largest
+    deformation, where the smoothing error is largest), so one operator serves every state.
+
+    Parameters
+    ----------
+    points_mm, normals : (N, 3) ndarray
+        As for :func:`build_gauge_operator`.
+    u_nm, sigma_nm : (N, 3) ndarray
+        The state's displacement and its standard uncertainty, nm.
+    radii_mm : sequence of float
+        Candidate gauge radii, mm.
+    threshold : float, optional
+        Half-width of the intervals in sigmas. The propagated sigma is too small where the
+        phase filter correlates neighbouring vertices, so the value is set by measurement.
+    sample_spacing_mm : float, optional
+        Choose the radius at one vertex per voxel of this size only (default: half the smallest
+        radius) and give every other vertex that of the nearest chosen one: the radius changes
+        over the scale of the features, not of the mesh, and a dense mesh costs no more.
+    **operator_options
+        Passed to :func:`build_gauge_operator` (``centre_mask`` limits the vertices chosen for).
+
+    Returns
+    -------
+    (N,) ndarray
+        Radius of every vertex, mm (the largest radius where no radius gives a fit).
+    """
+    from scipy.spatial import cKDTree
+
+    radii = np.sort(np.asarray(radii_mm, dtype=np.float64))
+    P = np.asarray(points_mm, dtype=np.float64)
+    opts = dict(operator_options)
+    cmask = opts.pop("centre_mask", None)
+    cand = np.flatnonzero(np.ones(len(P), bool) if cmask is None else np.asarray(cmask, bool))
+    spacing = 0.5 * radii[0] if sample_spacing_mm is None else float(sample_spacing_mm)
+    sample = _subsample(P, cand, spacing)
+    if len(sample) == 0:
+        return np.full(len(P), radii[-1])
+    centre = np.zeros(len(P), dtype=bool)
+    centre[sample] = True
+    chosen = _ici_radii(P, normals, u_nm, sigma_nm, radii, threshold, centre, opts)[sample]
+    nearest = cKDTree(P[sample]).query(P, workers=int(opts.get("workers", 1)))[1]
+    return chosen[nearest]
+
+
+def _ici_radii(points_mm, normals, u_nm, sigma_nm, radii, threshold, centre, opts) -> np.ndarray:
+    """(N,) ICI radius of the vertices ``centre`` (see :func:`select_gauge`)."""
+    ref = tangent_basis(normals)
+    N = len(points_mm)
+    chosen = np.full(N, radii[-1])
+    lo = np.full((N, 3), -np.inf)
+    hi = np.full((N, 3), np.inf)
+    alive = np.ones(N, dtype=bool)
+    started = np.zeros(N, dtype=bool)
+    for r in radii:
+        op = build_gauge_operator(points_mm, normals, float(r), centre_mask=centre, **opts)
+        res = gauge_strain(op, u_nm, sigma_nm)
+        E = tensor_to_basis(tensor_from_basis(res["E"], op.basis), ref)
+        sg = res["E_sigma"]
+        del op, res
+        fin = np.isfinite(E).all(axis=1) & np.isfinite(sg).all(axis=1)
+        new_lo = np.maximum(lo, E - threshold * sg)
+        new_hi = np.minimum(hi, E + threshold * sg)
+        ok = alive & fin & (new_lo <= new_hi).all(axis=1)
+        chosen[ok] = r
+        lo[ok], hi[ok] = new_lo[ok], new_hi[ok]
+        # a conflict, or a gap after the first fit, ends the growth
+        alive &= ~(fin & ~ok) & ~(started & ~fin)
+        started |= ok
+    return chosen
 
 
 def _strain_covariance(op: GaugeOperator, sigma_nm: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -35,7 +36,7 @@ from .. import __version__
 from ..errors import StageError
 from ..io import atomic_path
 from ..records import recorded
-from .core import build_gauge_operator, gauge_strain, remove_rigid_body
+from .core import build_gauge_operator, gauge_strain, remove_rigid_body, select_gauge
 
 __all__ = ["StrainConfig", "run_strain", "strain_inputs", "strain_outputs", "STRAIN_UNITS"]
 
@@ -53,6 +54,7 @@ STRAIN_UNITS = {
     "max_shear": "1 ((E1 - E2) / 2)",
     "n_gauge": "count",
     "gauge_mm": "mm",
+    "gauge_radius_mm": "mm",
     "time_s": "s",
     "iop_mmhg": "mmHg",
 }
@@ -74,6 +76,12 @@ class StrainConfig:
     """Smallest ratio of the gauge's two principal second moments (rejects strip gauges)."""
     height_term: bool = True
     """Fit the normal-offset term too (exact for affine fields on curved surfaces)."""
+    min_gauge_mm: float = 0.0
+    """Adaptive gauge: the smallest radius, mm; radii from ``gauge_mm`` down in steps of sqrt 2
+    are chosen per vertex by the intersection of confidence intervals on the state of the
+    largest deformation (0: one gauge, ``gauge_mm``, everywhere)."""
+    ici_threshold: float = 2.0
+    """Adaptive gauge: half-width of the confidence intervals, in sigmas of the strain."""
     remove_rigid_body: bool = False
     """Remove each state's least-squares rigid-body motion before the fit (strain is invariant)."""
     chunk_mb: float = 256.0
@@ -88,6 +96,17 @@ class StrainConfig:
             raise ValueError(f"min_points must be >= 4 (four unknowns per fit), got {self.min_points}")
         if self.target_points < self.min_points:
             raise ValueError(f"target_points must be >= min_points, got {self.target_points}")
+        if not 0.0 <= self.min_gauge_mm <= self.gauge_mm:
+            raise ValueError(f"min_gauge_mm must be in [0, gauge_mm], got {self.min_gauge_mm}")
+        if not self.ici_threshold > 0:
+            raise ValueError(f"ici_threshold must be > 0, got {self.ici_threshold}")
+
+    def radii_mm(self) -> list[float]:
+        """The candidate gauge radii, largest first (one without ``min_gauge_mm``)."""
+        radii = [float(self.gauge_mm)]
+        while self.min_gauge_mm > 0 and radii[-1] / math.sqrt(2.0) >= self.min_gauge_mm * (1 - 1e-9):
+            radii.append(radii[-1] / math.sqrt(2.0))
+        return radii
 
 
 # options that do not change the written numbers
@@ -181,14 +200,22 @@ def run_strain(
             raise StageError(f"u_nm {du.shape} / sigma_nm {dsg.shape} do not match {n_p} vertices", src)
         cs = int(max(1, min(n_s, config.chunk_mb * 1e6 // (n_p * 3 * 4 * 2))))
         report(0.0, "strain: coverage of the states")
-        finite_all, finite_any = _measured_vertices(du, fin["tuple_size"][...] if "tuple_size" in fin else None, cs)
+        finite_all, finite_any, peak = _measured_vertices(du, fin["tuple_size"][...] if "tuple_size" in fin else None, cs)
+        normals = fin["normals"][...].astype(np.float64)
+        radius = config.gauge_mm
+        if len(config.radii_mm()) > 1:
+            report(0.03, f"strain: gauge radii chosen on state {peak}")
+            radius = _adaptive_radius(pts, normals, du[peak].astype(np.float64), dsg[peak].astype(np.float64),
+                                      finite_all, finite_any, config)
         report(0.05, "strain: gauge operator")
-        op = _gauge_operator(pts, fin["normals"][...].astype(np.float64), finite_all, finite_any, config)
+        op = _gauge_operator(pts, normals, finite_all, finite_any, config, radius)
         areas = fin["vertex_area_mm2"][...] if "vertex_area_mm2" in fin else None
         weights = None if areas is None else np.where(finite_all, areas, 0)
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
                 _write_strain(out, fin, op, pts, weights, config, cs, report)
+                if len(config.radii_mm()) > 1:
+                    out.attrs["gauge_selection_state"] = int(peak)
                 out.attrs["source"] = str(src)
                 out.attrs["complete"] = 1
     report(1.0, "strain done")
@@ -213,15 +240,20 @@ def _open_displacement(src: Path, h5py):
     return fin
 
 
-def _measured_vertices(du, tsize, cs: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) masks: a displacement in every state (the gauges' support) and in some state (their centres)."""
+def _measured_vertices(du, tsize, cs: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """(N,) masks: a displacement in every state (the gauges' support) and in some state (their
+    centres); and the state of the largest mean ``|u|``."""
     n_s, n_p = du.shape[:2]
     finite_all = np.ones(n_p, dtype=bool)
     finite_any = np.zeros(n_p, dtype=bool)
+    mean_abs = np.zeros(n_s)
     for s0 in range(0, n_s, cs):
-        fu = np.isfinite(du[s0:s0 + cs]).all(axis=2)
+        u = du[s0:s0 + cs]
+        fu = np.isfinite(u).all(axis=2)
         finite_all &= fu.all(axis=0)
         finite_any |= fu.any(axis=0)
+        norm = np.linalg.norm(np.where(fu[..., None], u, 0.0), axis=2)
+        mean_abs[s0:s0 + len(u)] = norm.sum(axis=1) / np.maximum(fu.sum(axis=1), 1)
     if tsize is not None:
         finite_all &= tsize >= 3
         finite_any &= tsize >= 3
@@ -229,16 +261,28 @@ def _measured_vertices(du, tsize, cs: int) -> tuple[np.ndarray, np.ndarray]:
     if finite_any.any() and intermittent > 0.2 * finite_any.sum():
         log.warning("%d of %d measured vertices lack a displacement in some state and are left out of every "
                     "gauge", intermittent, int(finite_any.sum()))
-    return finite_all, finite_any
+    return finite_all, finite_any, int(np.argmax(mean_abs))
 
 
-def _gauge_operator(pts, normals, finite_all, finite_any, config: StrainConfig):
-    op = build_gauge_operator(
-        pts, normals, config.gauge_mm, support_mask=finite_all, centre_mask=finite_any,
-        target_points=config.target_points, min_points=config.min_points,
-        max_normal_angle_deg=config.max_normal_angle_deg, min_isotropy=config.min_isotropy,
-        height_term=config.height_term, workers=config.workers,
-    )
+def _operator_options(finite_all, finite_any, config: StrainConfig) -> dict:
+    return dict(support_mask=finite_all, centre_mask=finite_any, target_points=config.target_points,
+                min_points=config.min_points, max_normal_angle_deg=config.max_normal_angle_deg,
+                min_isotropy=config.min_isotropy, height_term=config.height_term, workers=config.workers)
+
+
+def _adaptive_radius(pts, normals, u, sg, finite_all, finite_any, config: StrainConfig) -> np.ndarray:
+    """(N,) gauge radius of every vertex by :func:`espi3d.strain.core.select_gauge` on one state."""
+    radius = select_gauge(pts, normals, np.where(np.isfinite(u), u, 0.0), np.where(np.isfinite(sg), sg, 0.0),
+                          config.radii_mm(), threshold=config.ici_threshold,
+                          **_operator_options(finite_all, finite_any, config))
+    for r in config.radii_mm():
+        log.info("strain: gauge %.3g mm at %.1f %% of the vertices", r,
+                 100 * np.mean(radius[finite_any] == r) if finite_any.any() else 0.0)
+    return radius
+
+
+def _gauge_operator(pts, normals, finite_all, finite_any, config: StrainConfig, radius):
+    op = build_gauge_operator(pts, normals, radius, **_operator_options(finite_all, finite_any, config))
     if op.truncated:
         log.info("%d gauges held more than the queried support points (their nearest ones were used)", op.truncated)
     log.info("strain: %d of %d vertices with a gauge fit (gauge %.3g mm, %d support points, %.1f per gauge)",
@@ -255,6 +299,7 @@ def _write_strain(out, fin, op, pts, weights, config: StrainConfig, cs: int, rep
     comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
     out.create_dataset("basis", data=op.basis.astype(np.float32), **comp)
     out.create_dataset("n_gauge", data=op.n_gauge.astype(np.int32), **comp)
+    out.create_dataset("gauge_radius_mm", data=op.radius_mm.astype(np.float32), **comp)
     out["time_s"] = fin["time_s"][...].astype(np.float64)
     out["iop_mmhg"] = fin["iop_mmhg"][...].astype(np.float64)
     dsets = {}
