@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from espi3d.shape.reconstruct import find_images, reconstruct
-from espi3d.shape.sfm import SfmImage, SfmOptions, resolve_options, run_sfm
+from espi3d.shape.sfm import SfmImage, SfmOptions, resolve_options, run_sfm, views_within
 from espi3d.shape.validate import align_cameras, load_middlebury, plain_colmap, reconstruction_poses, silhouette_fraction
 
 from conftest import shared_dir
@@ -45,6 +45,33 @@ def test_options_follow_the_image_size():
     assert resolve_options(SfmOptions(first_octave=0), (640, 480), 16).first_octave == 0
 
 
+def _look_at(C, target):
+    """cam_from_world rotation of a camera at C looking at target (rows: x, y, optical axis)."""
+    z = (target - C) / np.linalg.norm(target - C)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+def test_views_within_closes_a_ring_gap_and_skips_far_views():
+    # Views every 10 deg from 0 to 320 deg (a 40 deg gap between the ends), looking at the
+    # centre: with 45 deg, the pairs 10-40 deg apart and no others, the gap's two ends included.
+    deg = np.arange(0.0, 321.0, 10.0)
+    a = np.radians(deg)
+    C = np.stack([np.cos(a), np.sin(a), np.zeros(len(a))], 1)
+    R = np.array([_look_at(c, np.zeros(3)) for c in C])
+    pairs = set(views_within(R, C, np.zeros(3), 45.0))
+    for i in range(len(C)):
+        for j in range(i + 1, len(C)):
+            d = min(deg[j] - deg[i], 360 - (deg[j] - deg[i]))
+            assert ((i, j) in pairs) == (d <= 40), (deg[i], deg[j])
+    assert (0, len(C) - 1) in pairs
+    # Parallel optical axes but far apart: the rays to the scene point are 90 deg apart.
+    R2 = np.stack([np.eye(3), np.eye(3)])
+    C2 = np.array([[0.0, 0, -1], [1.0, 0, 0]])
+    assert views_within(R2, C2, np.zeros(3), 45.0) == []
+
+
 @pytest.mark.slow
 def test_temple_ring_defaults_beat_plain_colmap(temple_ring, tmp_path):
     names, truth = load_middlebury(temple_ring)
@@ -57,12 +84,17 @@ def test_temple_ring_defaults_beat_plain_colmap(temple_ring, tmp_path):
     base = plain_colmap(temple_ring, names, tmp_path / "plain")
     assert base.num_reg_images() == 47
     _, base_pct = _errors(base, truth)
-    # Camera centres, % of the ring radius (measured: espi3d 0.135, plain pycolmap 0.874).
+    # Camera centres, % of the ring radius (measured: espi3d mean 0.113, max 0.37; plain
+    # pycolmap 0.868, max 3.66).
     assert np.mean(pct) <= 0.5 * np.mean(base_pct)
     assert np.mean(pct) <= 0.25
-    # Rotations: the principal point (true one 18 px off centre) refined in the final robust
-    # adjustment (measured mean 0.135 deg, max 0.39; plain pycolmap 0.79, max 1.11).
+    # Rotations, every view: the principal point (true one 18 px off centre) refined in the
+    # final robust adjustment, and the ring's 32 deg gap (views 5 and 41) closed by the nearby
+    # views of the first model (measured mean 0.138 deg, max 0.222 at view 6; 0.39 at view 41
+    # with the gap open; plain pycolmap mean 0.797, max 1.11).
+    assert info["attempts"][-1].endswith("matched and triangulated")
     assert np.mean(res["rotation_errors_deg"]) <= 0.3
+    assert np.max(res["rotation_errors_deg"]) <= 0.3
 
 
 @pytest.mark.slow

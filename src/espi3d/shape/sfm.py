@@ -23,7 +23,13 @@ Pair selection (``matching``):
   file names not in ring order): a coarse all-pairs pass on the largest SIFT features (ratio
   test and a RANSAC fundamental matrix) ranks every image against every other and each image
   is matched with its ``similar_neighbours`` most similar ones, which on a ring are its ring
-  neighbours (the ring order recovered from the images).
+  neighbours (the ring order recovered from the images). The first model then gives the
+  geometry the ranking lacks: every pair of views at most ``spatial_max_angle_deg`` apart
+  (:func:`spatial_pairs`) not matched yet is matched and all tracks are triangulated again
+  with the model's poses before the final bundle adjustment. A ring with a gap (Middlebury's
+  templeRing: 32 deg between two views, each other's 6th most similar at best) is otherwise
+  left open there, and the views at its ends tilt out of the ring (0.39 deg, 0.22 deg with
+  the gap closed).
 * ``'exhaustive'``: every pair.
 * ``'auto'`` (default): exhaustive up to ``exhaustive_max_images`` images, else ring when the
   caller knows the order (``ordered=True``, the rig's table positions), else similarity.
@@ -93,6 +99,8 @@ __all__ = [
     "resolve_options",
     "ring_pairs",
     "similarity_pairs",
+    "spatial_pairs",
+    "views_within",
     "cross_camera_offsets",
     "run_sfm",
     "colmap_log_to",
@@ -132,6 +140,8 @@ class SfmOptions:
     """'auto' matches every pair up to this many images."""
     similar_neighbours: int = 4
     """'similarity': each image is matched with this many most similar images."""
+    spatial_max_angle_deg: float = 40.0
+    """'similarity': after the first model, also match the pairs whose views differ by at most this angle and triangulate again (0: off)."""
     overlap: int = 2
     """'ring': neighbours along the table sequence matched with each image."""
     closed_ring: bool | None = None
@@ -311,6 +321,51 @@ def ring_pairs(
                 if q in pb:
                     add(name, pb[q])
     return sorted(pairs)
+
+
+def spatial_pairs(rec: pycolmap.Reconstruction, max_angle_deg: float) -> list[tuple[str, str]]:
+    """Pairs of registered images that view the scene from directions at most ``max_angle_deg`` apart.
+
+    Both the optical axes and the rays from the two camera centres to the median of the
+    model's points must be within the angle: nearby views of the same scene, which SIFT
+    matches across. Found from a first model, they close what the similarity ranking left
+    open (a ring with a gap of 32 deg whose two ends are not among each other's most similar
+    images: the ends' poses then bend out of the ring's plane).
+
+    Returns
+    -------
+    list of (str, str)
+        Unique unordered pairs of image names, sorted.
+    """
+    ims = [rec.image(i) for i in rec.reg_image_ids()]
+    if len(ims) < 2 or rec.num_points3D() == 0:
+        return []
+    centre = np.median(np.array([p.xyz for p in rec.points3D.values()]), axis=0)
+    R = np.array([np.asarray(im.cam_from_world().rotation.matrix()) for im in ims])
+    C = np.array([np.asarray(im.projection_center()) for im in ims])
+    names = [im.name for im in ims]
+    return sorted((min(names[i], names[j]), max(names[i], names[j])) for i, j in views_within(R, C, centre, max_angle_deg))
+
+
+def views_within(R: np.ndarray, C: np.ndarray, centre: np.ndarray, max_angle_deg: float) -> list[tuple[int, int]]:
+    """Index pairs ``i < j`` of views whose optical axes and rays to ``centre`` are both within the angle.
+
+    Parameters
+    ----------
+    R : (N, 3, 3) ndarray
+        ``cam_from_world`` rotations (the optical axis in the world is ``R[i, 2]``).
+    C : (N, 3) ndarray
+        Camera centres.
+    centre : (3,) ndarray
+        A point of the scene (the median of the model's points).
+    max_angle_deg : float
+    """
+    axes = np.asarray(R)[:, 2, :]
+    rays = np.asarray(centre, float) - np.asarray(C, float)
+    rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    cmin = np.cos(np.radians(max_angle_deg))
+    close = np.triu((axes @ axes.T >= cmin) & (rays @ rays.T >= cmin), 1)
+    return [(int(i), int(j)) for i, j in zip(*np.nonzero(close))]
 
 
 def _write_pairs(path: Path, pairs: Sequence[tuple[str, str]]) -> None:
@@ -517,6 +572,7 @@ class _SfmRun:
         self.cross: dict[tuple[str, str], int] = {}
         self.tried: list[str] = []
         self.matched: set[str] = set()
+        self.pairs_done: set[tuple[str, str]] = set()
         self.sec: dict[str, float] = {}
 
     def _time(self, key, t0):
@@ -528,6 +584,7 @@ class _SfmRun:
         if self.db.exists():
             self.db.unlink()
         self.matched = set()
+        self.pairs_done = set()
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = self.opts.camera_model
         ex = pycolmap.FeatureExtractionOptions()
@@ -559,6 +616,7 @@ class _SfmRun:
             pairs = similarity_pairs(self.db, self.names, self.opts.similar_neighbours, seed=self.opts.seed)
             self.prog(0.2, f"matching ({len(pairs)} pairs of similar images)")
             _match_pairs(self.db, self.work / "pairs_similar.txt", pairs, mo, pycolmap.Device.cpu)
+            self.pairs_done |= set(pairs)
         else:
             self._match_ring(mo)
         self.matched.add(mode)
@@ -580,6 +638,19 @@ class _SfmRun:
         self.prog(0.35, f"matching ({len(extra)} cross-camera pairs, offsets {self.cross})")
         if extra:
             _match_pairs(self.db, self.work / "pairs_cross.txt", extra, mo, dev)
+
+    def match_spatial(self, rec: pycolmap.Reconstruction) -> int:
+        """Match the pairs of ``rec``'s registered images that :func:`spatial_pairs` finds and were not matched yet."""
+        t0 = time.perf_counter()
+        pairs = [p for p in spatial_pairs(rec, self.opts.spatial_max_angle_deg) if p not in self.pairs_done]
+        if pairs:
+            self.prog(0.2, f"matching ({len(pairs)} pairs of nearby views)")
+            mo = pycolmap.FeatureMatchingOptions()
+            mo.num_threads = self.opts.num_threads
+            _match_pairs(self.db, self.work / "pairs_spatial.txt", pairs, mo, pycolmap.Device.cpu)
+            self.pairs_done |= set(pairs)
+        self._time("matching", t0)
+        return len(pairs)
 
     def map(self, relaxed: bool, tag: str, input_model: pycolmap.Reconstruction | None = None) -> dict:
         """Incremental mapping into ``sparse_<tag>/`` (resumed from ``input_model`` when given)."""
@@ -621,6 +692,28 @@ class _SfmRun:
         log.info("SfM attempt %s", note)
         return rec if best is None or (rec is not None and rec.num_reg_images() > best.num_reg_images()) else best
 
+    def spatial(self, rec):
+        """Match the nearby views ``rec`` reveals, then triangulate every match again with its poses.
+
+        The final bundle adjustment (:func:`_finish`) then refines the poses with the new
+        tracks; mapping again from scratch gave the same poses (templeRing) at several times
+        the cost.
+        """
+        n = self.match_spatial(rec)
+        if n == 0:
+            return rec
+        t0 = time.perf_counter()
+        out = self.work / "sparse_spatial"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        self.prog(0.9, f"triangulating with {n} more pairs")
+        new = pycolmap.triangulate_points(rec, self.db, self.root, out, clear_points=True,
+                                          options=_mapper_options(self.opts, False))
+        self._time("mapping", t0)
+        self.tried.append(f"{n} pairs of views within {self.opts.spatial_max_angle_deg:g} deg matched and triangulated")
+        log.info("SfM step %s", self.tried[-1])
+        return new
+
     def complete(self, rec) -> bool:
         return rec is not None and rec.num_reg_images() == len(self.names)
 
@@ -635,6 +728,8 @@ class _SfmRun:
             self.tried.append(f"low texture: peak_threshold {peak:.2g} ({median:.0f} features per image)")
         self.match(o.matching)
         best = self.attempt(f"{o.matching} matching", False, None)
+        if o.matching == "similarity" and o.spatial_max_angle_deg > 0 and best is not None and best.num_reg_images() > 2:
+            best = self.spatial(best)
         if self.complete(best) or not o.recover:
             return best
         steps = [("relaxed thresholds", None)]
