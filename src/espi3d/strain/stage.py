@@ -6,18 +6,11 @@ The support of the fits is the set of vertices with a displacement in *every* st
 operator serves all states; a vertex measured in some states only (a 4-tuple rejected in one
 state) still gets a strain from its neighbours but does not enter their fits.
 
-The gauge trade-off (default sclera rig, full size, last state, measured against the rig's
-true strain, docs/strain.md): the noise part of the error falls with the gauge radius and the
-smoothing part grows. Away from the creases of the surface (96 % of it) the max principal
-strain's RMS error is 26 / 17 / 11 / 6.9 / 4.7 % of the RMS true max principal strain (39
-microstrain) at gauges of 0.35 / 0.5 / 0.7 / 1.0 / 1.4 mm, the gauge's smoothing of the noise-free
-field 0.4-0.8 microstrain throughout, and the RMS direction error (where the principal strains
-differ by > 3 sigma) 12 / 10 / 7.7 / 5.1 / 4.4 deg. Within a gauge radius of the optic-nerve
-stump (4 % of the area, where the true strain reaches 100-200 microstrain over features 0.35 mm
-wide and jumps at the stump's base and rim), the smoothing error is about 10 microstrain of the
-surface RMS at every gauge. 1.0 mm is the default: the first gauge under 10 % away from the
-creases with margin; 1.4 mm smooths the cornea's 0.3 mm limbal ring and the nerve head's rim
-further for little gain.
+The default gauge radius is chosen by measurement on the virtual rig (error against the true
+strain against the gauge, docs/strain.md): the noise part of the error falls with the radius and
+the smoothing part grows, and 1.0 mm is the smallest radius that keeps the max principal strain
+well within 10 % of its RMS. The adaptive gauge (``min_gauge_mm``) measured no better on the
+default sclera and cornea, so it is off by default.
 """
 
 from __future__ import annotations
