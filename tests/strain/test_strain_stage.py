@@ -121,6 +121,23 @@ def test_skips_complete_output_and_overwrites(results):
         assert float(f.attrs["gauge_mm"]) == 0.8
 
 
+def test_adaptive_gauge_through_the_stage(tmp_path):
+    # a uniform inflation: the smaller radii agree with the largest, which most vertices keep
+    v, eps = _write_displacement(tmp_path / "displacement.h5")
+    cfg = StrainConfig(gauge_mm=0.8, min_gauge_mm=0.4, ici_threshold=3.0, chunk_mb=0.5)
+    path = run_strain(_exp(tmp_path), tmp_path, cfg)
+    with h5py.File(path, "r") as f:
+        radius = f["gauge_radius_mm"][...].astype(float)
+        assert int(f.attrs["gauge_selection_state"]) == N_STATES - 1  # the largest mean |u|
+        p = f["principal"][-1].astype(float)
+    fitted = np.isfinite(radius)
+    assert set(np.round(np.unique(radius[fitted]), 6)) <= set(np.round(cfg.radii_mm(), 6))
+    assert np.mean(np.isclose(radius[fitted], 0.8)) > 0.7  # stored as float32
+    inner = np.hypot(v[:, 0], v[:, 1]) < R * math.sin(math.radians(20.0)) - 1.0
+    e = eps[-1] + eps[-1] ** 2 / 2
+    assert abs(np.nanmedian(p[inner]) - e) < 0.05 * e
+
+
 def test_rigid_body_removal_does_not_change_strain(tmp_path):
     _write_displacement(tmp_path / "displacement.h5", rigid=True)
     a = run_strain(_exp(tmp_path), tmp_path, StrainConfig(gauge_mm=0.8))

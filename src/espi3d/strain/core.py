@@ -427,8 +427,6 @@ def build_gauge_operator(
     sup_all = np.flatnonzero(np.ones(N, bool) if support_mask is None else np.asarray(support_mask, bool))
     cen = np.flatnonzero(np.ones(N, bool) if centre_mask is None else np.asarray(centre_mask, bool))
     pw_all = None if point_weights is None else np.asarray(point_weights, np.float64)
-    if pw_all is not None and not np.all(np.isfinite(pw_all[sup_all]) & (pw_all[sup_all] >= 0)):
-        raise ValueError("point_weights must be finite and >= 0")
     fit = dict(cos_max=math.cos(math.radians(max_normal_angle_deg)), min_points=min_points,
                min_isotropy=min_isotropy, height_term=height_term, fit_normal=fit_normal,
                plane_fraction=plane_fraction, workers=workers)
@@ -449,6 +447,8 @@ def build_gauge_operator(
         tree = cKDTree(P[support])
         Ps, Ns = P[support], nrm[support]
         pw = np.ones(len(support)) if pw_all is None else pw_all[support]
+        if not np.all(np.isfinite(pw) & (pw >= 0)):
+            raise ValueError("point_weights must be finite and >= 0")
         for b0 in range(0, len(cen_r), block):
             ci = cen_r[b0:b0 + block]
             rows_b, cols_b, v1_b, v2_b, centres, counts, trunc = _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis,

@@ -193,10 +193,12 @@ def run_strain(
             raise StageError(f"u_nm {du.shape} / sigma_nm {dsg.shape} do not match {n_p} vertices", src)
         cs = int(max(1, min(n_s, config.chunk_mb * 1e6 // (n_p * 3 * 4 * 2))))
         report(0.0, "strain: coverage of the states")
-        finite_all, finite_any, peak = _measured_vertices(du, fin["tuple_size"][...] if "tuple_size" in fin else None, cs)
+        adaptive = len(config.radii_mm()) > 1
+        finite_all, finite_any, peak = _measured_vertices(du, fin["tuple_size"][...] if "tuple_size" in fin else None, cs,
+                                                          peak_state=adaptive)
         normals = fin["normals"][...].astype(np.float64)
         radius = config.gauge_mm
-        if len(config.radii_mm()) > 1:
+        if adaptive:
             report(0.03, f"strain: gauge radii chosen on state {peak}")
             radius = _adaptive_radius(pts, normals, du[peak].astype(np.float64), dsg[peak].astype(np.float64),
                                       finite_all, finite_any, config)
@@ -207,7 +209,7 @@ def run_strain(
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
                 _write_strain(out, fin, op, pts, weights, config, cs, report)
-                if len(config.radii_mm()) > 1:
+                if adaptive:
                     out.attrs["gauge_selection_state"] = int(peak)
                 out.attrs["source"] = str(src)
                 out.attrs["complete"] = 1
@@ -233,9 +235,10 @@ def _open_displacement(src: Path, h5py):
     return fin
 
 
-def _measured_vertices(du, tsize, cs: int) -> tuple[np.ndarray, np.ndarray, int]:
+def _measured_vertices(du, tsize, cs: int, *, peak_state: bool = False) -> tuple[np.ndarray, np.ndarray, int | None]:
     """(N,) masks: a displacement in every state (the gauges' support) and in some state (their
-    centres); and the state of the largest mean ``|u|``."""
+    centres); with ``peak_state`` also the state of the largest mean ``|u|`` (else None), from the
+    same read."""
     n_s, n_p = du.shape[:2]
     finite_all = np.ones(n_p, dtype=bool)
     finite_any = np.zeros(n_p, dtype=bool)
@@ -245,8 +248,9 @@ def _measured_vertices(du, tsize, cs: int) -> tuple[np.ndarray, np.ndarray, int]
         fu = np.isfinite(u).all(axis=2)
         finite_all &= fu.all(axis=0)
         finite_any |= fu.any(axis=0)
-        norm = np.linalg.norm(np.where(fu[..., None], u, 0.0), axis=2)
-        mean_abs[s0:s0 + len(u)] = norm.sum(axis=1) / np.maximum(fu.sum(axis=1), 1)
+        if peak_state:
+            norm = np.linalg.norm(np.where(fu[..., None], u, 0.0), axis=2)
+            mean_abs[s0:s0 + len(u)] = norm.sum(axis=1) / np.maximum(fu.sum(axis=1), 1)
     if tsize is not None:
         finite_all &= tsize >= 3
         finite_any &= tsize >= 3
@@ -254,7 +258,7 @@ def _measured_vertices(du, tsize, cs: int) -> tuple[np.ndarray, np.ndarray, int]
     if finite_any.any() and intermittent > 0.2 * finite_any.sum():
         log.warning("%d of %d measured vertices lack a displacement in some state and are left out of every "
                     "gauge", intermittent, int(finite_any.sum()))
-    return finite_all, finite_any, int(np.argmax(mean_abs))
+    return finite_all, finite_any, int(np.argmax(mean_abs)) if peak_state else None
 
 
 def _operator_options(finite_all, finite_any, config: StrainConfig) -> dict:
