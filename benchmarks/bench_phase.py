@@ -4,7 +4,8 @@ The benchmark writes its own experiment-format stacks (``espi/<camera>.h5``, dat
 (S, 4, 1024, 1280) uint8, uncompressed) of synthetic speckle frames to a scratch folder (kept
 between runs, ``--tmp``), then times :func:`espi3d.phase.phase_camera` reading them and writing
 ``<camera>.h5`` (retrieval, reference differencing, filtering, noise estimate, temporal
-unwrapping, storage of phase + mask), with the cameras shared by ``--workers`` processes.
+unwrapping, storage of the maps: ``--format``, int16 fixed point by default, float32 phase + mask
+timed too), with the cameras shared by ``--workers`` processes.
 The timed configuration is the stage's real-time one, ``PhaseConfig(spin=False,
 window_choice=0)`` (the 7 px box in one fused pass); ``--spin`` times the default, offline one
 (the oriented window along the fringes, several times slower), ``--window-choice 0.5`` the
@@ -26,15 +27,22 @@ Definitions (printed with ``--json``):
   processes); maps per CPU-second times the workers estimates the idle-machine rate.
 - ``write_wait_s`` (per camera), ``direct_io``: how long the computation waited for its maps to
   be written, and whether they went by direct I/O (:mod:`espi3d.phase.mapstore`; the file
-  system of ``--tmp`` decides). With ``--no-storage`` the maps are dropped instead: the rate
-  of the computation alone, against which the storage's cost reads.
+  system of ``--tmp`` decides).
+- ``<mode>`` (``classic``, ``sliding``): maps stored in ``--format``; ``<mode>_dropped``: the
+  same run with the maps dropped (the computation alone, against which the storage's cost
+  reads; ``--no-storage`` times only this, under ``<mode>``); ``<mode>_float32``: stored as
+  float32 phase + uint8 mask.
+- ``storage_efficiency`` (per mode): the stored rate over the lower of the computation's rate and
+  the disk's cap for the format (1 = storage costs nothing beyond what the disk itself limits).
+- ``compute_speedup_against`` (per mode, with ``--against REV``): the computation's rate (maps
+  dropped) over that of revision REV, checked out into a temporary worktree and timed in the
+  same run (``<mode>_dropped_against``).
 - ``classic_buffered``, ``direct_vs_buffered``: the classic run again with the maps written
   through the page cache (plain ``pwrite``), and the classic rate over it.
 - ``disk_direct_write_gb_per_s``, ``storage_cap_realtime_factor``: the sustained direct-I/O write
   speed of ``--tmp``'s file system (4 GB written), and the real-time factors it alone allows at
-  6.5 MB per map (phase and mask), and at 5.2 MB (``*_phase_only``: the float32 phase alone)
-  (on the development VM 1.34-1.79 GB/s from run to run: 2.3-3.0 classic, 0.57-0.76 one map per
-  frame, 0.71-0.95 with the phase alone).
+  6.5 MB per map (``*_float32``: phase and mask), at 5.2 MB (``*_phase_only``: the float32 phase
+  alone) and at 2.6 MB (``*_int16``).
 - ``memory_write``: write speed of fresh and of touched memory on this machine
   (:func:`memory_probe`), to read the figures above against.
 - ``speedup_vs_numpy``: single-process maps/s of the stage over a straightforward NumPy
@@ -138,6 +146,9 @@ def _worker_init():
     # Warm the imports and load the JIT cache (a tiny run of each mode) before the clock starts.
     import tempfile
 
+    if os.environ.get("ESPI3D_BENCH_SRC"):  # --against: that revision's code (nothing of espi3d is imported yet)
+        sys.path.insert(0, os.environ["ESPI3D_BENCH_SRC"])
+
     from espi3d.phase import phase_camera
     from espi3d.phase.synthetic import SpeckleSimulator
 
@@ -159,8 +170,12 @@ def _config(mode):
     configuration) or ``--window-choice`` ask for another."""
     from espi3d.phase import PhaseConfig
 
+    import dataclasses
+
     kw = {"mode": mode, "spin": os.environ.get("ESPI3D_BENCH_SPIN") == "1"}
     kw["window_choice"] = float(os.environ.get("ESPI3D_BENCH_WINDOW_CHOICE", "0"))
+    if "map_format" in {f.name for f in dataclasses.fields(PhaseConfig)}:  # not in older revisions (--against)
+        kw["map_format"] = os.environ.get("ESPI3D_BENCH_MAP_FORMAT", "int16")
     return PhaseConfig(**kw)
 
 
@@ -194,7 +209,7 @@ def _run_camera(args):
     dt = time.perf_counter() - t0
     cpu = _cpu() - c0
     with h5py.File(out, "r") as f:
-        maps = f["phase_rad"].shape[0]
+        maps = f["phase_q" if "phase_q" in f else "phase_rad"].shape[0]
     io = {"write_wait_s": sum(w.wait_s for w in writers), "direct_io": all(w.direct for w in writers)}
     return maps, dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, cpu, io
 
@@ -268,9 +283,16 @@ def _evict(paths) -> bool:
     return True
 
 
-def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None, io="direct", cold=False):
+def run_stage(stacks, out_dir: Path, mode: str, workers: int, states=None, io="direct", cold=False,
+              map_format="int16", src=None):
     import multiprocessing as mp
 
+    # read by the spawned workers (_config, _worker_init)
+    os.environ["ESPI3D_BENCH_MAP_FORMAT"] = map_format
+    if src:
+        os.environ["ESPI3D_BENCH_SRC"] = str(src)
+    else:
+        os.environ.pop("ESPI3D_BENCH_SRC", None)
     shutil.rmtree(out_dir, ignore_errors=True)
     out_dir.mkdir(parents=True)
     t_start = time.perf_counter()
@@ -382,6 +404,12 @@ def main(argv=None) -> int:
                     help="drop the maps instead of writing them (the computation's own rate: what storage costs)")
     ap.add_argument("--cold", action="store_true",
                     help="drop the frame stacks from the page cache before each timed run: the frames come from the disk")
+    ap.add_argument("--format", choices=("int16", "float32"), default="int16",
+                    help="map format of the stored runs (default int16; the float32 format is timed too, "
+                         "'<mode>_float32')")
+    ap.add_argument("--against", metavar="REV",
+                    help="also time the computation (maps dropped) of this git revision, checked out into a "
+                         "temporary worktree, in the same run: compute_speedup_against per mode")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.spin:
@@ -423,18 +451,39 @@ def main(argv=None) -> int:
         "spin": _config("classic").spin,
         "window_choice": _config("classic").window_choice,
         "storage": not args.no_storage,
+        "map_format": args.format,
         "cold_frames": bool(args.cold and hasattr(os, "posix_fadvise")),
     }
     modes = ("classic", "sliding") if args.mode == "both" else (args.mode,)
-    io = "none" if args.no_storage else "direct"
-    runs = [(m, m, io) for m in modes]
+    worktree = None
+    if args.against:
+        import subprocess
+        import tempfile
+
+        worktree = Path(tempfile.mkdtemp(prefix="espi3d_against_")) / "src_tree"
+        repo = Path(__file__).resolve().parents[1]
+        subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", "-q", str(worktree), args.against],
+                       check=True)
+        result["against"] = subprocess.run(["git", "-C", str(worktree), "rev-parse", "HEAD"], check=True,
+                                           capture_output=True, text=True).stdout.strip()
+    # (key, mode, io, map format, source tree): the stored runs in the chosen format, the
+    # computation alone (maps dropped), the float32 format stored, the page-cache run
+    runs = []
+    for m in modes:
+        if not args.no_storage:
+            runs.append((m, m, "direct", args.format, None))
+        runs.append((m + "_dropped" if not args.no_storage else m, m, "none", args.format, None))
+        if not args.no_storage and args.format != "float32":
+            runs.append((m + "_float32", m, "direct", "float32", None))
+        if worktree is not None:
+            runs.append((m + "_dropped_against", m, "none", args.format, worktree / "src"))
     if not args.no_storage and "classic" in modes:
         # the same run through the page cache (plain writes), for the direct I/O's ratio
-        runs.append(("classic_buffered", "classic", "buffered"))
-    for key, mode, run_io in runs:
+        runs.append(("classic_buffered", "classic", "buffered", "float32", None))
+    for key, mode, run_io, fmt, src in runs:
         n_states = args.states if mode == "classic" else min(args.sliding_states, args.states)
         r = run_stage(stacks, args.tmp / f"out_{key}", mode, args.workers, states=n_states, io=run_io,
-                      cold=args.cold)
+                      cold=args.cold, map_format=fmt, src=src)
         maps_per_s = r["maps"] / r["wall_s"]
         rig_rate = rig_maps_per_s(mode)
         frames = args.cameras * n_states * N
@@ -460,20 +509,38 @@ def main(argv=None) -> int:
             # share of the wall clock), and whether they went by direct I/O (espi3d.phase.mapstore)
             "write_wait_s": r["write_wait_s"],
             "direct_io": r["direct_io"],
+            "map_format": fmt if run_io != "none" else None,
         }
         shutil.rmtree(args.tmp / f"out_{key}", ignore_errors=True)
+    if worktree is not None:
+        import subprocess
+
+        subprocess.run(["git", "-C", str(worktree), "worktree", "remove", "--force", str(worktree)], check=False)
+        shutil.rmtree(worktree.parent, ignore_errors=True)
+        result["compute_speedup_against"] = {
+            m: round(result[m + ("_dropped" if not args.no_storage else "")]["maps_per_s"]
+                     / result[m + "_dropped_against"]["maps_per_s"], 3) for m in modes}
+    os.environ["ESPI3D_BENCH_MAP_FORMAT"] = args.format
+    os.environ.pop("ESPI3D_BENCH_SRC", None)
     # after the timed runs: writing 4 GB leaves a VM's host flushing for a while (a classic run
     # right after it once ran at a quarter of its speed)
     disk = result["disk_direct_write_gb_per_s"] = disk_probe(args.tmp)
     if disk:
         # what the disk alone allows, at 6.5 MB of phase + mask per map (4 + 1 bytes per pixel),
-        # and with the float32 phase alone (4 bytes per pixel: no mask, nothing else written)
+        # with the float32 phase alone (4 bytes per pixel: no mask, nothing else written), and
+        # in the int16 format (2 bytes per pixel, no mask dataset)
         caps = {}
-        for key, per_px in (("", 5), ("_phase_only", 4)):
+        for key, per_px in (("_float32", 5), ("_phase_only", 4), ("_int16", 2)):
             cap = disk * 1e9 / (H * W * per_px)
             for mode in ("classic", "sliding"):
                 caps[mode + key] = round(cap / rig_maps_per_s(mode), 2)
         result["storage_cap_realtime_factor"] = caps
+        if not args.no_storage:
+            # stored over the lower of what the computation (maps dropped) and the disk allow:
+            # 1 = storage costs nothing beyond the disk's own limit
+            result["storage_efficiency"] = {
+                m: round(result[m]["realtime_factor"] / min(result[m + "_dropped"]["realtime_factor"],
+                                                           caps[f"{m}_{args.format}"]), 3) for m in modes}
     if "classic_buffered" in result:
         result["direct_vs_buffered"] = round(result["classic"]["maps_per_s"] / result["classic_buffered"]["maps_per_s"], 2)
 

@@ -26,14 +26,17 @@ writes with plain ``pwrite``: still behind the computation, through the page cac
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import threading
 import time
 
+import numba as nb
 import numpy as np
 
-__all__ = ["ALIGN", "create_map_dataset", "is_map_dataset", "MapWriter", "MapWriteError", "file_access_kwargs"]
+__all__ = ["ALIGN", "MAP_FORMATS", "INVALID_Q", "create_map_dataset", "is_map_dataset", "MapWriter", "MapWriteError",
+           "file_access_kwargs", "quantise_map", "decode_maps", "read_maps", "map_format", "map_shape"]
 
 ALIGN = 4096
 """Byte alignment of direct I/O: offsets, lengths and buffer addresses (the page size, a
@@ -260,3 +263,187 @@ class MapWriter:
 
     def __exit__(self, *exc):
         self.close()
+
+
+# --------------------------------------------------------------------------- compact maps
+
+MAP_FORMATS = ("float32", "int16")
+"""Stored forms of the maps: ``float32`` (``phase_rad`` and a uint8 ``mask``, 5 bytes per pixel)
+or ``int16`` (``phase_q``: fixed point with a per-map offset and step, invalid pixels
+:data:`INVALID_Q`, 2 bytes per pixel and no mask dataset)."""
+
+INVALID_Q = -32768
+"""The ``phase_q`` value of an invalid pixel (its mask is 0, its phase NaN)."""
+
+_Q_MAX = 32766
+"""Largest |code| used for valid pixels (one short of the int16 range, so that rounding the
+end points of a map's span never reaches :data:`INVALID_Q`)."""
+
+
+@nb.njit(cache=True, nogil=True)
+def _finite_range(bits, r0, r1, c0, c1, stride):
+    """Min and max (as order keys, :func:`_key_value`) of the non-NaN float32 values whose bits
+    are ``bits``, over every ``stride``-th row. On the integer keys the loop vectorises; a
+    NaN-aware float min/max does not (about ten times slower)."""
+    lo, hi = np.int32(2147483647), np.int32(-2147483647)
+    for i in range(r0, r1, stride):
+        row = bits[i, c0:c1]  # a slice from 0: no negative-index test in the loop, which vectorises
+        for j in range(row.shape[0]):
+            b = row[j]
+            k = b ^ ((b >> 31) & np.int32(0x7FFFFFFF))  # increasing with the float's value
+            nan = (b & np.int32(0x7FFFFFFF)) > np.int32(0x7F800000)
+            lo = min(lo, np.int32(2147483647) if nan else k)
+            hi = max(hi, np.int32(-2147483647) if nan else k)
+    return lo, hi
+
+
+def _key_value(k) -> float:
+    b = np.int32(k) ^ ((np.int32(k) >> 31) & np.int32(0x7FFFFFFF))
+    return float(np.array([b], np.int32).view(np.float32)[0])
+
+
+@nb.njit(cache=True, nogil=True)
+def _encode(phase, r0, r1, c0, c1, offset, inv_q, out):
+    """Code of the rows and columns given, in float32 arithmetic and without branches (so
+    that the loop vectorises); codes beyond the range saturate at +-(_Q_MAX + 1)."""
+    off = np.float32(offset)
+    iq = np.float32(inv_q)
+    lo = np.float32(-(_Q_MAX + 1))
+    hi = np.float32(_Q_MAX + 1)
+    for i in range(r0, r1):
+        row, orow = phase[i, c0:c1], out[i, c0:c1]
+        for j in range(row.shape[0]):
+            v = row[j]
+            x = (v - off) * iq + np.float32(0.5)
+            x = x if x > lo else lo
+            x = x if x < hi else hi
+            x = x if v == v else np.float32(-32768.0)
+            orow[j] = np.int16(np.int32(math.floor(x)))
+
+
+@nb.njit(cache=True, nogil=True)
+def _saturated(out, r0, r1, c0, c1):
+    """Whether a code of the block saturated (+-(_Q_MAX + 1))."""
+    hi, lo = np.int16(-32768), np.int16(32767)
+    for i in range(r0, r1):
+        row = out[i, c0:c1]
+        for j in range(row.shape[0]):
+            c = row[j]
+            hi = max(hi, c)
+            lo = min(lo, np.int16(0) if c == -32768 else c)
+    return hi > _Q_MAX or lo < -_Q_MAX
+
+
+@nb.njit(cache=True, nogil=True)
+def _decode(q, offset, quantum, out, mask):
+    nan = np.float32(np.nan)
+    for m in range(q.shape[0]):
+        o, d = offset[m], quantum[m]
+        for i in range(q.shape[1]):
+            qr, orow, mrow = q[m, i], out[m, i], mask[m, i]
+            for j in range(qr.shape[0]):
+                k = qr[j]
+                orow[j] = nan if k == -32768 else np.float32(o + k * d)
+                mrow[j] = np.uint8(k != -32768)
+
+
+def quantise_map(phase, quantum_rad: float, bounds, out) -> tuple[float, float]:
+    """Fixed-point code of one unwrapped phase map, in place into ``out``.
+
+    ``code = round((phase - offset) / quantum)``; the offset is the middle of the map's
+    range, and the quantum is ``quantum_rad`` unless the map spans more than about 65532 of
+    them, when it is wider. Decoded, a pixel is within ``0.51 quantum`` of its float32 value
+    (half a step, the float32 arithmetic of the code, and the float32 rounding of the decoded
+    value).
+
+    Parameters
+    ----------
+    phase : (H, W) float32
+        Unwrapped phase, rad; NaN where invalid.
+    quantum_rad : float
+        Target step, rad (> 0).
+    bounds : (r0, r1, c0, c1)
+        Rows and columns (ends exclusive) that can hold valid pixels: only they are coded, and
+        ``out`` must hold :data:`INVALID_Q` everywhere else (the phase stage fills its buffers
+        once; its valid pixels never leave the reference's support).
+    out : (H, W) int16
+        Receives the code.
+
+    Returns
+    -------
+    offset, quantum : float
+        Of this map, rad (the decoder's ``phase = offset + code * quantum``).
+    """
+    r0, r1, c0, c1 = (int(b) for b in bounds)
+    phase = np.ascontiguousarray(phase, dtype=np.float32)
+    bits = phase.view(np.int32)
+    # The range from every 4th row first, with a margin; a map whose other rows reach beyond
+    # it (a saturated code) is coded again with its whole range.
+    for stride, margin in ((4, 1.125), (1, 1.0)):
+        klo, khi = _finite_range(bits, r0, r1, c0, c1, stride)
+        if klo > khi:  # no valid pixel in these rows
+            if stride == 1:
+                out[r0:r1, c0:c1] = INVALID_Q
+                return 0.0, float(quantum_rad)
+            continue
+        lo, hi = _key_value(klo), _key_value(khi)
+        offset = float(np.float32(0.5 * (lo + hi)))
+        inv_q = float(np.float32(1.0 / max(float(quantum_rad), margin * (hi - lo) / (2 * _Q_MAX))))
+        _encode(phase, r0, r1, c0, c1, offset, inv_q, out)
+        if stride == 1 or not _saturated(out, r0, r1, c0, c1):
+            return offset, 1.0 / inv_q
+    raise AssertionError("unreachable")
+
+
+def decode_maps(q, offset, quantum):
+    """Phase (float32, NaN where invalid) and mask (uint8) of ``int16`` maps.
+
+    Parameters
+    ----------
+    q : (n, H, W) int16
+    offset, quantum : (n,) float
+        Per-map offset and step, rad.
+
+    Returns
+    -------
+    phase_rad : (n, H, W) float32
+    mask : (n, H, W) uint8
+    """
+    q = np.ascontiguousarray(q, dtype=np.int16)
+    phase = np.empty(q.shape, np.float32)
+    mask = np.empty(q.shape, np.uint8)
+    _decode(q, np.asarray(offset, np.float64), np.asarray(quantum, np.float64), phase, mask)
+    return phase, mask
+
+
+def map_format(f) -> str:
+    """``"int16"`` or ``"float32"``: the stored form of the maps of an open phase file."""
+    return "int16" if "phase_q" in f else "float32"
+
+
+def map_shape(f) -> tuple[int, int, int]:
+    """``(n_maps, H, W)`` of an open phase file, either format."""
+    return tuple(int(x) for x in f["phase_q" if "phase_q" in f else "phase_rad"].shape)
+
+
+def read_maps(f, m0: int, m1: int):
+    """Maps ``m0 .. m1 - 1`` of an open phase file, either format, as the float32 form.
+
+    Parameters
+    ----------
+    f : h5py.File
+        ``results/phase/<camera>.h5``.
+    m0, m1 : int
+
+    Returns
+    -------
+    phase_rad : (m1 - m0, H, W) float32
+        rad, NaN where invalid.
+    mask : (m1 - m0, H, W) uint8
+        1 where valid.
+    """
+    if "phase_q" in f:
+        return decode_maps(f["phase_q"][m0:m1], f["map_offset_rad"][m0:m1], f["map_quantum_rad"][m0:m1])
+    phase = f["phase_rad"][m0:m1]
+    mask = f["mask"][m0:m1] if "mask" in f else np.isfinite(phase).astype(np.uint8)
+    return phase, mask

@@ -133,6 +133,13 @@ class PhaseConfig:
     """Row/column stride of the pixels used for the noise estimate (2e4 samples at 1280x1024)."""
     workers: int = 1
     """Processes (one camera each); 2 on a two-core machine."""
+    map_format: str = "float32"
+    """Stored maps: 'float32' (``phase_rad`` and a uint8 ``mask``, 5 bytes per pixel) or 'int16'
+    (``phase_q``: fixed point with a per-map offset and step, invalid pixels -32768 and no mask
+    dataset, 2 bytes per pixel; :func:`~espi3d.phase.mapstore.read_maps` reads either)."""
+    map_quantum_rad: float = 2e-3
+    """'int16' maps: the step, rad, or 1/20 of the map's ``noise_rad`` where that is smaller (a
+    map spanning more than 65532 steps gets a coarser one). Rounding adds at most half a step."""
 
     def __post_init__(self):
         for name, value, allowed in (
@@ -150,6 +157,10 @@ class PhaseConfig:
             raise ValueError(f"PhaseConfig.weight_power must be 0, 0.25, 0.5 or 1, got {self.weight_power}")
         if self.filter in ("box", "gauss") and self.window % 2 == 0:
             raise ValueError(f"PhaseConfig.window must be odd for the {self.filter} filter, got {self.window}")
+        if self.map_format not in mapstore.MAP_FORMATS:
+            raise ValueError(f"PhaseConfig.map_format={self.map_format!r} is not one of {mapstore.MAP_FORMATS}")
+        if not (self.map_quantum_rad > 0):
+            raise ValueError(f"PhaseConfig.map_quantum_rad must be > 0, got {self.map_quantum_rad}")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -387,6 +398,7 @@ class CameraRun:
         self.w_re, self.w_im, self.w_a = step_weights(N, phase_step_rad, with_mean=True)
         self.sat = saturation_level(stack.dtype) if config.saturation is None else float(config.saturation)
         self.sliding = config.mode == "sliding"
+        self.compact = config.map_format == "int16"
         self.n_maps = S * N - N + 1 if self.sliding else S
         self.part = self.out_path.with_name(f".{self.out_path.name}.part")
         self.resume_file = self.out_path.with_name(f".{self.out_path.stem}.resume.npz")
@@ -497,13 +509,15 @@ class CameraRun:
         self.accum = np.zeros((H, W), np.float32)
         self.alive = ref0.support.copy()
         self.g_first, self.chain_var, self.last_sig = 1.0, 0.0, float("nan")
-        require_space(self.part.parent, self.n_maps * H * W * 5 + H * W * 8, f"the phase maps of camera {self.camera}")
+        per_px = 2 if self.compact else 5
+        require_space(self.part.parent, self.n_maps * H * W * per_px + H * W * 8,
+                      f"the phase maps of camera {self.camera}")
         f = self.f = h5py.File(self.part, "w", **mapstore.file_access_kwargs())
-        mapstore.create_map_dataset(f, "phase_rad", (self.n_maps, H, W), np.float32)
-        mapstore.create_map_dataset(f, "mask", (self.n_maps, H, W), np.uint8)
+        for name, dt in _map_datasets(cfg.map_format):
+            mapstore.create_map_dataset(f, name, (self.n_maps, H, W), dt)
         f["modulation"] = ref0.modulation
         f["mean_intensity"] = ref0.A
-        for name, dt in _SERIES:
+        for name, dt in _series(cfg.map_format):
             f.create_dataset(name, (self.n_maps,), dt, fillvalue=0)
         f["time_s"] = self.t_maps
         if self.sliding:
@@ -525,7 +539,7 @@ class CameraRun:
             self.begin(ref0, warnings)
         self.n_ref_valid = max(int(ref0.support.sum()), 1)
         self.min_amp2 = (1e-6 * max(ref0.typical_amp, 1e-12)) ** 2
-        self.series = {name: np.zeros(self.n_maps, dt) for name, dt in _SERIES}
+        self.series = {name: np.zeros(self.n_maps, dt) for name, dt in _series(self.config.map_format)}
         if resume is not None:
             for name, arr in self.series.items():
                 arr[:self.start] = self.f[name][:self.start]
@@ -620,7 +634,13 @@ class CameraRun:
             last_phase, last_mask = self.out_phase[k - 1], self.out_mask[k - 1]
         else:
             self.writer.wait()
-            last_phase, last_mask = self.f["phase_rad"][mm - 1], self.f["mask"][mm - 1]
+            if self.compact:  # as stored, so that a resumed run does the same (the series is in memory)
+                s = self.series
+                phases, masks = mapstore.decode_maps(self.f["phase_q"][mm - 1:mm], s["map_offset_rad"][mm - 1:mm],
+                                                     s["map_quantum_rad"][mm - 1:mm])
+                last_phase, last_mask = phases[0], masks[0]
+            else:
+                last_phase, last_mask = self.f["phase_rad"][mm - 1], self.f["mask"][mm - 1]
         new_index = mm - 1
         np.copyto(self.alive, self.alive_before)  # undo the drops made against the old reference
         new_ref = _Reference(self.prev_frames, *self.weights(new_index, True), self.config, self.sat)
@@ -661,8 +681,23 @@ class CameraRun:
     # ---------------------------------------------------------------- writing
     def write_block(self, m0, k):
         """Maps m0 .. m0 + k - 1 from the first k of out_phase, out_mask; fresh buffers after."""
-        self.writer.submit((self.out_phase, self.out_mask), m0, k)
-        self.out_phase, self.out_mask = self.writer.acquire()
+        if not self.compact:
+            self.writer.submit((self.out_phase, self.out_mask), m0, k)
+            self.out_phase, self.out_mask = self.writer.acquire()
+            return
+        # int16: the float32 maps stay in their own buffers, their code goes to the writer's
+        (codes,) = self.writer.acquire()
+        if id(codes) not in self.filled:
+            codes.fill(mapstore.INVALID_Q)  # once per buffer: only self.bounds is coded after this
+            self.filled.add(id(codes))
+        for i in range(k):
+            noise = float(self.series["noise_rad"][m0 + i])
+            target = min(self.config.map_quantum_rad, noise / 20) if math.isfinite(noise) and noise > 0 \
+                else self.config.map_quantum_rad
+            off, step = mapstore.quantise_map(self.out_phase[i], target, self.bounds, codes[i])
+            self.series["map_offset_rad"][m0 + i] = off
+            self.series["map_quantum_rad"][m0 + i] = step
+        self.writer.submit((codes,), m0, k)
 
     def write_series(self, maps_done):
         """The per-map series of maps 0 .. maps_done - 1 into the file. Only at checkpoints and at
@@ -758,8 +793,16 @@ class CameraRun:
         self.setup()
         # The maps are written behind the computation, by direct I/O where the file system allows
         # (mapstore.MapWriter): one map per block, four buffers (one filled, three in flight).
-        self.writer = mapstore.MapWriter(self.part, [self.f["phase_rad"], self.f["mask"]], block=1, buffers=4)
-        self.out_phase, self.out_mask = self.writer.acquire()
+        names = [name for name, _ in _map_datasets(self.config.map_format)]
+        self.writer = mapstore.MapWriter(self.part, [self.f[n] for n in names], block=1, buffers=4)
+        if self.compact:
+            self.out_phase = np.empty((1, self.H, self.W), np.float32)
+            self.out_mask = np.empty((1, self.H, self.W), np.uint8)
+            # no valid pixel outside the reference's support, ever: only its bounding box is coded
+            self.bounds = kernels.mask_bounds(self.alive)
+            self.filled = set()
+        else:
+            self.out_phase, self.out_mask = self.writer.acquire()
         try:
             self.loop(progress)
             self.finish()
@@ -781,6 +824,20 @@ _SERIES = (("noise_rad", np.float32), ("correlation", np.float32), ("lost_fracti
            ("reference_state", np.int32))
 
 
+def _series(map_format: str) -> tuple:
+    """Per-map series of a phase file: (name, dtype)."""
+    if map_format == "int16":
+        return _SERIES + (("map_offset_rad", np.float64), ("map_quantum_rad", np.float64))
+    return _SERIES
+
+
+def _map_datasets(map_format: str) -> tuple:
+    """The (n_maps, H, W) datasets written by the map writer: (name, dtype)."""
+    if map_format == "int16":
+        return (("phase_q", np.int16),)
+    return (("phase_rad", np.float32), ("mask", np.uint8))
+
+
 def _maps_contiguous(path: Path) -> bool:
     """Whether the partial file's map datasets are what
     :class:`~espi3d.phase.mapstore.MapWriter` writes into."""
@@ -788,7 +845,8 @@ def _maps_contiguous(path: Path) -> bool:
 
     try:
         with h5py.File(path, "r") as f:
-            return all(mapstore.is_map_dataset(f[n]) for n in ("phase_rad", "mask"))
+            names = [n for n, _ in _map_datasets(mapstore.map_format(f))]
+            return all(mapstore.is_map_dataset(f[n]) for n in names)
     except (OSError, KeyError):
         return False
 
