@@ -57,6 +57,7 @@ _TOP = {
     "gcp": ("table", False),
     "multiview": ("table", False),
     "simulation": ("table", False),
+    "shell": ("table", False),
 }
 _ESPI = {
     "wavelength_nm": ("num", True),
@@ -75,6 +76,8 @@ _CAMERA = {
 }
 _GCP = {"markers_mm": ("markers", True)}
 _MULTIVIEW = {"table_angles_deg": ("numlist", False), "table_axis": ("vec3", False)}
+_SHELL = {"detect": ("bool", False), "max_radius_mm": ("num", False), "min_height_mm": ("num", False),
+          "polygon_camera": ("str", False), "polygon_px": ("polygon", False)}
 
 
 def _is_num(v) -> bool:
@@ -580,6 +583,8 @@ def _parse_toml(root: Path) -> dict:
         )
     _check_nonzero(path, "illumination.direction", ill.get("direction"))
     _check_cameras(path, data["cameras"])
+    if "shell" in data:
+        _check_shell(path, data["shell"], [c.get("name") for c in data["cameras"]])
     if "gcp" in data:
         _check_table(path, "gcp.", data["gcp"], _GCP)
         markers = data["gcp"]["markers_mm"]
@@ -591,6 +596,24 @@ def _parse_toml(root: Path) -> dict:
         _check_table(path, "multiview.", data["multiview"], _MULTIVIEW)
         _check_nonzero(path, "multiview.table_axis", data["multiview"].get("table_axis"))
     return data
+
+
+def _check_shell(path: Path, table: dict, camera_names: list) -> None:
+    """``[shell]``: the user's statement of the specimen region (espi3d.shape.segment.user_region)."""
+    _check_table(path, "shell.", table, _SHELL)
+    if "detect" in table and not isinstance(table["detect"], bool):
+        raise ExperimentError(f"key 'shell.detect' is {table['detect']!r}; expected true or false", path)
+    if "max_radius_mm" in table and table["max_radius_mm"] <= 0:
+        raise ExperimentError(f"key 'shell.max_radius_mm' is {table['max_radius_mm']!r}; expected > 0", path)
+    poly, cam = table.get("polygon_px"), table.get("polygon_camera")
+    if poly is not None and not (isinstance(poly, list) and len(poly) >= 3 and all(
+            isinstance(q, list) and len(q) == 2 and all(_is_num(x) for x in q) for q in poly)):
+        raise ExperimentError(f"key 'shell.polygon_px' is {poly!r}; expected an array of >= 3 [x, y] pixel pairs", path)
+    if (poly is None) != (cam is None):
+        raise ExperimentError("keys 'shell.polygon_px' and 'shell.polygon_camera' go together", path)
+    if cam is not None and cam not in camera_names:
+        raise ExperimentError(f"key 'shell.polygon_camera' is {cam!r}; expected one of the cameras "
+                              f"({', '.join(map(str, camera_names))})", path)
 
 
 def _check_nonzero(path: Path, key: str, vec) -> None:

@@ -25,7 +25,8 @@ import numpy as np
 
 from ._kernels import _cast_many
 
-__all__ = ["Primitive", "Specimen", "build_specimen", "cast_rays", "MATERIAL_PAINT", "MATERIAL_MOUNT", "MATERIAL_PLATE"]
+__all__ = ["Primitive", "Specimen", "build_specimen", "cast_rays", "MATERIAL_PAINT", "MATERIAL_MOUNT", "MATERIAL_PLATE",
+           "scene_mesh"]
 
 MATERIAL_PAINT = 0  # specimen surface, TiO2 paint
 MATERIAL_MOUNT = 1  # chamber and clamp ring
@@ -289,6 +290,16 @@ def _grid_surface(prim: Primitive, h: float):
             fan = np.stack([np.zeros(nph, dtype=np.int64), 1 + j, 1 + (j + 1) % nph], axis=1)
             faces = np.concatenate([fan, faces + 1])
         n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    elif prim.kind == "rect":
+        z, hx, hy = p[:3]
+        x = np.linspace(-hx, hx, max(2, int(math.ceil(2 * hx / h)) + 1))
+        y = np.linspace(-hy, hy, max(2, int(math.ceil(2 * hy / h)) + 1))
+        X, Y = np.meshgrid(x, y, indexing="ij")
+        v = np.stack([X, Y, np.full_like(X, z)], axis=-1).reshape(-1, 3)
+        n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+        i, j = np.meshgrid(np.arange(len(x) - 1), np.arange(len(y) - 1), indexing="ij")
+        a = (i * len(y) + j).ravel()
+        faces = np.concatenate([np.stack([a, a + len(y), a + 1], 1), np.stack([a + 1, a + len(y), a + len(y) + 1], 1)])
     else:
         raise ValueError(f"no mesh for primitive kind {prim.kind!r}")
     return v, n, faces
@@ -313,10 +324,34 @@ def specimen_mesh(specimen: Specimen, spacing_mm: float = 0.1):
     normals : (N, 3) ndarray, outward unit normals
     faces : (M, 3) int ndarray
     """
-    vs, ns, fs = [], [], []
+    v, n, f, _ = _primitives_mesh(specimen, spacing_mm, specimen_only=True)
+    return v, n, f
+
+
+def scene_mesh(specimen: Specimen, spacing_mm: float = 0.1):
+    """Triangle mesh of every surface of the scene (specimen, mount, plate) with its material.
+
+    The truth of the specimen region (``truth/scene.ply``): a reconstructed vertex takes the
+    label of the nearest scene vertex, so the shell/mount cut of the shape stage can be scored.
+
+    Returns
+    -------
+    vertices : (N, 3) ndarray, mm
+    normals : (N, 3) ndarray, outward unit normals
+    faces : (M, 3) int ndarray
+    material : (N,) uint8 ndarray
+        ``MATERIAL_PAINT`` (the specimen), ``MATERIAL_MOUNT`` (clamp ring, chamber, cup) or
+        ``MATERIAL_PLATE`` (target plate), per vertex.
+    """
+    return _primitives_mesh(specimen, spacing_mm, specimen_only=False)
+
+
+def _primitives_mesh(specimen: Specimen, spacing_mm: float, *, specimen_only: bool):
+    """Vertices, normals, faces and per-vertex material of the (specimen) primitives, one mesh."""
+    vs, ns, fs, ms = [], [], [], []
     offset = 0
     for k, prim in enumerate(specimen.primitives):
-        if not prim.specimen:
+        if specimen_only and not prim.specimen:
             continue
         v, n, f = _grid_surface(prim, spacing_mm)
         keep = ~_hidden(specimen, k, v)
@@ -330,8 +365,9 @@ def specimen_mesh(specimen: Specimen, spacing_mm: float = 0.1):
         vs.append(v)
         ns.append(n)
         fs.append(f + offset)
+        ms.append(np.full(len(v), prim.material, dtype=np.uint8))
         offset += len(v)
-    return np.concatenate(vs), np.concatenate(ns), np.concatenate(fs).astype(np.int64)
+    return np.concatenate(vs), np.concatenate(ns), np.concatenate(fs).astype(np.int64), np.concatenate(ms)
 
 
 def sample_surface(specimen: Specimen, spacing_mm: float = 0.09):

@@ -20,7 +20,7 @@ from .config import RigConfig
 from .espi import EspiCamera
 from .loading import amplitude_nm, displacement, load_factor, schedule, unit_field
 from .render import make_cameras, pixel_rays, position_camera, render_view, table_angles_deg
-from .specimens import build_specimen, sample_surface, specimen_mesh
+from .specimens import MATERIAL_PAINT, build_specimen, sample_surface, scene_mesh, specimen_mesh
 
 __all__ = ["simulate", "experiment_spec"]
 
@@ -181,7 +181,7 @@ def _write_espi(out: Path, cfg: RigConfig, spec, cams, iop, tick) -> None:
 
 
 def _write_truth(out: Path, cfg: RigConfig, spec, cams, angles, time_s, iop, tick) -> None:
-    """``truth/``: cameras, surface mesh, the displacement field on the surface, rig.json."""
+    """``truth/``: cameras, surface mesh, labelled scene mesh, the displacement field on the surface, rig.json."""
     import h5py
 
     truth = out / "truth"
@@ -189,6 +189,9 @@ def _write_truth(out: Path, cfg: RigConfig, spec, cams, angles, time_s, iop, tic
     save_cameras(truth / "cameras.json", cams, frame="world", pose="measuring position (table angle 0)")
     v, n, f = specimen_mesh(spec, cfg.truth_spacing_mm)
     write_ply(truth / "shape.ply", v, f, normals=n)
+    # The material of every surface the cameras may see: what the shell/mount cut is scored on.
+    v, n, f, mat = scene_mesh(spec, cfg.truth_spacing_mm)
+    write_ply(truth / "scene.ply", v, f, extra={"material": mat, "specimen": (mat == MATERIAL_PAINT).astype(np.uint8)})
     pts, nrm = sample_surface(spec, cfg.truth_spacing_mm)
     U = unit_field(spec, pts)
     S = len(time_s)

@@ -32,6 +32,7 @@ from ..records import check, recorded
 from .dense import DenseOptions, DenseView, dense_cloud, select_pairs
 from .gcp import MarkerOptions, detect_markers, identify_markers, refine_point, triangulate
 from .mesh import MeshOptions, poisson_mesh
+from .segment import REGION_JSON, SegmentOptions, detect_shell, plate_plane, write_region_json
 from .sfm import SfmImage, SfmOptions, run_sfm
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,8 @@ class ShapeConfig:
     """Dense stereo and fusion."""
     mesh: MeshOptions = field(default_factory=MeshOptions)
     """Poisson surface."""
+    segment: SegmentOptions = field(default_factory=SegmentOptions)
+    """The shell/mount cut of the mesh (``mesh.ply``'s vertex property ``shell``, ``region.json``)."""
     min_marker_views: int = 3
     """Images a marker must be detected in to count."""
     marker_match_px: float = 2.0
@@ -485,7 +488,12 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> tup
     t0 = time.perf_counter()
     prog(0.85, "Poisson surface")
     mesh = poisson_mesh(cloud["points"], cloud["normals"], cloud["grey"], config.mesh, work_dir=work)
-    write_ply(work / "mesh.ply", mesh["vertices"], mesh["faces"], normals=mesh["normals"], grey=mesh["grey"])
+    # The specimen region (issue 19): which vertices are the painted shell, not its mount.
+    plate_point, plate_normal = plate_plane(exp.gcp_mm, exp.table_axis)
+    region = detect_shell(mesh["vertices"], mesh["faces"], mesh["grey"], plate_point, plate_normal, config.segment)
+    write_ply(work / "mesh.ply", mesh["vertices"], mesh["faces"], normals=mesh["normals"], grey=mesh["grey"],
+              extra={"shell": region.vertex.astype(np.uint8)})
+    write_region_json(work / REGION_JSON, region)
     timings["mesh"] = time.perf_counter() - t0
 
     (work / "colmap").mkdir()
