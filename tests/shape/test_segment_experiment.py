@@ -114,3 +114,20 @@ def test_bad_shell_keys_are_one_line_errors(sim, text, match):
         assert "\n" not in str(err.value)
     finally:
         _set_shell(sim, "")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("specimen", ["sclera", "cornea"])
+def test_shape_stage_writes_the_region(tmp_path, specimen):
+    # the whole chain of the shape stage on the small rig: its mesh, its grey, its cut (4 min each here)
+    from espi3d.experiment import load_experiment
+    from espi3d.rig import RigConfig, simulate
+    from espi3d.shape import run_shape
+    from espi3d.shape.segment_eval import evaluate_region
+
+    root = simulate(tmp_path / "exp", RigConfig.preset(specimen, small=True, states=2))
+    exp = load_experiment(root)
+    out = run_shape(exp, exp.results_dir)
+    assert (out / "region.json").is_file()
+    s = evaluate_region(exp)
+    assert s["precision_pct"] >= 98.0 and s["recall_pct"] >= 98.0, s
