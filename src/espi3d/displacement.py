@@ -44,12 +44,14 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from . import __version__
 from .camera import Camera
@@ -57,7 +59,7 @@ from .errors import StageError
 from .faults import require_space
 from .io import atomic_path
 from .matching import (Matching, MatchingConfig, MeshMatching, matching_is_for, matching_sources, open_phase_files,
-                       read_matching, run_matching, sample_map, shape_files)
+                       read_matching, run_matching, sample_map_scaled, shape_files)
 from .records import recorded
 from .sensitivity import sensitivity_vectors
 
@@ -156,6 +158,22 @@ class Solver:
     max_condition: float
 
 
+def _singular_values(A: np.ndarray, min_split: int = 65536) -> np.ndarray:
+    """``np.linalg.svd(A, compute_uv=False)`` of a stack of small matrices, on two threads when it is large.
+
+    Each matrix is its own LAPACK call (which releases the GIL), so the halves give the numbers of
+    the whole stack.
+    """
+    if len(A) < min_split or (os.cpu_count() or 1) < 2:
+        return np.linalg.svd(A, compute_uv=False)
+    from concurrent.futures import ThreadPoolExecutor
+
+    half = len(A) // 2
+    with ThreadPoolExecutor(2) as pool:
+        parts = list(pool.map(lambda a: np.linalg.svd(a, compute_uv=False), (A[:half], A[half:])))
+    return np.concatenate(parts)
+
+
 def _operators(E: np.ndarray, w: np.ndarray, max_condition: float):
     """P, cond, ok for a batch: E (n, K, 3), w (n, K) (0 = camera not used)."""
     n, k, _ = E.shape
@@ -165,7 +183,7 @@ def _operators(E: np.ndarray, w: np.ndarray, max_condition: float):
     cond = np.full(n, np.inf)
     cand = count >= 3
     if cand.any():
-        s = np.linalg.svd(E[cand] * used[cand][..., None], compute_uv=False)
+        s = _singular_values(E[cand] * used[cand][..., None])
         with np.errstate(divide="ignore", invalid="ignore"):
             cond[cand] = np.where(s[:, 2] > 0, s[:, 0] / s[:, 2], np.inf)
     ok = cand & (cond <= max_condition)
@@ -208,6 +226,7 @@ def solve_states(
     *,
     white_factor: np.ndarray | None = None,
     return_residuals: bool = False,
+    cache: "OperatorCache | None" = None,
 ):
     """Solve Eq. (2) for a block of states.
 
@@ -222,6 +241,9 @@ def solve_states(
         Their standard uncertainties (nm).
     white_factor : (K, N) ndarray, optional
         Extra factor on ``sigma_nm`` (e.g. from bilinear interpolation of white noise).
+    cache : OperatorCache, optional
+        Keeps the operators of vertices that lost a camera, for the next blocks of states (the
+        same pixels are usually masked in every state); the results are the same without it.
 
     Returns
     -------
@@ -256,7 +278,10 @@ def solve_states(
         ss = sg[s][:, idx].T
         valid = solver.matched[idx] & np.isfinite(ds)
         w = np.where(valid, solver.weights[idx], 0.0)
-        P, _, ok = _operators(solver.E[idx], w, solver.max_condition)
+        if cache is None:
+            P, _, ok = _operators(solver.E[idx], w, solver.max_condition)
+        else:
+            P, ok = cache.operators(solver, idx, valid, w)
         dz = np.where(valid, ds, 0.0)
         us = np.einsum("nik,nk->ni", P, dz)
         vs = np.einsum("nik,nk->ni", P**2, np.where(valid, ss, 0.0) ** 2)
@@ -277,12 +302,44 @@ def solve_states(
     return u, sd, chi2, dof
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+class OperatorCache:
+    """Eq. (2) operators of vertices that lost cameras in some state, by vertex and cameras left.
+
+    A vertex's operator depends only on its sensitivity vectors and on which of its cameras have a
+    valid phase; the pixels masked by the phase stage are mostly the same in every state, so the
+    operators are computed once per vertex and set of cameras rather than once per state. Each
+    operator is computed by :func:`_operators` on its own rows, which gives the same numbers in any
+    batch (per-vertex LAPACK calls and per-vertex sums).
+    """
+
+    def __init__(self, n_vertices: int, n_cameras: int):
+        self.code = np.full(n_vertices, -1, dtype=np.int32)
+        self.ok = np.zeros(n_vertices, dtype=bool)
+        self.P: np.ndarray | None = None
+        self._bits = (1 << np.arange(n_cameras)).astype(np.int32)
+
+    def operators(self, solver: Solver, idx: np.ndarray, valid: np.ndarray, w: np.ndarray):
+        """(P (n, 3, K), ok (n,)) of the vertices ``idx`` with the cameras ``valid`` (n, K) and weights ``w``."""
+        if self.P is None:
+            self.P = np.zeros((len(self.code), 3, len(self._bits)))
+        code = valid.astype(np.int32) @ self._bits
+        miss = self.code[idx] != code
+        if miss.any():
+            new = idx[miss]
+            P, _, ok = _operators(solver.E[new], w[miss], solver.max_condition)
+            self.P[new] = P
+            self.ok[new] = ok
+            self.code[new] = code[miss]
+        return self.P[idx], self.ok[idx]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def _apply_operators(P, E, matched, solvable, d, sg, u, sd, rn, chi2, dof, changed):  # pragma: no cover - numba
-    # One pass per vertex and state: u = P d, var = P^2 sigma^2, residual r = d - E u.
+    # One pass per vertex and state: u = P d, var = P^2 sigma^2, residual r = d - E u. Vertices are
+    # independent (no sums across them), so the parallel loop gives the serial loop's numbers.
     nb, nk, nn = d.shape
     for b in range(nb):
-        for n in range(nn):
+        for n in prange(nn):
             if not solvable[n]:
                 for i in range(3):
                     u[b, n, i] = np.nan
@@ -331,14 +388,55 @@ def residual_ratio(chi2: np.ndarray, dof: np.ndarray, quantile: float = 0.9) -> 
     per cent of outliers (unwrapping errors) do not move the 0.9 quantile. NaN when no tuple has
     ``dof > 0``.
     """
-    from scipy import stats
+    from scipy import special
 
     sel = (dof > 0) & np.isfinite(chi2)
     if not sel.any():
         return float("nan")
-    p = stats.chi2.sf(chi2[sel], dof[sel])
-    z = stats.norm.isf(np.clip(p, 1e-300, 1.0) / 2.0)
-    return float(np.quantile(z, quantile) / stats.norm.isf((1.0 - quantile) / 2.0))
+    x, k = chi2[sel], dof[sel]
+    z = _z_order_statistics(x, k, quantile) if k.min() == k.max() else None
+    if z is None:
+        z = _abs_z(x, k)
+    return float(np.quantile(z, quantile) / -special.ndtri((1.0 - quantile) / 2.0))
+
+
+def _abs_z(chi2: np.ndarray, dof: np.ndarray) -> np.ndarray:
+    """Standard-normal |z| of the same tail probability as each ``chi2`` (>= 0) with ``dof`` (> 0).
+
+    ``scipy.special`` directly: the values of ``scipy.stats.chi2.sf`` and ``norm.isf`` for these
+    arguments, without importing ``scipy.stats`` (a second of the stage's start).
+    """
+    from scipy import special
+
+    p = special.chdtrc(dof, chi2)
+    return -special.ndtri(np.clip(p, 1e-300, 1.0) / 2.0)
+
+
+_ORDER_WINDOW = 256
+
+
+def _z_order_statistics(chi2: np.ndarray, dof: np.ndarray, quantile: float) -> np.ndarray | None:
+    """An array with the same sorted values as ``_abs_z(chi2, dof)`` around ``quantile``, or None.
+
+    With one ``dof`` for all, |z| is a non-decreasing function of chi2, so its order statistics
+    are those of chi2 mapped through it: only a window of them around the quantile's position is
+    mapped (the chi2 tail function is the stage's largest cost when applied to every vertex and
+    state), the rest is filled with the window's end values. ``np.quantile`` reads the two order
+    statistics at the quantile's position, which are then exactly those of the full mapping; the
+    window's margin covers any rounding-level non-monotonicity of the tail functions.
+    """
+    n = len(chi2)
+    if n <= 4 * _ORDER_WINDOW:
+        return None
+    pos = int(math.floor(quantile * (n - 1)))
+    a, b = max(pos - _ORDER_WINDOW, 0), min(pos + 1 + _ORDER_WINDOW, n - 1)
+    part = np.partition(chi2, (a, b))
+    zw = np.sort(_abs_z(part[a:b + 1], dof[: b + 1 - a]))
+    z = np.empty(n)
+    z[:a] = zw[0]
+    z[a:b + 1] = zw
+    z[b + 1:] = zw[-1]
+    return z
 
 
 def _local_inflation(cell_of: np.ndarray, n_cells: int, chi2: np.ndarray, dof: np.ndarray,
@@ -356,10 +454,27 @@ def _local_inflation(cell_of: np.ndarray, n_cells: int, chi2: np.ndarray, dof: n
     return np.sqrt(np.maximum(loc, 1.0))[cell_of]
 
 
+def _unique_rows(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(ijk, axis=0, return_inverse=True)`` of (N, 3) integer cells, through one int64 key.
+
+    The key orders the rows lexicographically as ``np.unique`` does, so the cells and their numbers
+    are the same; a sort of one int64 per point is several times faster than one of rows.
+    """
+    lo = ijk.min(axis=0) if len(ijk) else np.zeros(3, dtype=np.int64)
+    span = (ijk.max(axis=0) - lo + 1) if len(ijk) else np.ones(3, dtype=np.int64)
+    if len(ijk) == 0 or float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:
+        keys, inv = np.unique(ijk, axis=0, return_inverse=True)
+        return keys, inv.ravel()
+    rel = ijk - lo
+    key = (rel[:, 0] * span[1] + rel[:, 1]) * span[2] + rel[:, 2]
+    ukey, inv = np.unique(key, return_inverse=True)
+    keys = np.stack([ukey // (span[1] * span[2]), (ukey // span[2]) % span[1], ukey % span[2]], axis=1) + lo
+    return keys, inv.ravel()
+
+
 def cell_grid(points_mm: np.ndarray, cell_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Cubic cells of ``cell_mm``: the cell of every point (N,) and the face-adjacent cell pairs (P, 2)."""
-    keys, cell_of = np.unique(np.floor(points_mm / cell_mm).astype(np.int64), axis=0, return_inverse=True)
-    cell_of = cell_of.ravel()
+    keys, cell_of = _unique_rows(np.floor(points_mm / cell_mm).astype(np.int64))
     lookup = {tuple(k): i for i, k in enumerate(keys.tolist())}
     pairs = []
     for i, k in enumerate(keys.tolist()):
@@ -545,12 +660,12 @@ def sample_phases(heads, match: Matching, s0: int, s1: int, to_nm: float, jump_r
     """(s1 - s0, K, N) phase changes of the states s0..s1 at the matched vertices, in nm along each camera."""
     k, n = match.matched.shape
     d = np.empty((s1 - s0, k, n))
+    from .phase.mapstore import read_maps
+
     for j, (_, f) in enumerate(heads):
-        ph = f["phase_rad"][s0:s1]
-        mk = f["mask"][s0:s1] if "mask" in f else None
+        ph, mk = read_maps(f, s0, s1)  # float32 or int16 maps, as float32 and a uint8 mask
         for b in range(s1 - s0):
-            vals = sample_map(ph[b], match.plans[j], None if mk is None else mk[b] > 0, jump_rad=jump_rad)
-            d[b, j] = np.where(match.matched[j], vals * to_nm, np.nan)
+            sample_map_scaled(ph[b], match.plans[j], mk[b], match.matched[j], to_nm, d[b, j], jump_rad=jump_rad)
     return d
 
 
@@ -654,8 +769,12 @@ def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: Displace
 
 
 def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white, ds: dict, exp,
-                      config: DisplacementConfig, report) -> tuple[StateChecks, np.ndarray]:
-    """Sample, solve, calibrate and write every state, by chunks; returns the checks and mean u_n."""
+                      config: DisplacementConfig, report, timings: dict | None = None) -> tuple[StateChecks, np.ndarray]:
+    """Sample, solve, calibrate and write every state, by chunks; returns the checks and mean u_n.
+
+    ``timings``, when given, gets the seconds spent in ``sample``, ``solve``, ``checks`` and ``write``.
+    """
+    clock = _Clock(timings)
     verts, normals, match = mm.vertices, mm.normals, mm.matching
     noise, scale = sig_phase
     to_nm = exp.wavelength_nm / (2 * np.pi * exp.phase_sign)
@@ -667,23 +786,46 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
                    else cell_grid(verts, config.local_noise_cell_mm)[0])
         n_cells = int(cell_of.max()) + 1
     checks = StateChecks.empty(n_s)
+    cache = OperatorCache(*match.matched.shape[::-1])
     mean_un = []
     for s0 in range(0, n_s, cs):
         s1 = min(s0 + cs, n_s)
+        clock.start()
         d = sample_phases(heads, match, s0, s1, to_nm, config.jump_rad)
+        clock.lap("sample")
         sig = np.abs(to_nm) * noise[:, s0:s1].T[:, :, None] * scale[None]
-        u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True)
+        u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True, cache=cache)
+        clock.lap("solve")
         for b in range(s1 - s0):
             calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
                             config, checks)
+        clock.lap("checks")
         ds["u"][s0:s1] = u.astype(np.float32)
         ds["sigma"][s0:s1] = su.astype(np.float32)
         ds["chi2"][s0:s1] = chi2.astype(np.float32)
         ds["dof"][s0:s1] = dof.astype(np.int8)
+        clock.lap("write")
         mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
                        if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
         report(0.05 + 0.9 * s1 / n_s, f"displacement: state {s1}/{n_s}")
     return checks, np.concatenate(mean_un)
+
+
+class _Clock:
+    """Adds the seconds between laps to ``timings[name]`` (nothing when ``timings`` is None)."""
+
+    def __init__(self, timings: dict | None):
+        self.timings = timings
+        self.t = time.perf_counter()
+
+    def start(self) -> None:
+        self.t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        if self.timings is not None:
+            self.timings[name] = self.timings.get(name, 0.0) + now - self.t
+        self.t = now
 
 
 def _log_checks(checks: StateChecks, config: DisplacementConfig) -> None:
@@ -775,20 +917,25 @@ def run_displacement(
     if out_path.exists() and not overwrite and _is_done(out_path, config):
         log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
         return out_path
+    t_start = time.perf_counter()
     mm = read_matching(mpath)
+    timings = {"read_matching": time.perf_counter() - t_start}
     cameras, names = mm.cameras, mm.matching.camera_names
     if names != list(exp.camera_names):
         raise StageError(f"matching.h5 is for cameras {names}, the experiment has {list(exp.camera_names)}", mpath)
     heads = open_phase_files(exp, phase_dir, cameras)
     try:
         flags = phase_attribute_flags(exp, heads, cameras)
+        t0 = time.perf_counter()
         noise, scale, solver, white = _solver(exp, mm, heads, config)
+        timings["operators"] = time.perf_counter() - t0
         n_pts = len(mm.vertices)
         require_space(out_dir, exp.n_states * n_pts * 29 + n_pts * (60 + 12 * len(cameras)), "displacement.h5")
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
                 ds = _create_outputs(out, mm, solver, exp, config)
-                checks, mean_un = _solve_all_states(heads, mm, solver, (noise, scale), white, ds, exp, config, report)
+                checks, mean_un = _solve_all_states(heads, mm, solver, (noise, scale), white, ds, exp, config, report,
+                                                    timings)
                 out["residual_ratio"] = checks.ratios.astype(np.float32)
                 out["residual_coherence"] = checks.coherence.astype(np.float32)
                 out["noise_scale"] = checks.noise_scale.astype(np.float32)
@@ -802,6 +949,8 @@ def run_displacement(
                     raise StageError("consistency check failed: " + "; ".join(flags), out_path)
                 _write_attrs(out, exp, names, mm, flags, {"ok": not flags, "flags": flags, **summary}, config,
                              {"matching": str(mpath), "phase_dir": str(phase_dir)})
+                # seconds per part (benchmarks/bench_run.py); the file's closing is not in them
+                out.attrs["timings_json"] = json.dumps({**timings, "total": time.perf_counter() - t_start})
     finally:
         for _, f in heads:
             f.close()

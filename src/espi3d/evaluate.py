@@ -598,7 +598,12 @@ def _strain_errors(f, s: int, t: dict, near, wv):
     """One state's measured-minus-true principal strains and what the figures select them by."""
     pm = f["principal"][s].astype(np.float64)
     ps = f["principal_sigma"][s].astype(np.float64)
-    dm = f["direction_max"][s].astype(np.float64)
+    if "direction_max" in f:  # a strain.h5 of an older stage
+        dm = f["direction_max"][s].astype(np.float64)
+    else:
+        from .results import derive_strain
+
+        dm = derive_strain(f["E"][s], f["basis"][...])["direction_max"].astype(np.float64)
     m = near & np.isfinite(pm).all(axis=1) & (wv > 0)
     err = pm - t["principal"]
     dsig = np.hypot(ps[:, 0], ps[:, 1])

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from . import __version__
 from .camera import Camera, load_cameras
@@ -35,7 +35,7 @@ from .visibility import (MAX_VIEW_ANGLE_DEG, orient_normals, smooth_normals, ver
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SamplingPlan", "sampling_plan", "sample_map", "Matching", "match_vertices", "coverage",
+__all__ = ["SamplingPlan", "sampling_plan", "sample_map", "sample_map_scaled", "Matching", "match_vertices", "coverage",
            "MatchingConfig", "MeshMatching", "match_mesh", "run_matching", "read_matching"]
 
 
@@ -85,18 +85,52 @@ def sampling_plan(xy: np.ndarray, shape: tuple[int, int]) -> SamplingPlan:
     inside = finite & (x >= 0) & (y >= 0) & (x < w) & (y < h)
     fr = y - 0.5
     fc = x - 0.5
+    # the float -> int casts stay NumPy's (their result for out-of-range values is NumPy's)
     r0 = np.floor(fr).astype(np.int64)
     c0 = np.floor(fc).astype(np.int64)
-    tr = fr - r0
-    tc = fc - c0
-    rows = np.stack([r0, r0, r0 + 1, r0 + 1], axis=1)
-    cols = np.stack([c0, c0 + 1, c0, c0 + 1], axis=1)
-    weight = np.stack([(1 - tr) * (1 - tc), (1 - tr) * tc, tr * (1 - tc), tr * tc], axis=1)
-    in_bounds = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w) & inside[:, None]
-    index = np.clip(rows, 0, h - 1) * w + np.clip(cols, 0, w - 1)
-    nr = np.clip(np.floor(y).astype(np.int64), 0, h - 1)
-    nc = np.clip(np.floor(x).astype(np.int64), 0, w - 1)
-    return SamplingPlan(index, weight, in_bounds, nr * w + nc, inside, (h, w))
+    nr = np.floor(y).astype(np.int64)
+    nc = np.floor(x).astype(np.int64)
+    n = len(x)
+    index = np.empty((n, 4), dtype=np.int64)
+    weight = np.empty((n, 4))
+    in_bounds = np.empty((n, 4), dtype=bool)
+    nearest = np.empty(n, dtype=np.int64)
+    _plan_kernel(fr, fc, r0, c0, nr, nc, inside, h, w, index, weight, in_bounds, nearest)
+    return SamplingPlan(index, weight, in_bounds, nearest, inside, (h, w))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _plan_kernel(fr, fc, r0, c0, nr, nc, inside, h, w, index, weight, in_bounds, nearest):  # pragma: no cover
+    # corners (r0, c0), (r0, c0+1), (r0+1, c0), (r0+1, c0+1); bilinear weights of the corners
+    for i in prange(len(fr)):
+        tr = fr[i] - np.float64(r0[i])
+        tc = fc[i] - np.float64(c0[i])
+        weight[i, 0] = (1 - tr) * (1 - tc)
+        weight[i, 1] = (1 - tr) * tc
+        weight[i, 2] = tr * (1 - tc)
+        weight[i, 3] = tr * tc
+        for j in range(4):
+            r = r0[i] + j // 2
+            c = c0[i] + j % 2
+            in_bounds[i, j] = r >= 0 and r < h and c >= 0 and c < w and inside[i]
+            index[i, j] = min(max(r, 0), h - 1) * w + min(max(c, 0), w - 1)
+        nearest[i] = min(max(nr[i], 0), h - 1) * w + min(max(nc[i], 0), w - 1)
+
+
+def _flat_inputs(values: np.ndarray, plan: SamplingPlan, valid: np.ndarray | None):
+    """(flat map, flat uint8 mask, has mask) for the sampling kernels; checks the map's shape."""
+    if values.shape != plan.shape:
+        raise ValueError(f"map of shape {values.shape} sampled with a plan for {plan.shape}")
+    flat = np.ascontiguousarray(values).reshape(-1)
+    if valid is None:
+        return flat, np.ones(1, dtype=np.uint8), False
+    valid = np.asarray(valid)
+    if valid.dtype == bool:
+        return flat, np.ascontiguousarray(valid).reshape(-1).view(np.uint8), True
+    if valid.dtype == np.uint8:
+        # any non-zero byte is valid, as the kernels test it
+        return flat, np.ascontiguousarray(valid).reshape(-1), True
+    return flat, (np.ascontiguousarray(valid).reshape(-1) != 0).view(np.uint8), True
 
 
 def sample_map(
@@ -126,68 +160,103 @@ def sample_map(
         them where one is invalid, else the value of the pixel containing the point if valid,
         else NaN.
     """
-    if values.shape != plan.shape:
-        raise ValueError(f"map of shape {values.shape} sampled with a plan for {plan.shape}")
-    flat = np.ascontiguousarray(values).reshape(-1)
-    if valid is None:
-        vflat = np.ones(1, dtype=np.uint8)
-        has_valid = False
-    else:
-        vflat = np.ascontiguousarray(valid).reshape(-1).view(np.uint8) if np.asarray(valid).dtype == bool \
-            else (np.ascontiguousarray(valid).reshape(-1) != 0).view(np.uint8)
-        has_valid = True
+    flat, vflat, has_valid = _flat_inputs(values, plan, valid)
     out = np.empty(len(plan.nearest))
     _sample(flat, vflat, has_valid, plan.index, plan.weight, plan.in_bounds, plan.nearest, plan.inside,
             np.inf if jump_rad is None else float(jump_rad), out)
     return out
 
 
-@njit(cache=True, nogil=True)
-def _sample(flat, valid, has_valid, index, weight, in_bounds, nearest, inside, jump, out):  # pragma: no cover
+@njit(cache=True, nogil=True, inline="always")
+def _sample_point(flat, valid, has_valid, index, weight, in_bounds, nearest, inside, jump, i):  # pragma: no cover
     # corners 0:(r0, c0) 1:(r0, c0+1) 2:(r0+1, c0) 3:(r0+1, c0+1)
-    v = np.empty(4)
-    ok = np.empty(4, dtype=np.bool_)
-    for i in range(out.shape[0]):
-        if not inside[i]:
-            out[i] = np.nan
-            continue
-        cnt = 0
-        lo = np.inf
-        hi = -np.inf
-        miss = -1
-        for j in range(4):
-            x = np.float64(flat[index[i, j]])
-            good = in_bounds[i, j] and np.isfinite(x)
-            if has_valid and good:
-                good = valid[index[i, j]] != 0
-            ok[j] = good
-            v[j] = x
-            if good:
-                cnt += 1
-                lo = min(lo, x)
-                hi = max(hi, x)
-            else:
-                miss = j
-        if cnt == 4 and hi - lo <= jump:
-            out[i] = weight[i, 0] * v[0] + weight[i, 1] * v[1] + weight[i, 2] * v[2] + weight[i, 3] * v[3]
-            continue
-        if cnt == 3 and hi - lo <= jump:
-            # plane through the three valid corners: exact for a linear phase
-            opp = 3 - miss
-            ro = opp // 2
-            co = opp % 2
-            vo = v[opp]
-            v_col = v[ro * 2 + (1 - co)]
-            v_row = v[(1 - ro) * 2 + co]
-            tc = weight[i, 1] + weight[i, 3]
-            tr = weight[i, 2] + weight[i, 3]
-            out[i] = vo + (tc - co) / (1 - 2 * co) * (v_col - vo) + (tr - ro) / (1 - 2 * ro) * (v_row - vo)
-            continue
-        x = np.float64(flat[nearest[i]])
-        good = np.isfinite(x)
+    if not inside[i]:
+        return np.nan
+    v0 = v1 = v2 = v3 = 0.0
+    cnt = 0
+    lo = np.inf
+    hi = -np.inf
+    miss = -1
+    for j in range(4):
+        x = np.float64(flat[index[i, j]])
+        good = in_bounds[i, j] and np.isfinite(x)
         if has_valid and good:
-            good = valid[nearest[i]] != 0
-        out[i] = x if good else np.nan
+            good = valid[index[i, j]] != 0
+        if j == 0:
+            v0 = x
+        elif j == 1:
+            v1 = x
+        elif j == 2:
+            v2 = x
+        else:
+            v3 = x
+        if good:
+            cnt += 1
+            lo = min(lo, x)
+            hi = max(hi, x)
+        else:
+            miss = j
+    if cnt == 4 and hi - lo <= jump:
+        return weight[i, 0] * v0 + weight[i, 1] * v1 + weight[i, 2] * v2 + weight[i, 3] * v3
+    if cnt == 3 and hi - lo <= jump:
+        # plane through the three valid corners: exact for a linear phase
+        opp = 3 - miss
+        ro = opp // 2
+        co = opp % 2
+        vs = (v0, v1, v2, v3)
+        vo = vs[opp]
+        v_col = vs[ro * 2 + (1 - co)]
+        v_row = vs[(1 - ro) * 2 + co]
+        tc = weight[i, 1] + weight[i, 3]
+        tr = weight[i, 2] + weight[i, 3]
+        return vo + (tc - co) / (1 - 2 * co) * (v_col - vo) + (tr - ro) / (1 - 2 * ro) * (v_row - vo)
+    x = np.float64(flat[nearest[i]])
+    good = np.isfinite(x)
+    if has_valid and good:
+        good = valid[nearest[i]] != 0
+    return x if good else np.nan
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sample(flat, valid, has_valid, index, weight, in_bounds, nearest, inside, jump, out):  # pragma: no cover
+    # points are independent: the parallel loop gives the serial loop's numbers
+    for i in prange(out.shape[0]):
+        out[i] = _sample_point(flat, valid, has_valid, index, weight, in_bounds, nearest, inside, jump, i)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _sample_scaled(flat, valid, has_valid, index, weight, in_bounds, nearest, inside, jump, use, scale,
+                   out):  # pragma: no cover
+    # out[i] = sample * scale where use[i], else NaN (one camera's path-length changes of a state)
+    for i in prange(out.shape[0]):
+        if use[i]:
+            out[i] = _sample_point(flat, valid, has_valid, index, weight, in_bounds, nearest, inside, jump, i) * scale
+        else:
+            out[i] = np.nan
+
+
+def sample_map_scaled(values: np.ndarray, plan: SamplingPlan, valid: np.ndarray | None, use: np.ndarray,
+                      scale: float, out: np.ndarray, *, jump_rad: float | None = np.pi) -> np.ndarray:
+    """``np.where(use, sample_map(values, plan, valid, jump_rad=jump_rad) * scale, nan)`` written into ``out``.
+
+    One pass over the points, no temporaries (the displacement stage's per-state sampling).
+
+    Parameters
+    ----------
+    values, plan, valid, jump_rad
+        As in :func:`sample_map`.
+    use : (N,) bool ndarray
+        Points to sample (the others get NaN).
+    scale : float
+        Factor on the sampled values (e.g. rad -> nm).
+    out : (N,) float64 ndarray
+        Filled in place and returned.
+    """
+    flat, vflat, has_valid = _flat_inputs(values, plan, valid)
+    _sample_scaled(flat, vflat, has_valid, plan.index, plan.weight, plan.in_bounds, plan.nearest, plan.inside,
+                   np.inf if jump_rad is None else float(jump_rad), np.ascontiguousarray(use, dtype=np.bool_),
+                   float(scale), out)
+    return out
 
 
 @dataclass(frozen=True)
@@ -466,13 +535,15 @@ def _open_phase_file(exp, path: Path, cam: Camera, h5py):
         f = h5py.File(path, "r")
     except OSError as exc:
         raise StageError(f"not a readable HDF5 phase file: {exc}", path) from None
+    from .phase.mapstore import map_shape
+
     problem = None
     for key in ("phase_rad", "modulation", "noise_rad"):
-        if key not in f:
+        if key not in f and not (key == "phase_rad" and "phase_q" in f):  # float32 or int16 maps
             problem = f"phase file has no dataset {key!r}"
             break
     else:
-        s, h, w = f["phase_rad"].shape
+        s, h, w = map_shape(f)
         if int(f.attrs.get("complete", 0)) != 1:
             problem = "phase file is incomplete (attribute complete != 1); rerun the phase stage"
         elif (h, w) != (cam.height, cam.width):

@@ -33,7 +33,23 @@ import numpy as np
 
 from .errors import Espi3dError
 
-__all__ = ["load_results", "resolve_results_dir", "Results", "StateResult", "split_normal", "STRAIN_STATE_FIELDS", "UNITS"]
+__all__ = [
+    "load_results",
+    "resolve_results_dir",
+    "Results",
+    "StateResult",
+    "split_normal",
+    "STRAIN_STATE_FIELDS",
+    "STORED_STRAIN_FIELDS",
+    "DERIVED_STRAIN_FIELDS",
+    "UNITS",
+    "ROUNDING",
+    "round_for_storage",
+    "rounding_bound",
+    "create_compact",
+    "GZIP_LEVEL",
+    "derive_strain",
+]
 
 #: Datasets ``displacement.h5`` must have for the API to work, with their rank.
 _REQUIRED = {"points_mm": 2, "faces": 2, "normals": 2, "u_nm": 3, "sigma_nm": 3, "tuple_size": 1, "time_s": 1, "iop_mmhg": 1}
@@ -49,6 +65,14 @@ STRAIN_STATE_FIELDS = (
     "equivalent",
     "max_shear",
 )
+
+#: The per-state datasets the strain stage stores; the others of ``STRAIN_STATE_FIELDS`` are
+#: functions of ``E`` and ``basis`` (:func:`derive_strain`), computed on reading.
+STORED_STRAIN_FIELDS = ("E", "E_sigma", "principal", "principal_sigma")
+
+#: Strain fields computed from ``E`` and the basis on reading (not stored by the strain stage;
+#: read from the file where an older one holds them).
+DERIVED_STRAIN_FIELDS = ("direction_max", "area_change", "equivalent", "max_shear")
 
 #: Unit of every array the API returns (``""`` is dimensionless).
 UNITS = {
@@ -89,6 +113,136 @@ _STRAIN_DIMS = {
     "equivalent": (),
     "max_shear": (),
 }
+
+
+# --- compact storage ----------------------------------------------------------------------
+#: How the per-state datasets are rounded before they are compressed (docs/results-format.md):
+#: ``("absolute", q)`` rounds to the nearest multiple of the power of two ``q`` (error <= q / 2),
+#: ``("relative", b)`` keeps ``b`` mantissa bits of the float32 (error <= 2^-(b+1) of the value).
+#: Either way the stored value is a float32 whose low mantissa bits are zero, which the shuffle
+#: filter gathers into runs of zero bytes for deflate; every HDF5 reader gets physical values.
+#: The quanta are far below the noise: 2-6 nm for ``u_nm``, ~1e-5 for the strain sigma (the
+#: displacement's 2^-7 nm over a 1 mm gauge is 8e-9 of strain: storing strain finer is noise).
+ROUNDING = {
+    "u_nm": ("absolute", 2.0**-7),
+    "abs_nm": ("absolute", 2.0**-7),
+    "normal_nm": ("absolute", 2.0**-7),
+    "inplane_nm": ("absolute", 2.0**-7),
+    "sigma_nm": ("relative", 7),
+    "residual_chi2": ("relative", 7),
+    "E": ("absolute", 2.0**-27),
+    "principal": ("absolute", 2.0**-27),
+    "area_change": ("absolute", 2.0**-27),
+    "equivalent": ("absolute", 2.0**-27),
+    "max_shear": ("absolute", 2.0**-27),
+    "E_sigma": ("relative", 7),
+    "principal_sigma": ("relative", 7),
+    "direction_max": ("absolute", 2.0**-10),
+    "direction_min": ("absolute", 2.0**-10),
+}
+
+#: Deflate level of the compact datasets (level 4 packs only 1-3 % of the raw size better than
+#: level 1, at 1.5x the time; measured on the 60-state --small sclera).
+GZIP_LEVEL = 1
+
+
+def round_for_storage(values, name: str) -> np.ndarray:
+    """``values`` as float32, rounded by the rule of ``ROUNDING[name]`` (NaN and inf kept).
+
+    The rounding is applied to the float32 value, so the stored number differs from
+    ``values.astype(np.float32)`` by at most the rule's bound.
+
+    Parameters
+    ----------
+    values : array_like
+        Any float array.
+    name : str
+        A key of :data:`ROUNDING`.
+
+    Returns
+    -------
+    ndarray of float32, the shape of ``values``
+    """
+    kind, amount = ROUNDING[name]
+    x = np.asarray(values, dtype=np.float32)
+    if kind == "absolute":
+        # x / q and k * q are exact for a power of two q; k * q is a float32 wherever the
+        # float32 spacing is finer than q, and x itself is a multiple of q wherever it is not
+        q = float(amount)
+        with np.errstate(invalid="ignore"):
+            return (np.rint(x.astype(np.float64) / q) * q).astype(np.float32)
+    drop = 23 - int(amount)
+    bits = np.ascontiguousarray(x).view(np.uint32)
+    # round half up in magnitude: a carry out of the mantissa moves to the next binade, as it should
+    rounded = ((bits + np.uint32(1 << (drop - 1))) & np.uint32((0xFFFFFFFF << drop) & 0xFFFFFFFF)).view(np.float32)
+    # next to the float32 maximum the carry would make inf: such a value is kept as it is
+    return np.where(np.isfinite(x) & np.isfinite(rounded), rounded, x)
+
+
+def rounding_bound(values, name: str) -> np.ndarray:
+    """The largest difference :func:`round_for_storage` may make to each of ``values`` (float32)."""
+    kind, amount = ROUNDING[name]
+    x = np.abs(np.asarray(values, dtype=np.float64))
+    if kind == "absolute":
+        return np.full_like(x, float(amount) / 2)
+    # below the smallest normal float32 (1.2e-38) the spacing is fixed: the bound is absolute there
+    return np.maximum(x, 2.0**-126) * 2.0 ** -(int(amount) + 1)
+
+
+def create_compact(group, name: str, shape: tuple, chunks: tuple, *, rounding: str | None = None,
+                   fillvalue=np.nan):
+    """An empty float32 dataset with shuffle and deflate, its rounding in its attributes.
+
+    Write it with ``ds[...] = round_for_storage(values, rounding)``. Attributes: ``rounding``
+    (``absolute`` or ``relative``) and ``quantum`` (the absolute step) or ``mantissa_bits``, and
+    ``max_rounding_error`` (absolute, or relative to the value), so any reader can state the
+    rounding without this package.
+
+    Parameters
+    ----------
+    group : h5py.Group
+    name : str
+        Dataset name.
+    shape, chunks : tuple of int
+    rounding : str, optional
+        Key of :data:`ROUNDING` (default ``name``).
+    fillvalue : float, optional
+    """
+    kind, amount = ROUNDING[rounding or name]
+    chunks = tuple(max(1, min(int(c), int(n))) for c, n in zip(chunks, shape))
+    ds = group.create_dataset(name, shape, np.float32, chunks=chunks, fillvalue=fillvalue, shuffle=True,
+                              compression="gzip", compression_opts=GZIP_LEVEL)
+    ds.attrs["rounding"] = kind
+    if kind == "absolute":
+        ds.attrs["quantum"] = float(amount)
+        ds.attrs["max_rounding_error"] = float(amount) / 2
+    else:
+        ds.attrs["mantissa_bits"] = int(amount)
+        ds.attrs["max_rounding_error"] = 2.0 ** -(int(amount) + 1)
+    return ds
+
+
+def derive_strain(E: np.ndarray, basis: np.ndarray) -> dict[str, np.ndarray]:
+    """The strain fields that are functions of ``E`` and the basis (not stored in ``strain.h5``).
+
+    Parameters
+    ----------
+    E : (..., N, 3) ndarray
+        Green-Lagrange E11, E22, E12 in ``basis`` (NaN where no fit).
+    basis : (N, 2, 3) ndarray
+        Tangent vectors e1, e2 of every vertex.
+
+    Returns
+    -------
+    dict of str -> float32 ndarray
+        ``direction_max`` (..., N, 3), unit 3D direction of the max principal strain;
+        ``area_change`` (J - 1), ``equivalent`` (von Mises, incompressible membrane) and
+        ``max_shear`` ((E1 - E2) / 2), (..., N), by :func:`espi3d.strain.core.strain_from_components`.
+    """
+    from .strain.core import strain_from_components
+
+    res = strain_from_components(np.asarray(E, dtype=np.float64), np.asarray(basis, dtype=np.float64))
+    return {k: res[k].astype(np.float32) for k in DERIVED_STRAIN_FIELDS}
 
 
 @dataclass(frozen=True)
@@ -202,6 +356,34 @@ def _backend_array_class():
     return H5BackendArray
 
 
+@functools.cache
+def _derived_array_class():
+    """The xarray backend-array class of a derived strain field: ``E`` read where indexed, then derived."""
+    from xarray.backends import BackendArray
+    from xarray.core import indexing
+
+    class DerivedStrainArray(BackendArray):
+        """A field of :func:`derive_strain` as a lazily indexed (state, vertex[, component]) array."""
+
+        def __init__(self, E_dataset, basis: np.ndarray, name: str, lock: threading.Lock):
+            self._E = _backend_array_class()(E_dataset, lock)
+            self._basis = basis
+            self._name = name
+            self.shape = tuple(E_dataset.shape[:2]) + ((3,) if name == "direction_max" else ())
+            self.dtype = np.dtype(np.float32)
+
+        def __getitem__(self, key):
+            return indexing.explicit_indexing_adapter(key, self.shape, indexing.IndexingSupport.OUTER_1VECTOR, self._raw)
+
+        def _raw(self, key: tuple):
+            key = tuple(key)
+            E = self._E._raw((key[0], key[1], slice(None)))
+            out = derive_strain(E, self._basis[key[1]])[self._name]
+            return out[..., key[2]] if len(key) > 2 else out
+
+    return DerivedStrainArray
+
+
 def _lazy(dataset, lock: threading.Lock):
     from xarray.core import indexing
 
@@ -312,11 +494,11 @@ class Results:
     def _check_strain(self, path: Path) -> None:
         g = self._strain
         s, n = self.n_states, self.n_vertices
-        for name in STRAIN_STATE_FIELDS + ("basis",):
+        for name in STORED_STRAIN_FIELDS + ("basis",):
             if name not in g:
                 raise Espi3dError(f"missing dataset '{name}' (not a strain.h5 of espi3d)", path)
         for name in STRAIN_STATE_FIELDS:
-            if g[name].shape[:2] != (s, n):
+            if name in g and g[name].shape[:2] != (s, n):
                 raise Espi3dError(
                     f"dataset '{name}' has shape {g[name].shape}, expected ({s}, {n}, ...) as in displacement.h5", path
                 )
@@ -500,9 +682,24 @@ class Results:
         with self._lock:
             if name in self._disp and self._disp[name].ndim >= 2 and self._disp[name].shape[0] == self.n_states:
                 return self._disp[name][i, rows]
-            if self._strain is not None and name in STRAIN_STATE_FIELDS:
+            if self._strain is not None and name in STRAIN_STATE_FIELDS and name in self._strain:
                 return self._strain[name][i, rows]
+            derived = self._strain is not None and name in DERIVED_STRAIN_FIELDS
+            if derived:
+                E = self._strain["E"][i, rows]
+        if derived:
+            return derive_strain(E, self.strain_basis[rows])[name]
         raise KeyError(f"no per-state dataset '{name}' in {sorted(self.paths)}")
+
+    def _strain_state(self, i: int) -> dict[str, np.ndarray]:
+        """Every field of ``STRAIN_STATE_FIELDS`` of state ``i``: stored ones read, the others derived."""
+        with self._lock:
+            out = {name: self._strain[name][i] for name in STRAIN_STATE_FIELDS if name in self._strain}
+        missing = [name for name in DERIVED_STRAIN_FIELDS if name not in out]
+        if missing:
+            derived = derive_strain(out["E"], self.strain_basis)
+            out.update({name: derived[name] for name in missing})
+        return {name: out[name] for name in STRAIN_STATE_FIELDS}
 
     def state(self, i: int) -> StateResult:
         """Read one state: displacement, uncertainty, its normal/in-plane split and strain.
@@ -522,7 +719,7 @@ class Results:
         abs_nm, normal_nm, inplane_nm = split_normal(u, self.normals)
         strain = None
         if self._strain is not None:
-            strain = {name: self.read_state_field(name, i) for name in STRAIN_STATE_FIELDS}
+            strain = self._strain_state(i)
             n = self.normals.astype(np.float64)
             strain["direction_min"] = np.cross(n, strain["direction_max"].astype(np.float64)).astype(np.float32)
         return StateResult(
@@ -622,8 +819,15 @@ class Results:
             "sigma_nm": var(("state", "vertex", "component"), _lazy(self._disp["sigma_nm"], self._lock), "sigma_nm", long_name="standard uncertainty of the displacement"),
         }
         if self._strain is not None:
+            from xarray.core import indexing
+
             for name in STRAIN_STATE_FIELDS:
-                v[name] = var(("state", "vertex") + _STRAIN_DIMS[name], _lazy(self._strain[name], self._lock), name)
+                if name in self._strain:
+                    data = _lazy(self._strain[name], self._lock)
+                else:
+                    data = indexing.LazilyIndexedArray(
+                        _derived_array_class()(self._strain["E"], self.strain_basis, name, self._lock))
+                v[name] = var(("state", "vertex") + _STRAIN_DIMS[name], data, name)
             v["strain_basis"] = var(("vertex", "basis_vector", "component"), self.strain_basis, "basis", long_name="tangent basis of E")
         coords = {
             "state": np.arange(self.n_states),

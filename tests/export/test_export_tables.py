@@ -4,7 +4,7 @@ import h5py
 import numpy as np
 import scipy.io
 
-from espi3d.results import load_results
+from espi3d.results import load_results, round_for_storage
 
 
 def read_csv(path):
@@ -54,8 +54,9 @@ def test_matlab_order_and_values(exported):
         assert m["abs_nm"].shape == (n, s) and m["iop_mmhg"].shape == (s, 1)
         assert m["principal"].shape == (n, 2, s) and m["area_change"].shape == (n, s)
         for i in range(s):
-            np.testing.assert_array_equal(m["u_nm"][:, :, i], f["u_nm"][i])
-            np.testing.assert_array_equal(m["E"][:, :, i], g["E"][i])
+            # rounded as the results are (the stages' files pass through unchanged: the rounding is idempotent)
+            np.testing.assert_array_equal(m["u_nm"][:, :, i], round_for_storage(f["u_nm"][i], "u_nm"))
+            np.testing.assert_array_equal(m["E"][:, :, i], round_for_storage(g["E"][i], "E"))
         np.testing.assert_array_equal(m["faces"], f["faces"][...] + 1)  # MATLAB indexes from 1
         np.testing.assert_array_equal(m["points_mm"], f["points_mm"][...])
     readme = str(m["README"][0])
@@ -78,8 +79,9 @@ def test_matlab_v73_when_large(exported, tmp_path):
     with h5py.File(path) as m, h5py.File(results / "displacement.h5") as f:
         # MATLAB shows an HDF5 dataset with its axes reversed: (S, 3, N) here is N x 3 x S there.
         assert m["u_nm"].shape == (s, 3, n) and m["u_nm"].attrs["MATLAB_class"] == b"single"
+        assert set(m["u_nm"]._filters) == {"shuffle", "gzip"}  # filters MATLAB's own v7.3 files use
         for i in range(s):
-            np.testing.assert_array_equal(m["u_nm"][i].T, f["u_nm"][i])
+            np.testing.assert_array_equal(m["u_nm"][i].T, round_for_storage(f["u_nm"][i], "u_nm"))
         np.testing.assert_array_equal(m["faces"][...].T, f["faces"][...] + 1)
         assert m["iop_mmhg"].shape == (1, s) and m["iop_mmhg"].attrs["MATLAB_class"] == b"double"
         readme = m["README"][...].ravel().astype("<u2").tobytes().decode("utf-16-le")

@@ -55,8 +55,14 @@ def uncovered(n: int) -> np.ndarray:
     return np.arange(n) % 5 == 4
 
 
-def make_results(folder: Path, *, n_states: int = 4, n_side: int = 9, strain: bool = True, seed: int = 0) -> Path:
-    """Write a complete synthetic results folder into ``folder`` and return it."""
+def make_results(folder: Path, *, n_states: int = 4, n_side: int = 9, strain: bool = True, seed: int = 0,
+                 derived_strain: bool = True) -> Path:
+    """Write a complete synthetic results folder into ``folder`` and return it.
+
+    ``derived_strain=False`` leaves ``direction_max``, ``area_change``, ``equivalent`` and
+    ``max_shear`` out of ``strain.h5``, as the strain stage does (the results API derives them
+    from ``E``); True writes them, as an older strain stage did.
+    """
     rng = np.random.default_rng(seed)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -109,6 +115,8 @@ def make_results(folder: Path, *, n_states: int = 4, n_side: int = 9, strain: bo
         }
         with h5py.File(folder / "strain.h5", "w") as f:
             for k, v in fields.items():
+                if not derived_strain and k in ("direction_max", "area_change", "equivalent", "max_shear"):
+                    continue
                 v = np.asarray(v, np.float32).copy()
                 if v.ndim >= 2 and v.shape[0] == n_states and k != "basis":
                     v[:, gone] = np.nan

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from espi3d.errors import StageError
+from espi3d.results import ROUNDING, load_results
 from espi3d.rig.specimens import Primitive, _grid_surface
 from espi3d.strain import StrainConfig, run_strain
 from espi3d.visibility import vertex_areas
@@ -69,9 +70,13 @@ def test_schema(results):
     with h5py.File(path, "r") as f:
         shapes = {k: (f[k].shape, f[k].dtype) for k in f}
         assert shapes["basis"] == ((n, 2, 3), np.float32)
-        for k, tail in (("E", (3,)), ("E_sigma", (3,)), ("principal", (2,)), ("principal_sigma", (2,)),
-                        ("direction_max", (3,)), ("area_change", ()), ("equivalent", ()), ("max_shear", ())):
+        for k, tail in (("E", (3,)), ("E_sigma", (3,)), ("principal", (2,)), ("principal_sigma", (2,))):
             assert shapes[k] == ((N_STATES, n) + tail, np.float32), k
+            # rounded and compressed with filters every HDF5 library has (no plugin)
+            assert f[k].compression == "gzip" and f[k].shuffle and f[k].attrs["rounding"] in ("absolute", "relative")
+        # functions of E and the basis are left to the results API
+        for k in ("direction_max", "area_change", "equivalent", "max_shear"):
+            assert k not in f, k
         assert shapes["n_gauge"] == ((n,), np.int32)
         assert shapes["time_s"][0] == (N_STATES,) and shapes["iop_mmhg"][1] == np.float64
         for a in ("gauge_mm", "rigid_body_removed", "units_json", "config_json", "version"):
@@ -83,7 +88,8 @@ def test_schema(results):
         # never-measured vertices get no strain; one lost in a single state keeps its gauge fit
         assert (f["n_gauge"][:40] == 0).all() and np.isnan(f["E"][-1][:40]).all()
         assert (f["n_gauge"][100:110] > 0).all() and np.isfinite(f["E"][2][100:110]).all()
-        d_max = f["direction_max"][-1].astype(float)
+    with load_results(d) as r:
+        d_max = r.state(-1).strain["direction_max"].astype(float)
         ok = np.isfinite(d_max).all(axis=1)
         np.testing.assert_allclose(np.einsum("ni,ni->n", d_max[ok], np.cross(b[ok, 0], b[ok, 1])), 0.0, atol=1e-5)
 
@@ -93,7 +99,8 @@ def test_inflation_accuracy_and_sigma(results):
     with h5py.File(path, "r") as f:
         p = f["principal"][...].astype(float)
         ps = f["principal_sigma"][...].astype(float)
-        dA = f["area_change"][...].astype(float)
+    with load_results(d) as r:
+        dA = np.stack([r.state(s).strain["area_change"] for s in range(N_STATES)]).astype(float)
     inner = np.hypot(v[:, 0], v[:, 1]) < R * math.sin(math.radians(20.0)) - 1.0
     for s in range(1, N_STATES):
         e = eps[s] + eps[s] ** 2 / 2
@@ -147,8 +154,8 @@ def test_rigid_body_removal_does_not_change_strain(tmp_path):
     with h5py.File(b, "r") as f:
         E1 = f["E"][...]
         assert int(f.attrs["rigid_body_removed"]) == 1
-    # float32 storage of strains ~2e-4: a few 1e-11 of rounding
-    np.testing.assert_allclose(E1, E0, atol=1e-10, equal_nan=True)
+    # float64 rounding differences (~1e-11) can move a value across a rounding boundary: one quantum
+    np.testing.assert_allclose(E1, E0, atol=ROUNDING["E"][1] + 1e-10, equal_nan=True)
 
 
 def test_errors(tmp_path):
@@ -174,3 +181,54 @@ def test_cli_registers():
     a = build_parser().parse_args(["strain", "EXP", "--gauge-mm", "0.7", "--json", "--overwrite"])
     assert from_args(StrainConfig, a).gauge_mm == 0.7 and a.json and a.overwrite and a.out is None
     assert callable(a.func)
+
+
+def _stored(path):
+    with h5py.File(path, "r") as f:
+        data = {k: f[k][...] for k in f}
+        attrs = {k: f.attrs[k] for k in ("rigid_body_json", "n_support", "support_spacing_mm") if k in f.attrs}
+    return data, attrs
+
+
+@pytest.mark.parametrize("chunk_mb", [0.01, 256.0])
+def test_blocks_of_vertices_give_identical_files(tmp_path, chunk_mb):
+    # rigid-body removal on: the blocks' support displacement must be each state's corrected one
+    _write_displacement(tmp_path / "displacement.h5", rigid=True)
+    whole = _stored(run_strain(_exp(tmp_path), tmp_path, StrainConfig(gauge_mm=0.8, remove_rigid_body=True,
+                                                                     block_vertices=10**9)))
+    # 4 blocks of 700 vertices; chunk_mb 0.01 reads the support again for every block and state
+    # chunk, 256 reads it once for all
+    blocked = _stored(run_strain(_exp(tmp_path), tmp_path, StrainConfig(gauge_mm=0.8, remove_rigid_body=True,
+                                                                       block_vertices=700, chunk_mb=chunk_mb),
+                                 overwrite=True))
+    assert len(whole[0]["basis"]) > 2 * 700
+    assert whole[1] == blocked[1]
+    assert sorted(whole[0]) == sorted(blocked[0])
+    for k, a in whole[0].items():
+        assert a.dtype == blocked[0][k].dtype and np.array_equal(a, blocked[0][k], equal_nan=True), k
+
+
+def test_stored_strain_within_the_stated_rounding_of_the_unrounded_fit(results):
+    from espi3d.results import rounding_bound
+    from espi3d.strain.core import build_gauge_operator, gauge_strain
+
+    d, v, eps, cfg, path = results
+    with h5py.File(d / "displacement.h5", "r") as f:
+        pts, normals = f["points_mm"][...], f["normals"][...].astype(float)
+        u, sg = f["u_nm"][...].astype(float), f["sigma_nm"][...].astype(float)
+    measured = np.isfinite(u).all(axis=2)
+    op = build_gauge_operator(pts, normals, cfg.gauge_mm, support_mask=measured.all(axis=0),
+                              centre_mask=measured.any(axis=0), target_points=cfg.target_points,
+                              min_points=cfg.min_points, max_normal_angle_deg=cfg.max_normal_angle_deg,
+                              min_isotropy=cfg.min_isotropy, height_term=cfg.height_term)
+    with h5py.File(path, "r") as f:
+        for s in range(N_STATES):
+            ref = gauge_strain(op, u[s], sg[s])
+            for name in ("E", "E_sigma", "principal", "principal_sigma"):
+                want = ref[name].astype(np.float32)
+                got = f[name][s]
+                assert np.array_equal(np.isnan(got), np.isnan(want)), name
+                ok = np.isfinite(want)
+                diff = np.abs(got[ok].astype(float) - want[ok])
+                assert (diff <= rounding_bound(want[ok], name)).all(), (name, s, diff.max())
+                assert diff.max() > 0  # rounded at all: the low bits are cleared

@@ -5,10 +5,14 @@ uncertainty), so the XDMF file copies nothing: every array of a state is a ``Hyp
 pointing into ``displacement.h5``/``strain.h5`` (``u_nm[s, :, :]``, ``E[s, :, 0]``, ...), and the
 mesh is the same two datasets (``points_mm``, ``faces``) for every state. Only the quantities the
 files do not hold are written, once, to ``derived.h5`` beside the XDMF file: ``|u|``, the normal
-component and the in-plane magnitude (S, N) and, with strain, the min principal direction
-(S, N, 3) = ``n x direction_max``. XDMF's own ``Function`` DataItems could compute them on the fly,
-but their expression syntax differs between readers (``vtkXdmfReader`` evaluates ``sqrt`` and
-silently ignores ``SQRT``); a small file works in any reader.
+component and the in-plane magnitude (S, N) and, with strain, the principal directions
+(S, N, 3) and the area change, equivalent strain and maximum shear (S, N), which ``strain.h5``
+leaves to the results API (a file of an older strain stage that holds them is referenced
+instead). They are rounded and compressed as the results are (:data:`espi3d.results.ROUNDING`,
+shuffle + deflate, which every HDF5 reader decodes). XDMF's own ``Function`` DataItems could
+compute them on the fly, but their expression syntax differs between readers
+(``vtkXdmfReader`` evaluates ``sqrt`` and silently ignores ``SQRT``); a small file works in any
+reader.
 
 No library writes XDMF that references existing HDF5 datasets (meshio's and VTK's XDMF writers
 copy the arrays into a file of their own), so the XML is built with :mod:`xml.etree` here. The
@@ -25,6 +29,7 @@ also read, but only the XDMF Reader is tested. Point data per state: ``displacem
 
 from __future__ import annotations
 
+import json
 import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -32,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_path, atomic_write_text
+from ..results import DERIVED_STRAIN_FIELDS, create_compact, round_for_storage
 
 __all__ = ["write_paraview", "POINT_ARRAYS", "STRAIN_POINT_ARRAYS"]
 
@@ -105,35 +111,49 @@ def _slab(parent, ref: str, shape, dtype, state: int, component: int | None) -> 
     _hdf_item(slab, ref, shape, dtype)
 
 
+def derived_fields(results) -> dict[str, tuple]:
+    """The per-state fields ``derived.h5`` holds: name -> (shape, dtype).
+
+    ``abs_nm``, ``normal_nm``, ``inplane_nm`` (S, N); with strain ``direction_min`` (S, N, 3) and
+    each of ``direction_max``, ``area_change``, ``equivalent``, ``max_shear`` that ``strain.h5``
+    does not hold.
+    """
+    s, n = results.n_states, results.n_vertices
+    out = {k: ((s, n), np.dtype("f4")) for k in _DERIVED}
+    if results.has_strain:
+        out["direction_min"] = ((s, n, 3), np.dtype("f4"))
+        for name in DERIVED_STRAIN_FIELDS:
+            if not _has(results, name):
+                out[name] = ((s, n, 3) if name == "direction_max" else (s, n), np.dtype("f4"))
+    return out
+
+
 def write_derived(results, path: Path, progress=None) -> Path:
-    """Write ``derived.h5``: ``abs_nm``, ``normal_nm``, ``inplane_nm`` (S, N) and ``direction_min``.
+    """Write ``derived.h5``: the fields of :func:`derived_fields`, one state at a time, compact.
 
     Parameters
     ----------
     results : espi3d.results.Results
     path : Path
-        The file to write (atomically), one state at a time.
+        The file to write (atomically).
     progress : callable(fraction, message), optional
     """
     import h5py
 
     s, n = results.n_states, results.n_vertices
-    chunk = (1, min(n, 1 << 16))
+    fields = derived_fields(results)
     with atomic_path(path, suffix=".h5") as tmp:
         with h5py.File(tmp, "w") as f:
-            out = {k: f.create_dataset(k, (s, n), "f4", chunks=chunk) for k in _DERIVED}
-            if results.has_strain:
-                out["direction_min"] = f.create_dataset("direction_min", (s, n, 3), "f4", chunks=chunk + (3,))
+            out = {k: create_compact(f, k, shape, (1, 1 << 16) + shape[2:]) for k, (shape, _) in fields.items()}
             for i in range(s):
                 st = results.state(i)
-                out["abs_nm"][i] = st.abs_nm
-                out["normal_nm"][i] = st.normal_nm
-                out["inplane_nm"][i] = st.inplane_nm
-                if results.has_strain:
-                    out["direction_min"][i] = st.strain["direction_min"]
+                for name, ds in out.items():
+                    value = getattr(st, name) if name in _DERIVED else st.strain[name]
+                    ds[i] = round_for_storage(value, name)
                 if progress is not None:
                     progress((i + 1) / s, f"derived fields: state {i + 1}/{s}")
-            f.attrs["units_json"] = '{"abs_nm": "nm", "normal_nm": "nm", "inplane_nm": "nm", "direction_min": ""}'
+            units = {k: ("nm" if k in _DERIVED else "") for k in fields}
+            f.attrs["units_json"] = json.dumps(units)
             f.attrs["complete"] = 1
     return path
 
@@ -154,9 +174,8 @@ def xdmf_tree(results, xdmf_path: Path, derived_path: Path) -> ET.ElementTree:
     def ref(path: Path, h5path: str) -> str:
         return f"{os.path.relpath(path, folder)}:{h5path}"
 
-    s, n = results.n_states, results.n_vertices
-    derived_shapes = {k: ((s, n), np.dtype("f4")) for k in _DERIVED}
-    derived_shapes["direction_min"] = ((s, n, 3), np.dtype("f4"))
+    s = results.n_states
+    derived_shapes = derived_fields(results)
 
     def source(name):
         if name in derived_shapes:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_path
+from ..results import GZIP_LEVEL, round_for_storage
 
 __all__ = ["state_columns", "write_state_csv", "write_means_csv", "write_matlab", "mat_size_bytes", "MAT_V5_LIMIT_BYTES"]
 
@@ -148,6 +149,8 @@ def mat_readme(results, version: str) -> str:
         ]
     else:
         lines.append("No strain (no strain.h5 when exported).")
+    lines.append("Rounding (docs/results-format.md): displacements to 2^-7 nm (error <= 0.004 nm), sigmas to 8 "
+                 "significant bits (<= 0.4 %), strains to 2^-27 (<= 4e-9), directions to 2^-10.")
     return "\n".join(lines)
 
 
@@ -179,10 +182,11 @@ def _write_mat_v5(results, tmp: Path) -> None:
     for i in range(n_states):
         st = results.state(i)
         for name in need:
-            v[name][..., i] = _state_value(st, name)
+            v[name][..., i] = round_for_storage(_state_value(st, name), name)
     v["camera_names"] = ",".join(results.camera_names)
     v["README"] = mat_readme(results, "v5")
-    savemat(tmp, v, format="5", do_compression=False, oned_as="column")
+    # compressed v5 (MATLAB's own default "-v7" format): the rounded values pack tightly
+    savemat(tmp, v, format="5", do_compression=True, oned_as="column")
 
 
 def _mat73_header() -> bytes:
@@ -213,12 +217,15 @@ def _write_mat_v73(results, tmp: Path) -> None:
         for name, c in _mat_per_state_fields(results).items():
             shape = (n_states, n) if c == 1 else (n_states, c, n)
             chunks = (1, min(n, 1 << 18)) if c == 1 else (1, c, min(n, 1 << 16))
-            dsets[name] = f.create_dataset(name, shape, "f4", chunks=chunks)
+            # deflate + shuffle, as MATLAB's own v7.3 files use; rounded as the results are (no
+            # attributes beyond MATLAB's own: the README variable states the rounding)
+            dsets[name] = f.create_dataset(name, shape, "f4", chunks=chunks, shuffle=True, compression="gzip",
+                                           compression_opts=GZIP_LEVEL)
             tag(dsets[name], "single")
         for i in range(n_states):
             st = results.state(i)
             for name, ds in dsets.items():
-                ds[i] = np.asarray(_state_value(st, name), np.float32).T
+                ds[i] = round_for_storage(_state_value(st, name), name).T
         for name, text in (("camera_names", ",".join(results.camera_names)), ("README", mat_readme(results, "v7.3"))):
             chars = np.frombuffer(text.encode("utf-16-le"), "<u2").reshape(-1, 1)  # MATLAB 1 x L char
             ds = f.create_dataset(name, data=chars)

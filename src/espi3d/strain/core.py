@@ -53,6 +53,8 @@ __all__ = [
     "triangle_deformation",
     "GaugeOperator",
     "build_gauge_operator",
+    "GaugeSupport",
+    "gauge_support",
     "gauge_gradient",
     "gauge_strain",
     "select_gauge",
@@ -346,6 +348,56 @@ def _subsample(points: np.ndarray, idx: np.ndarray, spacing: float) -> np.ndarra
     return idx[np.sort(first)]
 
 
+@dataclass(frozen=True)
+class GaugeSupport:
+    """The support points of every gauge radius, chosen from all the centres (see :func:`gauge_support`).
+
+    Blocks of rows of one operator (``build_gauge_operator(..., rows=...)``) share it, so that
+    every block fits exactly the rows the whole operator would.
+    """
+
+    levels: np.ndarray
+    """(L,) float: the distinct gauge radii, mm, ascending."""
+    supports: tuple
+    """L (P_l,) int arrays: the support subsample of each radius (vertex indices, ascending)."""
+    spacings: tuple
+    """L floats: the voxel size of each subsample, mm (0: not thinned)."""
+    support: np.ndarray
+    """(P,) int: the union of the subsamples, ascending (the operator's columns)."""
+
+
+def _radius_and_centres(points_mm, gauge_mm, centre_mask):
+    N = len(points_mm)
+    radius = np.broadcast_to(np.asarray(gauge_mm, dtype=np.float64), (N,))
+    if not np.all(radius > 0):
+        raise ValueError(f"gauge_mm must be > 0, got {np.min(radius)}")
+    cen = np.flatnonzero(np.ones(N, bool) if centre_mask is None else np.asarray(centre_mask, bool))
+    return radius, cen
+
+
+def gauge_support(points_mm: np.ndarray, gauge_mm, *, support_mask: np.ndarray | None = None,
+                  centre_mask: np.ndarray | None = None, target_points: int = 64, workers: int = 1) -> GaugeSupport:
+    """The support subsample of a gauge operator (the first step of :func:`build_gauge_operator`).
+
+    Parameters are those of :func:`build_gauge_operator`.
+
+    Returns
+    -------
+    GaugeSupport
+    """
+    P = np.asarray(points_mm, dtype=np.float64)
+    radius, cen = _radius_and_centres(P, gauge_mm, centre_mask)
+    sup_all = np.flatnonzero(np.ones(len(P), bool) if support_mask is None else np.asarray(support_mask, bool))
+    levels = np.unique(radius[cen]) if len(cen) else np.atleast_1d(np.max(np.asarray(gauge_mm, np.float64)))
+    supports, spacings = [], []
+    for r in levels:
+        spacing, support = _support_subsample(P, sup_all, cen[radius[cen] == r], float(r), target_points, workers)
+        supports.append(support)
+        spacings.append(spacing)
+    union = supports[0] if len(supports) == 1 else np.unique(np.concatenate(supports))
+    return GaugeSupport(levels=levels, supports=tuple(supports), spacings=tuple(spacings), support=union)
+
+
 def build_gauge_operator(
     points_mm: np.ndarray,
     normals: np.ndarray,
@@ -363,6 +415,8 @@ def build_gauge_operator(
     point_weights: np.ndarray | None = None,
     block: int = 8192,
     workers: int = 1,
+    rows: slice | None = None,
+    plan: GaugeSupport | None = None,
 ) -> GaugeOperator:
     """Build the gauge least-squares operator of a surface (see the module docstring).
 
@@ -409,6 +463,14 @@ def build_gauge_operator(
         Vertices per vectorised block (memory ~ block * 4 * target_points * 100 bytes).
     workers : int, optional
         Threads of the KD-tree queries.
+    rows : slice, optional
+        Build only the rows of these vertices (a contiguous range): the operator's rows, basis,
+        ``valid``, ``n_gauge`` and ``radius_mm`` are then those of ``rows``, each exactly as in
+        the whole operator. Blocks of rows bound the memory (the whole operator of 1.2 M
+        vertices is ~4 GB); pass the same ``plan`` to every block.
+    plan : GaugeSupport, optional
+        The support subsample (:func:`gauge_support` with the same points, radii and masks);
+        computed here when not given.
 
     Returns
     -------
@@ -419,28 +481,30 @@ def build_gauge_operator(
 
     P = np.asarray(points_mm, dtype=np.float64)
     N = len(P)
-    radius = np.broadcast_to(np.asarray(gauge_mm, dtype=np.float64), (N,))
-    if not np.all(radius > 0):
-        raise ValueError(f"gauge_mm must be > 0, got {np.min(radius)}")
+    radius, cen = _radius_and_centres(P, gauge_mm, centre_mask)
+    if plan is None:
+        plan = gauge_support(P, gauge_mm, support_mask=support_mask, centre_mask=centre_mask,
+                             target_points=target_points, workers=workers)
+    r0, r1, _ = (slice(None) if rows is None else rows).indices(N)
+    n_rows = max(r1 - r0, 0)
+    if rows is not None:
+        cen = cen[(cen >= r0) & (cen < r1)]
     basis = tangent_basis(normals)
     nrm = np.cross(basis[:, 0], basis[:, 1])
-    sup_all = np.flatnonzero(np.ones(N, bool) if support_mask is None else np.asarray(support_mask, bool))
-    cen = np.flatnonzero(np.ones(N, bool) if centre_mask is None else np.asarray(centre_mask, bool))
     pw_all = None if point_weights is None else np.asarray(point_weights, np.float64)
     fit = dict(cos_max=math.cos(math.radians(max_normal_angle_deg)), min_points=min_points,
                min_isotropy=min_isotropy, height_term=height_term, fit_normal=fit_normal,
                plane_fraction=plane_fraction, workers=workers)
-    parts, supports, spacings = [], [], []
-    n_gauge = np.zeros(N, dtype=np.int32)
-    valid = np.zeros(N, dtype=bool)
+    parts = []
+    n_gauge = np.zeros(n_rows, dtype=np.int32)
+    valid = np.zeros(n_rows, dtype=bool)
     truncated = 0
-    levels = np.unique(radius[cen]) if len(cen) else np.atleast_1d(np.max(np.asarray(gauge_mm, np.float64)))
-    for r in levels:
+    levels = plan.levels
+    for r, support in zip(levels, plan.supports):
         r = float(r)
         cen_r = cen[radius[cen] == r]
-        spacing, support = _support_subsample(P, sup_all, cen_r, r, target_points, workers)
-        supports.append(support)
-        spacings.append(spacing)
+        if not len(cen_r):
+            continue
         kq = int(min(max(2 * target_points, 2 * min_points), max(len(support), 1)))
         if len(support) < min_points:
             continue
@@ -454,20 +518,22 @@ def build_gauge_operator(
             rows_b, cols_b, v1_b, v2_b, centres, counts, trunc = _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis,
                                                                             r=r, kq=kq, **fit)
             # columns as vertex indices until every radius's support is known
-            parts.append((rows_b, support[cols_b], v1_b, v2_b))
-            n_gauge[centres] = counts
-            valid[centres] = True
+            parts.append((rows_b - r0, support[cols_b], v1_b, v2_b))
+            n_gauge[centres - r0] = counts
+            valid[centres - r0] = True
             truncated += trunc
-    support = supports[0] if len(supports) == 1 else np.unique(np.concatenate(supports))
+    support = plan.support
     parts = [(rw, np.searchsorted(support, cl), v1, v2) for rw, cl, v1, v2 in parts]
-    cols_a, indptr, d1, d2 = _csr_arrays(parts, N)
+    cols_a, indptr, d1, d2 = _csr_arrays(parts, n_rows)
     # the five matrices share one sparsity pattern (same index arrays, no copies)
-    shape = (N, max(len(support), 1))
+    shape = (n_rows, max(len(support), 1))
     L1, L2, P11, P22, P12 = (csr_matrix((d, cols_a, indptr), shape=shape, copy=False)
                              for d in (d1, d2, d1 * d1, d2 * d2, d1 * d2))
-    return GaugeOperator(L1=L1, L2=L2, P11=P11, P22=P22, P12=P12, support=support, basis=basis, valid=valid, n_gauge=n_gauge,
-                         gauge_mm=float(levels.max()), support_spacing_mm=float(min(spacings)), truncated=truncated,
-                         radius_mm=np.where(valid, radius, np.nan))
+    return GaugeOperator(L1=L1, L2=L2, P11=P11, P22=P22, P12=P12, support=support,
+                         basis=basis if rows is None else basis[r0:r1].copy(),
+                         valid=valid, n_gauge=n_gauge, gauge_mm=float(levels.max()),
+                         support_spacing_mm=float(min(plan.spacings)), truncated=truncated,
+                         radius_mm=np.where(valid, radius[r0:r1], np.nan))
 
 
 def _support_subsample(P, sup_all, cen, r: float, target_points: int, workers: int):
@@ -593,7 +659,8 @@ def gauge_gradient(op: GaugeOperator, u_nm: np.ndarray) -> np.ndarray:
     u = np.asarray(u_nm, dtype=np.float64)
     single = u.ndim == 2
     u = u[None] if single else u
-    out = np.empty(u.shape[:2] + (3, 2))
+    # one row per operator row (a block of vertices has fewer rows than u has points)
+    out = np.empty((len(u), op.L1.shape[0], 3, 2))
     for s in range(len(u)):
         us = u[s][op.support]
         out[s, :, :, 0] = op.L1 @ us
@@ -728,7 +795,7 @@ def _strain_covariance(op: GaugeOperator, sigma_nm: np.ndarray) -> np.ndarray:
     """(S, N, 3, 3) covariance of the linearised E11, E22, E12 (dimensionless^2)."""
     P11, P22, P12 = op.P11, op.P22, op.P12
     e1, e2 = op.basis[:, 0], op.basis[:, 1]
-    cov = np.empty(sigma_nm.shape[:2] + (3, 3))
+    cov = np.empty((len(sigma_nm), P11.shape[0], 3, 3))
     for s in range(len(sigma_nm)):
         v = sigma_nm[s][op.support] ** 2
         S11, S22, S12 = P11 @ v, P22 @ v, P12 @ v  # (N, 3) per world component

@@ -1,10 +1,18 @@
 """The strain stage: ``results/displacement.h5`` -> ``results/strain.h5`` (``espi3d strain``).
 
-Reads the displacement by chunks of states (never whole), builds the gauge operator of the
-mesh once (:func:`espi3d.strain.core.build_gauge_operator`) and applies it to every state.
-The support of the fits is the set of vertices with a displacement in *every* state, so one
-operator serves all states; a vertex measured in some states only (a 4-tuple rejected in one
-state) still gets a strain from its neighbours but does not enter their fits.
+Reads the displacement by chunks of states (never whole) and builds the gauge operator of the
+mesh (:func:`espi3d.strain.core.build_gauge_operator`) one block of vertices at a time, applying
+each block to every state before the next, so memory is set by ``block_vertices`` and
+``chunk_mb``, not by the mesh or the number of states (each row is the whole operator's: the
+results do not depend on the block). The support of the fits is the set of vertices with a
+displacement in *every* state, so one operator serves all states; a vertex measured in some
+states only (a 4-tuple rejected in one state) still gets a strain from its neighbours but does
+not enter their fits.
+
+Stored: ``E``, ``E_sigma``, ``principal``, ``principal_sigma`` (rounded, shuffle + deflate:
+:data:`espi3d.results.ROUNDING`, docs/results-format.md); the principal direction, area change,
+equivalent strain and maximum shear are functions of ``E`` and ``basis`` that the results API
+derives on reading (:func:`espi3d.results.derive_strain`).
 
 The default gauge radius is chosen by measurement on the virtual rig (error against the true
 strain against the gauge, docs/strain.md): the noise part of the error falls with the radius and
@@ -29,7 +37,8 @@ from .. import __version__
 from ..errors import StageError
 from ..io import atomic_path
 from ..records import recorded
-from .core import build_gauge_operator, gauge_strain, remove_rigid_body, select_gauge
+from ..results import GZIP_LEVEL, STORED_STRAIN_FIELDS, create_compact, round_for_storage
+from .core import build_gauge_operator, gauge_strain, gauge_support, remove_rigid_body, select_gauge
 
 __all__ = ["StrainConfig", "run_strain", "strain_inputs", "strain_outputs", "STRAIN_UNITS"]
 
@@ -79,6 +88,10 @@ class StrainConfig:
     """Remove each state's least-squares rigid-body motion before the fit (strain is invariant)."""
     chunk_mb: float = 256.0
     """Displacement read per chunk of states, MB (float32 u and sigma)."""
+    block_vertices: int = 131072
+    """Vertices per block of the gauge operator, built and applied to every state before the
+    next (memory ~4 kB per vertex at 64 support points: 0.5 GB per block of 131072; the whole
+    operator of the 1.2 M-vertex sclera is ~5 GB). The results do not depend on it."""
     workers: int = 1
     """Threads of the KD-tree queries."""
 
@@ -93,6 +106,8 @@ class StrainConfig:
             raise ValueError(f"min_gauge_mm must be in [0, gauge_mm], got {self.min_gauge_mm}")
         if not self.ici_threshold > 0:
             raise ValueError(f"ici_threshold must be > 0, got {self.ici_threshold}")
+        if self.block_vertices < 1:
+            raise ValueError(f"block_vertices must be >= 1, got {self.block_vertices}")
 
     def radii_mm(self) -> list[float]:
         """The candidate gauge radii, largest first (one without ``min_gauge_mm``)."""
@@ -103,7 +118,7 @@ class StrainConfig:
 
 
 # options that do not change the written numbers
-_RUN_ONLY = ("chunk_mb", "workers")
+_RUN_ONLY = ("chunk_mb", "block_vertices", "workers")
 
 
 def _result_config(config: StrainConfig) -> dict:
@@ -161,10 +176,10 @@ def run_strain(
     -------
     Path
         ``strain.h5``: ``basis`` (N, 2, 3) f4, ``E``/``E_sigma`` (S, N, 3) f4, ``principal``/
-        ``principal_sigma`` (S, N, 2) f4, ``direction_max`` (S, N, 3) f4, ``area_change``,
-        ``equivalent``, ``max_shear`` (S, N) f4, ``n_gauge`` (N,) i4, ``time_s``, ``iop_mmhg``
-        (S,) f8; attributes ``gauge_mm``, ``rigid_body_removed``, ``units_json``, ``config_json``,
-        ``version``, ``complete`` = 1 (see docs/strain.md).
+        ``principal_sigma`` (S, N, 2) f4 (rounded: docs/results-format.md), ``n_gauge`` (N,) i4,
+        ``gauge_radius_mm`` (N,) f4, ``time_s``, ``iop_mmhg`` (S,) f8; attributes ``gauge_mm``,
+        ``rigid_body_removed``, ``units_json``, ``config_json``, ``version``, ``complete`` = 1
+        (see docs/strain.md).
 
     Raises
     ------
@@ -202,13 +217,14 @@ def run_strain(
             report(0.03, f"strain: gauge radii chosen on state {peak}")
             radius = _adaptive_radius(pts, normals, du[peak].astype(np.float64), dsg[peak].astype(np.float64),
                                       finite_all, finite_any, config)
-        report(0.05, "strain: gauge operator")
-        op = _gauge_operator(pts, normals, finite_all, finite_any, config, radius)
+        report(0.05, "strain: gauge support")
+        plan = gauge_support(pts, radius, support_mask=finite_all, centre_mask=finite_any,
+                             target_points=config.target_points, workers=config.workers)
         areas = fin["vertex_area_mm2"][...] if "vertex_area_mm2" in fin else None
         weights = None if areas is None else np.where(finite_all, areas, 0)
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
-                _write_strain(out, fin, op, pts, weights, config, cs, report)
+                _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config, cs, report)
                 if adaptive:
                     out.attrs["gauge_selection_state"] = int(peak)
                 out.attrs["source"] = str(src)
@@ -278,52 +294,100 @@ def _adaptive_radius(pts, normals, u, sg, finite_all, finite_any, config: Strain
     return radius
 
 
-def _gauge_operator(pts, normals, finite_all, finite_any, config: StrainConfig, radius):
-    op = build_gauge_operator(pts, normals, radius, **_operator_options(finite_all, finite_any, config))
-    if op.truncated:
-        log.info("%d gauges held more than the queried support points (their nearest ones were used)", op.truncated)
-    log.info("strain: %d of %d vertices with a gauge fit (gauge %.3g mm, %d support points, %.1f per gauge)",
-             int(op.valid.sum()), len(pts), config.gauge_mm, len(op.support),
-             float(op.n_gauge[op.valid].mean()) if op.valid.any() else 0.0)
-    return op
+def _support_states(du, dsg, support, pts, weights, config: StrainConfig, cs: int, s0: int, s1: int,
+                    rigid: list | None):
+    """(S', P, 3) float64 displacement and sigma of the support points in states ``s0:s1``.
 
-
-def _write_strain(out, fin, op, pts, weights, config: StrainConfig, cs: int, report) -> None:
-    """Every state's gauge strain into the open ``strain.h5``, by chunks of states."""
-    du, dsg = fin["u_nm"], fin["sigma_nm"]
-    n_s, n_p = du.shape[:2]
-    chunks_n = int(min(n_p, 65536))
-    comp = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
-    out.create_dataset("basis", data=op.basis.astype(np.float32), **comp)
-    out.create_dataset("n_gauge", data=op.n_gauge.astype(np.int32), **comp)
-    out.create_dataset("gauge_radius_mm", data=op.radius_mm.astype(np.float32), **comp)
-    out["time_s"] = fin["time_s"][...].astype(np.float64)
-    out["iop_mmhg"] = fin["iop_mmhg"][...].astype(np.float64)
-    dsets = {}
-    for name, tail in (("E", (3,)), ("E_sigma", (3,)), ("principal", (2,)), ("principal_sigma", (2,)),
-                       ("direction_max", (3,)), ("area_change", ()), ("equivalent", ()), ("max_shear", ())):
-        dsets[name] = out.create_dataset(name, (n_s, n_p) + tail, np.float32, chunks=(1, chunks_n) + tail,
-                                         fillvalue=np.nan, **comp)
-    rigid = []
-    for s0 in range(0, n_s, cs):
-        s1 = min(s0 + cs, n_s)
-        u = du[s0:s1].astype(np.float64)
-        sg = dsg[s0:s1].astype(np.float64)
-        for b in range(s1 - s0):
-            ub = u[b]
+    Read by chunks of ``cs`` states; each state's rigid-body motion is removed over *all* its
+    vertices first where asked (and recorded in ``rigid`` when it is a list), as the unblocked
+    fit would.
+    """
+    n = s1 - s0
+    u_sup = np.empty((n, len(support), 3))
+    sg_sup = np.empty((n, len(support), 3))
+    for c0 in range(s0, s1, cs):
+        c1 = min(c0 + cs, s1)
+        u = du[c0:c1]
+        sg = dsg[c0:c1]
+        for b in range(c1 - c0):
+            ub = u[b].astype(np.float64)
             if config.remove_rigid_body:
                 ub, R, t = remove_rigid_body(pts, ub, weights)
-                rigid.append({"state": s0 + b, "rotation": R.tolist(), "translation_nm": t.tolist()})
-            res = gauge_strain(op, ub, sg[b])
-            for name, ds in dsets.items():
-                ds[s0 + b] = res[name].astype(np.float32)
-        report(0.1 + 0.9 * s1 / n_s, f"strain: state {s1}/{n_s}")
+                if rigid is not None:
+                    rigid.append({"state": c0 + b, "rotation": R.tolist(), "translation_nm": t.tolist()})
+            u_sup[c0 - s0 + b] = ub[support]
+            sg_sup[c0 - s0 + b] = sg[b].astype(np.float64)[support]
+    return u_sup, sg_sup
+
+
+def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config: StrainConfig,
+                  cs: int, report) -> None:
+    """Every state's gauge strain into the open ``strain.h5``, by blocks of vertices.
+
+    The gauge operator is built for one block of ``config.block_vertices`` rows at a time and
+    applied to every state before the next block (each row is the same as in the whole
+    operator, so the results do not depend on the block). The fits read only the support
+    points' displacement: read once for all states when it fits in ``chunk_mb``, else once per
+    block.
+    """
+    du, dsg = fin["u_nm"], fin["sigma_nm"]
+    n_s, n_p = du.shape[:2]
+    chunks_n = int(max(1, min(n_p, 65536)))
+    block = int(config.block_vertices)
+    if block >= chunks_n:
+        block -= block % chunks_n  # whole chunks per block: each compressed chunk is written once
+    comp = {"compression": "gzip", "compression_opts": GZIP_LEVEL, "shuffle": True}
+    basis_ds = out.create_dataset("basis", (n_p, 2, 3), np.float32, chunks=(chunks_n, 2, 3), **comp)
+    n_gauge_ds = out.create_dataset("n_gauge", (n_p,), np.int32, chunks=(chunks_n,), **comp)
+    radius_ds = out.create_dataset("gauge_radius_mm", (n_p,), np.float32, chunks=(chunks_n,), **comp)
+    out["time_s"] = fin["time_s"][...].astype(np.float64)
+    out["iop_mmhg"] = fin["iop_mmhg"][...].astype(np.float64)
+    tails = {"E": (3,), "E_sigma": (3,), "principal": (2,), "principal_sigma": (2,)}
+    dsets = {name: create_compact(out, name, (n_s, n_p) + tails[name], (1, chunks_n) + tails[name])
+             for name in STORED_STRAIN_FIELDS}
+    support = plan.support
+    cols = np.arange(len(support))
+    rigid = []
+    cached = None
+    if n_s * len(support) * 48 <= config.chunk_mb * 1e6:
+        cached = _support_states(du, dsg, support, pts, weights, config, cs, 0, n_s, rigid)
+    opts = _operator_options(finite_all, finite_any, config)
+    n_valid = n_gauge_sum = truncated = 0
+    for r0 in range(0, n_p, block):
+        rows = slice(r0, min(r0 + block, n_p))
+        op = build_gauge_operator(pts, normals, radius, rows=rows, plan=plan, **opts)
+        basis_ds[rows] = op.basis.astype(np.float32)
+        n_gauge_ds[rows] = op.n_gauge.astype(np.int32)
+        radius_ds[rows] = op.radius_mm.astype(np.float32)
+        n_valid += int(op.valid.sum())
+        n_gauge_sum += int(op.n_gauge[op.valid].sum())
+        truncated += op.truncated
+        # the operator's columns index the support points' own arrays
+        local = dataclasses.replace(op, support=cols)
+        for s0 in range(0, n_s, cs):
+            s1 = min(s0 + cs, n_s)
+            if cached is not None:
+                u_sup, sg_sup = cached[0][s0:s1], cached[1][s0:s1]
+            else:
+                u_sup, sg_sup = _support_states(du, dsg, support, pts, weights, config, cs, s0, s1,
+                                                rigid if r0 == 0 else None)
+            for b in range(s1 - s0):
+                res = gauge_strain(local, u_sup[b], sg_sup[b])
+                for name, ds in dsets.items():
+                    ds[s0 + b, rows] = round_for_storage(res[name], name)
+        del op, local
+        report(0.1 + 0.9 * rows.stop / n_p, f"strain: {rows.stop}/{n_p} vertices, {n_s} states")
+    if truncated:
+        log.info("%d gauges held more than the queried support points (their nearest ones were used)", truncated)
+    log.info("strain: %d of %d vertices with a gauge fit (gauge %.3g mm, %d support points, %.1f per gauge)",
+             n_valid, n_p, config.gauge_mm, len(support), n_gauge_sum / n_valid if n_valid else 0.0)
     out.attrs["gauge_mm"] = float(config.gauge_mm)
     out.attrs["rigid_body_removed"] = int(config.remove_rigid_body)
     if rigid:
-        out.attrs["rigid_body_json"] = json.dumps(rigid)
+        out.attrs["rigid_body_json"] = json.dumps(sorted(rigid, key=lambda r: r["state"]))
     out.attrs["units_json"] = json.dumps(STRAIN_UNITS)
     out.attrs["config_json"] = json.dumps(_result_config(config))
-    out.attrs["support_spacing_mm"] = float(op.support_spacing_mm)
-    out.attrs["n_support"] = int(len(op.support))
+    out.attrs["support_spacing_mm"] = float(min(plan.spacings))
+    out.attrs["n_support"] = int(len(support))
+    out.attrs["derived_on_reading"] = json.dumps(["direction_max", "area_change", "equivalent", "max_shear"])
     out.attrs["version"] = __version__
