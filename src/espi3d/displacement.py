@@ -747,24 +747,34 @@ def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: Displace
     """The per-vertex datasets and the empty (S, N) datasets of displacement.h5."""
     m = mm.matching
     n_s, n_pts = exp.n_states, len(mm.vertices)
+    from .results import GZIP_LEVEL, create_compact, round_for_storage
+
     cs, cn = _chunks(n_s, n_pts, config.chunk_bytes)
-    out["points_mm"] = mm.vertices
-    out["normals"] = mm.normals.astype(np.float32)
-    out["faces"] = np.asarray(mm.faces, dtype=np.int32)
-    out["tuple_size"] = m.tuple_size
-    out["matched"] = m.matched.astype(np.uint8)
-    out["pixels_xy"] = np.where(m.visible[..., None], m.xy, np.nan).astype(np.float32)
-    out["condition"] = np.where(np.isfinite(solver.cond), solver.cond, np.nan).astype(np.float32)
-    out["vertex_area_mm2"] = mm.areas
+
+    def put(name, data):  # per-vertex arrays: lossless shuffle + deflate
+        out.create_dataset(name, data=data, shuffle=True, compression="gzip", compression_opts=GZIP_LEVEL)
+
+    put("points_mm", mm.vertices)
+    put("normals", mm.normals.astype(np.float32))
+    put("faces", np.asarray(mm.faces, dtype=np.int32))
+    put("tuple_size", m.tuple_size)
+    put("matched", m.matched.astype(np.uint8))
+    put("pixels_xy", np.where(m.visible[..., None], m.xy, np.nan).astype(np.float32))
+    put("condition", np.where(np.isfinite(solver.cond), solver.cond, np.nan).astype(np.float32))
+    put("vertex_area_mm2", mm.areas)
     out["time_s"] = np.asarray(exp.time_s, dtype=np.float64)
     out["iop_mmhg"] = np.asarray(exp.iop_mmhg, dtype=np.float64)
-    per_state = (cs, min(cn * 3, n_pts))
+    # Compressed chunks of one state (reading a state decompresses nothing of the others; a
+    # vertex's history is S chunks of chunk_bytes); cs is the states solved and written at once.
+    cn_state = min(cs * cn, n_pts)
     return {
         "cs": cs,
-        "u": out.create_dataset("u_nm", (n_s, n_pts, 3), np.float32, chunks=(cs, cn, 3), fillvalue=np.nan),
-        "sigma": out.create_dataset("sigma_nm", (n_s, n_pts, 3), np.float32, chunks=(cs, cn, 3), fillvalue=np.nan),
-        "chi2": out.create_dataset("residual_chi2", (n_s, n_pts), np.float32, chunks=per_state, fillvalue=np.nan),
-        "dof": out.create_dataset("residual_dof", (n_s, n_pts), np.int8, chunks=per_state),
+        "round": round_for_storage,
+        "u": create_compact(out, "u_nm", (n_s, n_pts, 3), (1, cn_state, 3)),
+        "sigma": create_compact(out, "sigma_nm", (n_s, n_pts, 3), (1, cn_state, 3)),
+        "chi2": create_compact(out, "residual_chi2", (n_s, n_pts), (1, min(cn_state * 3, n_pts))),
+        "dof": out.create_dataset("residual_dof", (n_s, n_pts), np.int8, chunks=(1, min(cn_state * 3, n_pts)),
+                                  shuffle=True, compression="gzip", compression_opts=GZIP_LEVEL),
     }
 
 
@@ -800,9 +810,9 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
             calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
                             config, checks)
         clock.lap("checks")
-        ds["u"][s0:s1] = u.astype(np.float32)
-        ds["sigma"][s0:s1] = su.astype(np.float32)
-        ds["chi2"][s0:s1] = chi2.astype(np.float32)
+        ds["u"][s0:s1] = ds["round"](u, "u_nm")
+        ds["sigma"][s0:s1] = ds["round"](su, "sigma_nm")
+        ds["chi2"][s0:s1] = ds["round"](chi2, "residual_chi2")
         ds["dof"][s0:s1] = dof.astype(np.int8)
         clock.lap("write")
         mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
