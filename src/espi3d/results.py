@@ -10,7 +10,10 @@ Per-vertex arrays (points, faces, normals, areas; tens of MB at full size) are r
 and kept.
 
 Units: positions mm (world frame), displacements and their uncertainties nm, time s, pressure
-mmHg, strain dimensionless (Green-Lagrange). The normal/in-plane split of a displacement uses
+mmHg, strain dimensionless (Green-Lagrange). The stored values are rounded to the precision the
+measurement has and compressed with shuffle + deflate (:data:`ROUNDING`, docs/results-format.md);
+the strain fields that are functions of ``E`` and the basis are derived on reading
+(:func:`derive_strain`). The normal/in-plane split of a displacement uses
 the unit vertex normals of ``displacement.h5``.
 
 Examples
@@ -266,10 +269,11 @@ class StateResult:
     inplane_nm : (N,) float32 ndarray
         Magnitude of the in-plane (tangential) part ``|u - (u . n) n|``, nm.
     strain : dict of str -> ndarray, or None
-        The state's fields of ``strain.h5`` (``E`` (N, 3), ``E_sigma`` (N, 3), ``principal`` (N, 2),
-        ``principal_sigma`` (N, 2), ``direction_max`` (N, 3), ``area_change``, ``equivalent``,
-        ``max_shear`` (N,)) plus ``direction_min`` (N, 3) = ``n x direction_max``; None when the
-        experiment has no ``strain.h5``.
+        The state's strain fields: ``E`` (N, 3), ``E_sigma`` (N, 3), ``principal`` (N, 2),
+        ``principal_sigma`` (N, 2) as stored in ``strain.h5``; ``direction_max`` (N, 3),
+        ``area_change``, ``equivalent``, ``max_shear`` (N,) derived from ``E`` and the basis
+        (:func:`derive_strain`; read where an older file stores them); ``direction_min`` (N, 3) =
+        ``n x direction_max``. None when the experiment has no ``strain.h5``.
     """
 
     index: int

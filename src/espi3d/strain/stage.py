@@ -88,10 +88,11 @@ class StrainConfig:
     """Remove each state's least-squares rigid-body motion before the fit (strain is invariant)."""
     chunk_mb: float = 256.0
     """Displacement read per chunk of states, MB (float32 u and sigma)."""
-    block_vertices: int = 131072
+    block_vertices: int = 65536
     """Vertices per block of the gauge operator, built and applied to every state before the
-    next (memory ~4 kB per vertex at 64 support points: 0.5 GB per block of 131072; the whole
-    operator of the 1.2 M-vertex sclera is ~5 GB). The results do not depend on it."""
+    next (memory ~8 kB per vertex at 64 support points while a block is built: 0.5 GB per block
+    of 65536; the whole operator of the 1.2 M-vertex sclera took 6 GB). The results do not
+    depend on it."""
     workers: int = 1
     """Threads of the KD-tree queries."""
 
