@@ -242,6 +242,7 @@ def run(
     progress: Callable[[str, float, str], None] | None = None,
     explicit: Mapping[str, set[str]] | None = None,
     announce: Callable[[StageOutcome], None] | None = None,
+    stages: tuple[str, ...] | None = None,
 ) -> dict:
     """Run every stage of the chain on an experiment, redoing only what is not current.
 
@@ -263,6 +264,8 @@ def run(
         ``config`` only in other options is kept (see the module docstring).
     announce : callable, optional
         Called with each :class:`StageOutcome` as soon as the stage is decided or done.
+    stages : tuple of str, optional
+        Only these stages (default: all); the later ones are left as they are.
 
     Returns
     -------
@@ -281,6 +284,8 @@ def run(
     try:
         with results_lock(results, "espi3d run"):
             for spec in stage_specs():
+                if stages is not None and spec.name not in stages:
+                    continue
                 outcome = _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progress)
                 outcomes.append(outcome)
                 if announce:
@@ -299,9 +304,11 @@ def run(
     return res
 
 
-def _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progress) -> StageOutcome:
+def _plan_stage(spec, exp, results, config, defaults, explicit, overwrite) -> tuple[str, str, bool]:
+    """(``keep``/``run``/``from truth``, reason, redo): what :func:`run` does with one stage, decided
+    from its record; ``redo`` tells a resuming stage to discard its finished parts."""
     if spec.name == "shape" and config.shape_from == "truth":
-        return StageOutcome("shape", "from truth", "cameras and mesh of truth/ (--shape-from truth)")
+        return "from truth", "cameras and mesh of truth/ (--shape-from truth)", False
     runner, _ = spec.load()
     cfg = getattr(config, spec.name)
     files = _stage_files(spec, exp, config)
@@ -310,15 +317,26 @@ def _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progre
     chk = records.check(results, spec.name, to_mapping(cfg), inputs=ins, outputs=outs, experiment_root=exp.root)
     asked = set(explicit[spec.name]) if explicit is not None and spec.name in explicit else _non_default_keys(cfg, getattr(defaults, spec.name))
     action, reason = _decide(spec, chk, asked, overwrite)
+    # A resuming stage keeps its finished parts unless its inputs changed or all is asked anew.
+    redo = overwrite or not spec.resumes or chk.inputs_changed or "output" in chk.reason
+    return action, reason, redo
+
+
+def _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progress, plan=None) -> StageOutcome:
+    """Decide (or take ``plan``, from :func:`_plan_stage`) and run one stage."""
+    action, reason, redo = plan or _plan_stage(spec, exp, results, config, defaults, explicit, overwrite)
+    if action == "from truth":
+        return StageOutcome("shape", "from truth", reason)
+    runner, _ = spec.load()
+    files = _stage_files(spec, exp, config)
+    outs = runner.stage_outputs(exp, results, **files)
     if action == "keep":
         if progress:
             progress(spec.name, 1.0, "kept")
         return StageOutcome(spec.name, "kept", reason, outputs=outs)
-    # A resuming stage keeps its finished parts unless its inputs changed or all is asked anew.
-    redo = overwrite or not spec.resumes or chk.inputs_changed or "output" in chk.reason
     cb = (lambda f, m="": progress(spec.name, f, m)) if progress else None
     t0 = time.perf_counter()
-    runner(exp, results, cfg, overwrite=redo, progress=cb, **files)
+    runner(exp, results, getattr(config, spec.name), overwrite=redo, progress=cb, **files)
     if progress:
         progress(spec.name, 1.0, "done")
     return StageOutcome(spec.name, "ran", reason, time.perf_counter() - t0, outs)

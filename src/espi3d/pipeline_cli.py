@@ -85,9 +85,15 @@ def _run_cli(args) -> int:
         from .errors import Espi3dError
 
         raise Espi3dError("espi3d run: give the EXPERIMENT folder (or --print-config)")
-    with Progress(quiet=args.quiet, transient=False) as prog:
-        res = run(args.experiment, args.out, cfg, overwrite=args.overwrite, progress=prog.update,
-                  explicit=named, announce=_announce(args.quiet or args.json))
+    if getattr(args, "scheduler", None):
+        from .engine import run_on_dask
+
+        res = run_on_dask(args.experiment, args.out, cfg, scheduler=args.scheduler, overwrite=args.overwrite,
+                          explicit=named, announce=_announce(args.quiet or args.json))
+    else:
+        with Progress(quiet=args.quiet, transient=False) as prog:
+            res = run(args.experiment, args.out, cfg, overwrite=args.overwrite, progress=prog.update,
+                      explicit=named, announce=_announce(args.quiet or args.json))
     if args.json:
         print(json.dumps(_summary(res), indent=1))
     else:
@@ -147,6 +153,9 @@ def register(sub, common) -> None:
     p.add_argument("--shape-from", choices=("results", "truth"), default=None,
                    help="reconstruct the shape (default) or take truth/ of a simulated experiment")
     p.add_argument("--json", action="store_true", help="print what each stage did as JSON")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the stages as a Dask graph on the scheduler at ADDRESS (tcp://host:8786); the "
+                   "experiment and --out must be at the same path on every worker (docs/cluster.md)")
     _add_stage_flags(p)
     p.set_defaults(func=_run_cli)
 
