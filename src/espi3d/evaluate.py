@@ -193,6 +193,29 @@ def _open_h5(path: Path, datasets: tuple[str, ...], *, complete: bool = False):
         f.close()
 
 
+def own_rig_json(truth_dir) -> Path | None:
+    """``truth/rig.json`` when espi3d's rig wrote it, else None (absent, or another simulator's).
+
+    Another simulator may leave a file of that name (docs/experiment-format.md makes it
+    optional): it is ours when it says ``"simulator": "espi3d.rig"``, or, written before that
+    key, when it holds a ``config`` table and no ``simulator``. A file that is not JSON cannot
+    say whose it is and stays an error (:func:`_check_rig_json`).
+    """
+    import json
+
+    p = Path(truth_dir) / "rig.json" if truth_dir is not None else None
+    if p is None or not p.is_file():
+        return None
+    try:
+        data = json.loads(p.read_text())
+    except (ValueError, UnicodeDecodeError):
+        return p
+    if not isinstance(data, dict):
+        return None
+    sim = data.get("simulator")
+    return p if sim == "espi3d.rig" or (sim is None and "config" in data) else None
+
+
 def _check_rig_json(rig_json: Path) -> None:
     """A rig.json that is there must be usable: falling back to the sampled truth would change the figures."""
     from .rig.loading import _as_config
@@ -224,9 +247,9 @@ class _Truth:
             tn = f["normals"][...]
             if f["u_nm"].shape[0] != n_states:
                 raise StageError(f"truth has {f['u_nm'].shape[0]} states, the results {n_states}", self.path)
-        rig_json = Path(tdir) / "rig.json"
+        rig_json = own_rig_json(tdir)
         self.over = _over_surface(tp, tn, points, edge_tol)
-        if rig_json.is_file():
+        if rig_json is not None:
             from scipy.spatial import cKDTree
 
             from .rig.loading import true_field
@@ -534,9 +557,9 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
     if not spath.is_file():
         raise StageError("no strain.h5 (run espi3d strain first)", spath)
     tdir = exp.truth_dir
-    rig_json = Path(tdir) / "rig.json" if tdir is not None else None
-    if rig_json is None or not rig_json.is_file() or not (Path(tdir) / "displacement.h5").is_file():
-        raise StageError("no truth/rig.json: strain accuracy needs a simulated experiment", exp.root)
+    rig_json = own_rig_json(tdir)
+    if rig_json is None or not (Path(tdir) / "displacement.h5").is_file():
+        raise StageError("no truth/rig.json of espi3d's rig: strain accuracy needs the rig's field", exp.root)
     with h5py.File(dpath, "r") as f:
         pts = f["points_mm"][...]
         areas = f["vertex_area_mm2"][...] if "vertex_area_mm2" in f else np.ones(len(pts))

@@ -18,7 +18,7 @@ import math
 import re
 import tomllib
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +74,16 @@ _CAMERA = {
     "height_px": ("int", True),
     "sensitivity": ("vec3", False),
 }
-_GCP = {"markers_mm": ("markers", True)}
+_GCP = {"markers_mm": ("markers", True), "nearest_first_camera": ("str", False), "marker": ("table", False)}
+_GCP_MARKER = {
+    "design": ("str", False),
+    "cross": ("str", False),
+    "disk_diameter_mm": ("num", False),
+    "cross_width_mm": ("num", False),
+    "aruco_dictionary": ("str", False),
+}
+_MARKER_DESIGNS = ("auto", "disk_cross", "aruco")  # espi3d.shape.gcp.MARKER_DESIGNS
+_CROSS_POLARITIES = ("auto", "darker", "brighter")
 _MULTIVIEW = {"table_angles_deg": ("numlist", False), "table_axis": ("vec3", False)}
 _SHELL = {"detect": ("bool", False), "max_radius_mm": ("num", False), "min_height_mm": ("num", False),
           "polygon_camera": ("str", False), "polygon_px": ("polygon", False)}
@@ -254,6 +263,10 @@ class Experiment:
     results_dir: Path
     _multiview: dict[str, list[Path]]
     _espi: dict[str, dict]
+    gcp_marker: dict = field(default_factory=dict)
+    """``[gcp.marker]``: the markers' design (keys of :class:`espi3d.shape.gcp.MarkerDesign`)."""
+    gcp_nearest_first_camera: str | None = None
+    """``gcp.nearest_first_camera``: the marker nearest the first camera (symmetric layouts)."""
 
     @property
     def camera_names(self) -> list[str]:
@@ -592,10 +605,40 @@ def _parse_toml(root: Path) -> dict:
             raise ExperimentError("'gcp.markers_mm' must be a table of marker id -> [x, y, z]", path)
         for k, v in markers.items():
             _check_value(path, f"gcp.markers_mm.{k}", "vec3", v)
+        _check_gcp_marker(path, data["gcp"])
     if "multiview" in data:
         _check_table(path, "multiview.", data["multiview"], _MULTIVIEW)
         _check_nonzero(path, "multiview.table_axis", data["multiview"].get("table_axis"))
     return data
+
+
+def _check_gcp_marker(path: Path, gcp: dict) -> None:
+    """``[gcp.marker]`` (the markers' design) and ``gcp.nearest_first_camera``."""
+    near = gcp.get("nearest_first_camera")
+    if near is not None and near not in gcp["markers_mm"]:
+        raise ExperimentError(f"key 'gcp.nearest_first_camera' is {near!r}, not a marker of [gcp.markers_mm] "
+                              f"({', '.join(sorted(gcp['markers_mm']))})", path)
+    m = gcp.get("marker", {})
+    _check_table(path, "gcp.marker.", m, _GCP_MARKER)
+    for key, allowed in (("design", _MARKER_DESIGNS), ("cross", _CROSS_POLARITIES)):
+        if key in m and m[key] not in allowed:
+            raise ExperimentError(f"key 'gcp.marker.{key}' is {m[key]!r}; expected one of {', '.join(allowed)}", path)
+    for key in ("disk_diameter_mm", "cross_width_mm"):
+        if key in m and m[key] <= 0:
+            raise ExperimentError(f"key 'gcp.marker.{key}' is {m[key]!r}; expected > 0", path)
+    if m.get("design") != "aruco":
+        return
+    import cv2
+
+    name = m.get("aruco_dictionary", "DICT_4X4_50")
+    if not (name.startswith("DICT_") and isinstance(getattr(cv2.aruco, name, None), int)):
+        raise ExperimentError(f"key 'gcp.marker.aruco_dictionary' is {name!r}; expected an OpenCV predefined "
+                              "dictionary such as DICT_4X4_50 or DICT_APRILTAG_36h11", path)
+    n_codes = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0]
+    for k in gcp["markers_mm"]:
+        if not (str(k).isdigit() and int(k) < n_codes):
+            raise ExperimentError(f"key 'gcp.markers_mm.{k}': with design 'aruco' a marker is named by its code id, "
+                                  f"0..{n_codes - 1} for {name}", path)
 
 
 def _check_shell(path: Path, table: dict, camera_names: list) -> None:
@@ -1003,6 +1046,8 @@ def _load(root: Path, results_dir: str | Path | None) -> Experiment:
         results_dir=results,
         _multiview=multiview,
         _espi=espi,
+        gcp_marker=dict(data.get("gcp", {}).get("marker", {})),
+        gcp_nearest_first_camera=data.get("gcp", {}).get("nearest_first_camera"),
     )
 
 

@@ -130,6 +130,9 @@ CASES = {
     "frame-rate-negative": lambda r: _toml(r, "phase_sign = 1", "phase_sign = 1\nframe_rate_hz = -90.0"),
     "table-axis-zero": lambda r: _toml(r, "[multiview]", "[multiview]\ntable_axis = [0, 0, 0]"),
     "illumination-zero": lambda r: _toml(r, "direction = [0.0, 0.0, -1.0]", "direction = [0.0, 0.0, 0.0]"),
+    "gcp-marker-design": lambda r: _toml(r, "[gcp.markers_mm]", '[gcp.marker]\ndesign = "circles"\n\n[gcp.markers_mm]'),
+    "gcp-nearest-unknown": lambda r: _toml(r, "[gcp]\n", '[gcp]\nnearest_first_camera = "M9"\n'),
+    "gcp-aruco-names": lambda r: _toml(r, "[gcp.markers_mm]", '[gcp.marker]\ndesign = "aruco"\n\n[gcp.markers_mm]'),
     "too-few-cameras": lambda r: (r / "experiment.toml").write_text(
         re.sub(r"\[\[cameras\]\]\nname = \"cam3\"[^\[]*", "", (r / "experiment.toml").read_text())),
     # pressure.csv

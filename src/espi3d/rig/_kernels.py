@@ -12,7 +12,8 @@ import numpy as np
 
 _BACKGROUND = 0.02  # radiance of rays that leave the scene (dark room)
 _MARKER_RED = 0.30  # red marker disk seen by a monochrome sensor (a third of the white paint)
-_MARKER_BLACK = 0.03  # black cross
+_MARKER_BLACK = 0.03  # black cross (and a dark disk, the black cells of a coded marker)
+_MARKER_WHITE = 0.85  # white cross of a dark disk, white cells and quiet zone of a coded marker
 
 
 def _rotation(a, b, c):
@@ -255,22 +256,36 @@ def _undistort_opencv(uvd, k1, k2, p1, p2, out):
 
 
 @numba.njit(cache=True, inline="always")
-def _albedo1(mat, x, y, z, mtab, markers, marker_r2, hw):
+def _albedo1(mat, x, y, z, mtab, markers, mpar, patterns):
+    """Albedo at a scene point; on the plate (material 2) the markers of ``mpar``'s design.
+
+    ``mpar``: disk radius^2, cross half width, disk albedo, cross albedo, half side of a coded
+    marker's square (quiet zone included), 1 for coded squares (``patterns`` (M, G, G): albedo
+    of each cell, row 0 at +Y so that the code reads unmirrored from above) else 0.
+    """
     a = paint1(x, y, z, mtab[mat, 0], np.int64(mtab[mat, 1]), mtab[mat, 2], mtab[mat, 3], mtab[mat, 4])
     if mat == 2:
+        coded = mpar[5] > 0.5
+        half = mpar[4]
         for m in range(markers.shape[0]):
             dx = x - markers[m, 0]
             dy = y - markers[m, 1]
-            if dx * dx + dy * dy <= marker_r2:
-                if abs(dx) <= hw or abs(dy) <= hw:
-                    a = _MARKER_BLACK
+            if coded:
+                if abs(dx) < half and abs(dy) < half:
+                    g = patterns.shape[1]
+                    ix = min(g - 1, max(0, int((dx + half) / (2.0 * half) * g)))
+                    iy = min(g - 1, max(0, int((half - dy) / (2.0 * half) * g)))
+                    a = patterns[m, iy, ix]
+            elif dx * dx + dy * dy <= mpar[0]:
+                if abs(dx) <= mpar[1] or abs(dy) <= mpar[1]:
+                    a = mpar[3]
                 else:
-                    a = _MARKER_RED
+                    a = mpar[2]
     return a
 
 
 @numba.njit(cache=True, parallel=True)
-def _render_kernel(o, R, dirs, kinds, params, mats, mtab, markers, marker_r2, hw, out):
+def _render_kernel(o, R, dirs, kinds, params, mats, mtab, markers, mpar, patterns, out):
     n, ns = dirs.shape[0], dirs.shape[1]
     for i in numba.prange(n):
         acc = 0.0
@@ -296,15 +311,15 @@ def _render_kernel(o, R, dirs, kinds, params, mats, mtab, markers, marker_r2, hw
             _, _, nz = normal1(kinds[k], params[k], x, y, z)
             nz = min(1.0, max(-1.0, nz))
             sh = 0.55 + 0.45 * np.sqrt(1.0 - nz * nz)  # shade(): dark-field ring light
-            acc += _albedo1(mats[k], x, y, z, mtab, markers, marker_r2, hw) * sh
+            acc += _albedo1(mats[k], x, y, z, mtab, markers, mpar, patterns) * sh
         out[i] = acc / ns
 
 
 @numba.njit(cache=True)
-def _albedo_many(mat, pts, mtab, markers, r2, hw):
+def _albedo_many(mat, pts, mtab, markers, mpar, patterns):
     out = np.empty(pts.shape[0])
     for i in range(pts.shape[0]):
-        out[i] = _albedo1(mat[i], pts[i, 0], pts[i, 1], pts[i, 2], mtab, markers, r2, hw)
+        out[i] = _albedo1(mat[i], pts[i, 0], pts[i, 1], pts[i, 2], mtab, markers, mpar, patterns)
     return out
 
 

@@ -8,7 +8,7 @@ import logging
 import time
 from pathlib import Path
 
-from .config import SPECIMENS, RigConfig
+from .config import MARKER_DESIGNS, SPECIMENS, RigConfig
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +41,9 @@ def register(subparsers, common) -> None:
     p.add_argument("--peak-displacement-nm", type=float, help="largest |u| at the peak IOP, nm")
     p.add_argument("--rigid-body-nm", type=float, help="rigid-body translation at the peak IOP, nm (default 0)")
     p.add_argument("--espi-format", choices=("h5", "png"), help="ESPI frames as espi/<cam>.h5 (default) or PNGs")
+    p.add_argument("--marker-design", choices=MARKER_DESIGNS,
+                   help="markers on the plate: disk_cross (red disk, black cross; default), dark_disk_bright_cross, "
+                   "or aruco (coded DICT_4X4_50 squares, ids 1..4)")
     p.add_argument("--json", action="store_true", help="print what was written as JSON")
     p.set_defaults(func=run)
     validate_shape.register(subparsers, common)
@@ -58,6 +61,7 @@ _OPTION_FIELDS = {
     "peak_displacement_nm": "peak_displacement_nm",
     "rigid_body_nm": "rigid_body_nm",
     "espi_format": "espi_format",
+    "marker_design": "marker_design",
 }
 
 

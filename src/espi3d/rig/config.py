@@ -10,9 +10,12 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-__all__ = ["RigConfig", "SPECIMENS"]
+__all__ = ["RigConfig", "SPECIMENS", "MARKER_DESIGNS"]
 
 SPECIMENS = ("sclera", "cornea", "ball", "pyramid")
+# The markers on the plate: a red disk with a black cross (the paper's), a black disk with a white
+# cross (the other polarity), or coded squares (ArUco DICT_4X4_50, ids 1..M).
+MARKER_DESIGNS = ("disk_cross", "dark_disk_bright_cross", "aruco")
 
 # Per-camera lens imperfections (a 25 mm C-mount lens on a 1/2" sensor): principal-point offset on
 # the sensor (um, so the same in every image size) and COLMAP OPENCV (k1, k2, p1, p2). With a
@@ -78,10 +81,14 @@ class RigConfig:
     rigid_body_nm: float = 0.0  # rigid-body translation at the peak IOP
     # --- truth ------------------------------------------------------------------------------
     truth_spacing_mm: float = 0.09  # spacing of the truth surface sample and mesh
+    # --- markers ----------------------------------------------------------------------------
+    marker_design: str = "disk_cross"  # one of MARKER_DESIGNS (disk_cross: red disk, black cross)
 
     def __post_init__(self):
         if self.specimen not in SPECIMENS:
             raise ValueError(f"specimen must be one of {SPECIMENS}, got {self.specimen!r}")
+        if self.marker_design not in MARKER_DESIGNS:
+            raise ValueError(f"marker_design must be one of {MARKER_DESIGNS}, got {self.marker_design!r}")
         if self.espi_format not in ("h5", "png"):
             raise ValueError(f"espi_format must be 'h5' or 'png', got {self.espi_format!r}")
         if self.n_cameras < 3 or self.n_cameras > len(self.camera_azimuths_deg):

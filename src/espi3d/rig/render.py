@@ -15,11 +15,45 @@ import numpy as np
 
 from ..camera import Camera, look_at
 from .config import RigConfig
-from ._kernels import _albedo_many, _render_kernel, _undistort_opencv
+from ._kernels import _MARKER_BLACK, _MARKER_RED, _MARKER_WHITE, _albedo_many, _render_kernel, _undistort_opencv
 from .specimens import Specimen, scene_arrays
 
 __all__ = ["make_cameras", "rz", "table_angles_deg", "position_camera", "pixel_rays", "render_view",
-           "shade", "surface_albedo"]
+           "shade", "surface_albedo", "marker_arrays", "marker_ids", "ARUCO_DICTIONARY"]
+
+ARUCO_DICTIONARY = "DICT_4X4_50"  # the coded markers of marker_design = "aruco"
+
+
+def marker_ids(cfg: RigConfig, specimen: Specimen) -> dict[str, str]:
+    """The name of each marker in ``experiment.toml``: its id (``M1``...) or, coded, its code (``1``...)."""
+    if cfg.marker_design == "aruco":
+        return {k: str(i + 1) for i, k in enumerate(specimen.markers_mm)}
+    return {k: k for k in specimen.markers_mm}
+
+
+def marker_arrays(cfg: RigConfig, specimen: Specimen) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The markers as the albedo kernel draws them: centres (M, 2), design parameters (6,), cells (M, G, G).
+
+    ``disk_cross``: a red disk with a black cross; ``dark_disk_bright_cross``: a black disk with a
+    white cross (the other polarity, as an independent simulator drew them); ``aruco``: the codes
+    of :func:`marker_ids` of ``ARUCO_DICTIONARY`` (a black square of side the disk's diameter,
+    in a white quiet zone one cell wide).
+    """
+    centres = np.ascontiguousarray(np.stack([m[:2] for m in specimen.markers_mm.values()]))
+    r, hw = specimen.marker_radius_mm, specimen.cross_half_width_mm
+    if cfg.marker_design == "aruco":
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, ARUCO_DICTIONARY))
+        cells = d.markerSize + 2  # the code and its black border
+        pats = []
+        for code in marker_ids(cfg, specimen).values():
+            bits = cv2.aruco.generateImageMarker(d, int(code), cells, borderBits=1) > 127
+            pats.append(np.pad(np.where(bits, _MARKER_WHITE, _MARKER_BLACK), 1, constant_values=_MARKER_WHITE))
+        half = r * (cells + 2) / cells
+        return centres, np.array([r * r, hw, 0.0, 0.0, half, 1.0]), np.ascontiguousarray(np.stack(pats))
+    disk, cross = (_MARKER_BLACK, _MARKER_WHITE) if cfg.marker_design == "dark_disk_bright_cross" else (_MARKER_RED, _MARKER_BLACK)
+    return centres, np.array([r * r, hw, disk, cross, 0.0, 0.0]), np.zeros((len(centres), 1, 1))
 
 
 
@@ -166,24 +200,19 @@ def material_table(cfg: RigConfig) -> np.ndarray:
 
 def surface_albedo(cfg: RigConfig, specimen: Specimen, points: np.ndarray, material: np.ndarray) -> np.ndarray:
     """Albedo at scene points (specimen frame) of the given materials (as the renderer sees them)."""
-    markers = np.ascontiguousarray(np.stack([m[:2] for m in specimen.markers_mm.values()]))
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     mat = np.ascontiguousarray(material, dtype=np.int64).reshape(-1)
-    return _albedo_many(mat, pts, material_table(cfg), markers, specimen.marker_radius_mm ** 2,
-                        specimen.cross_half_width_mm)
-
-
+    return _albedo_many(mat, pts, material_table(cfg), *marker_arrays(cfg, specimen))
 
 
 def render_radiance(cfg: RigConfig, specimen: Specimen, cam_p: Camera, dirs_cam: np.ndarray) -> np.ndarray:
     """Mean radiance (0..1) per pixel of rays ``dirs_cam`` (R, W, S, 3) from camera ``cam_p``."""
     R_, W_, S_ = dirs_cam.shape[:3]
     kinds, params, mats = scene_arrays(specimen)
-    markers = np.ascontiguousarray(np.stack([m[:2] for m in specimen.markers_mm.values()]))
     out = np.empty(R_ * W_)
     _render_kernel(np.ascontiguousarray(cam_p.center_mm), np.ascontiguousarray(cam_p.rotation),
                    np.ascontiguousarray(dirs_cam.reshape(R_ * W_, S_, 3)), kinds, params, mats, material_table(cfg),
-                   markers, specimen.marker_radius_mm ** 2, specimen.cross_half_width_mm, out)
+                   *marker_arrays(cfg, specimen), out)
     return out.reshape(R_, W_)
 
 

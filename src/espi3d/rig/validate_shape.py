@@ -33,10 +33,7 @@ def validate(specimen: str = "ball", *, small: bool = False, experiment: Path | 
     results = Path(tempfile.mkdtemp(prefix="results-", dir=work)) if work else exp.results_dir
     run_shape(exp, results, cfg, overwrite=True, progress=(lambda f, m: progress(0.25 + 0.75 * f, m)) if progress else None)
     out = validate_experiment(exp.root, results)
-    out["marker_identity"] = (
-        "layout match" if cfg.marker_nearest_first_camera is None
-        else f"{cfg.marker_nearest_first_camera} named nearest to the first camera"
-    )
+    out["marker_identity"] = json.loads((results / "shape" / "summary.json").read_text())["gcp"]["identity"]
     return out
 
 

@@ -19,7 +19,7 @@ from ..io import atomic_path, atomic_write_text, write_ply
 from .config import RigConfig
 from .espi import EspiCamera
 from .loading import amplitude_nm, displacement, load_factor, schedule, unit_field
-from .render import make_cameras, pixel_rays, position_camera, render_view, table_angles_deg
+from .render import ARUCO_DICTIONARY, make_cameras, marker_ids, pixel_rays, position_camera, render_view, table_angles_deg
 from .specimens import MATERIAL_PAINT, build_specimen, sample_surface, scene_mesh, specimen_mesh
 
 __all__ = ["simulate", "experiment_spec"]
@@ -45,10 +45,21 @@ def experiment_spec(cfg: RigConfig, specimen, cameras) -> dict:
             {"name": c.name, "pixel_size_um": float(cfg.pixel_size_um), "width_px": int(c.width), "height_px": int(c.height)}
             for c in cameras
         ],
-        "gcp": {"markers_mm": {k: [float(x) for x in v] for k, v in specimen.markers_mm.items()}},
+        "gcp": _gcp_spec(cfg, specimen),
         "multiview": {"table_angles_deg": [float(a) for a in table_angles_deg(cfg)], "table_axis": [0.0, 0.0, 1.0]},
         "pressure": {"time_s": t.tolist(), "iop_mmhg": p.tolist()},
     }
+
+
+def _gcp_spec(cfg: RigConfig, specimen) -> dict:
+    """``[gcp]`` of the experiment: the markers' positions under their names, and their design."""
+    names = marker_ids(cfg, specimen)
+    if cfg.marker_design == "aruco":
+        design = {"design": "aruco", "aruco_dictionary": ARUCO_DICTIONARY}
+    else:
+        design = {"design": "disk_cross", "cross": "brighter" if cfg.marker_design == "dark_disk_bright_cross" else "darker",
+                  "disk_diameter_mm": 2.0 * specimen.marker_radius_mm, "cross_width_mm": 2.0 * specimen.cross_half_width_mm}
+    return {"markers_mm": {names[k]: [float(x) for x in v] for k, v in specimen.markers_mm.items()}, "marker": design}
 
 
 def _check_out_dir(out: Path, force: bool) -> None:
@@ -103,7 +114,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
         if progress:
             progress(done / total, msg)
 
-    _check_markers_in_view(cams, spec)
+    _check_markers_in_view(cams, spec, cfg)
     write_experiment(out, experiment_spec(cfg, spec, cams))
     _write_multiview(out, cfg, spec, cams, angles, tick)
     _write_espi(out, cfg, spec, cams, iop, tick)
@@ -112,11 +123,13 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
     return out
 
 
-def _check_markers_in_view(cams, spec) -> None:
+def _check_markers_in_view(cams, spec, cfg: RigConfig) -> None:
     """Every marker must be in every camera's view at the measuring position (GCP detection)."""
+    # A coded square's corners lie sqrt(2) disk radii from its centre.
+    extent_mm = spec.marker_radius_mm * (math.sqrt(2.0) if cfg.marker_design == "aruco" else 1.0)
     for cam in cams:
         xy, z = cam.project(np.stack(list(spec.markers_mm.values())))
-        r_px = spec.marker_radius_mm * cam.intrinsics["fx"] / np.median(z)
+        r_px = extent_mm * cam.intrinsics["fx"] / np.median(z)
         if not np.all(cam.in_image(xy, margin_px=r_px + 2)):
             raise Espi3dError(f"{cam.name}: a marker falls outside the image at the measuring position; "
                               "increase distance_mm")

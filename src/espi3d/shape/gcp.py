@@ -1,12 +1,22 @@
 """Ground control points: marker detection, triangulation and the similarity of Eq. (4).
 
-A marker is a disk of uniform (red) albedo with a black cross through its centre, on the target
-plate. :func:`detect_markers` finds them in a grey image: the disk's four quadrants are
-uniform patches (local standard deviation at the noise level) brighter than the dark room, the
-cross between them is dark; the sub-pixel centre is the intersection of the two arms, each
-fitted as a line through its dark pixels weighted by their darkness (the anti-aliased edge
-pixels weigh in proportion to their coverage, so the line is unbiased). The cross's centre is
-the projection of the marker's centre under any perspective; a disk's centroid would not be.
+Two designs of marker on the target plate (:class:`MarkerDesign`, ``[gcp.marker]`` of
+``experiment.toml``):
+
+* ``disk_cross``: a disk of uniform albedo with a cross through its centre, the cross darker
+  than the disk (our rig: a red disk, a black cross) or brighter (a dark disk, a white cross),
+  at any grey level. :func:`detect_markers` finds them in a grey image: the disk's four
+  quadrants are uniform patches (local standard deviation at the noise level), the cross
+  between them differs from them; the sub-pixel centre is the intersection of the two arms,
+  each fitted as a line through its pixels weighted by their contrast to the disk (the
+  anti-aliased edge pixels weigh in proportion to their coverage, so the line is unbiased). A
+  brighter cross is found as a darker one in the negative image. The cross's centre is the
+  projection of the marker's centre under any perspective; a disk's centroid would not be.
+  Such markers are all alike: their identity comes from the layout (:func:`identify_markers`).
+* ``aruco``: coded square targets of an OpenCV dictionary (ArUco, AprilTag), found by
+  :func:`detect_coded_markers` (``cv2.aruco.ArucoDetector``); the centre is the intersection of
+  the square's diagonals (the projection of its centre under any perspective) and the id comes
+  from the code, so no layout asymmetry is needed.
 
 :func:`triangulate` intersects the rays of all detections of a marker (least squares, rays from
 the undistorted camera model). :func:`identify_markers` assigns the triangulated markers to the
@@ -34,7 +44,13 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "MarkerOptions",
+    "MarkerDesign",
+    "MARKER_DESIGNS",
+    "CROSS_POLARITIES",
     "detect_markers",
+    "detect_coded_markers",
+    "summarize_candidates",
+    "fit_coded_markers",
     "refine_cross_center",
     "triangulate",
     "umeyama",
@@ -55,10 +71,12 @@ class MarkerOptions:
     """Window of the local standard deviation."""
     uniform_std_dn: float = 4.0
     """Local std (DN) below which a patch is uniform."""
-    min_level_dn: float = 18.0
-    """The disk is brighter than this (dark room, black cross)."""
-    max_level_dn: float = 200.0
-    """And darker than this (a red disk on a monochrome sensor)."""
+    min_level_dn: float | None = None
+    """The disk's grey level is at least this (DN; None: any level)."""
+    max_level_dn: float | None = None
+    """The disk's grey level is at most this (DN; None: any level)."""
+    min_contrast_dn: float = 12.0
+    """The cross differs from the disk by at least this (DN)."""
     fill_ratio: float = 0.5
     """Uniform quadrants cover at least this fraction of the disk."""
     inner_fraction: float = 0.8
@@ -69,6 +87,70 @@ class MarkerOptions:
     """Longest image side of the coarse search."""
     close_radii_px: tuple[int, ...] = (2, 3, 5, 8, 12, 18)
     """Closings tried to bridge the cross (its width varies with scale)."""
+
+
+MARKER_DESIGNS = ("auto", "disk_cross", "aruco")
+CROSS_POLARITIES = ("auto", "darker", "brighter")
+
+
+@dataclass(frozen=True)
+class MarkerDesign:
+    """What the markers look like (``[gcp.marker]`` of ``experiment.toml``; docs/experiment-format.md)."""
+
+    design: str = "auto"
+    """``disk_cross``, ``aruco`` (coded squares of ``aruco_dictionary``) or ``auto`` (a disk with a cross)."""
+    cross: str = "auto"
+    """``disk_cross``: the cross is ``darker`` or ``brighter`` than the disk, or ``auto`` (both tried)."""
+    disk_diameter_mm: float | None = None
+    """``disk_cross``: the disk's diameter (with ``cross_width_mm`` it sets how wide a gap is bridged)."""
+    cross_width_mm: float | None = None
+    """``disk_cross``: the width of the cross's arms."""
+    aruco_dictionary: str = "DICT_4X4_50"
+    """``aruco``: an OpenCV predefined dictionary (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``, ...)."""
+
+    def __post_init__(self):
+        if self.design not in MARKER_DESIGNS:
+            raise ValueError(f"design must be one of {', '.join(MARKER_DESIGNS)}, got {self.design!r}")
+        if self.cross not in CROSS_POLARITIES:
+            raise ValueError(f"cross must be one of {', '.join(CROSS_POLARITIES)}, got {self.cross!r}")
+        if self.coded:
+            aruco_dictionary(self.aruco_dictionary)
+
+    @property
+    def coded(self) -> bool:
+        """The markers carry their id in a code."""
+        return self.design == "aruco"
+
+    @property
+    def polarities(self) -> tuple[str, ...]:
+        """The cross polarities to try (``darker`` first: our rig's)."""
+        return ("darker", "brighter") if self.cross == "auto" else (self.cross,)
+
+    @property
+    def cross_ratio(self) -> float | None:
+        """Arm width over disk radius, when both sizes are given."""
+        if self.disk_diameter_mm and self.cross_width_mm:
+            return self.cross_width_mm / (0.5 * self.disk_diameter_mm)
+        return None
+
+    def describe(self) -> str:
+        """The expected marker in words (for the error that markers were not found)."""
+        if self.coded:
+            return f"{self.aruco_dictionary} coded squares"
+        cross = {"auto": "a darker or brighter cross", "darker": "a darker cross", "brighter": "a brighter cross"}
+        size = ""
+        if self.disk_diameter_mm:
+            size = f" ({self.disk_diameter_mm:g} mm" + (f", arms {self.cross_width_mm:g} mm)" if self.cross_width_mm else ")")
+        return f"disks with {cross[self.cross]}{size}"
+
+
+def aruco_dictionary(name: str):
+    """The OpenCV predefined dictionary ``name`` (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``, ...)."""
+    code = getattr(cv2.aruco, name, None) if name.startswith("DICT_") else None
+    if not isinstance(code, int):
+        known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and not n.endswith(("H5", "H9", "H10", "H11", "H12")))
+        raise ValueError(f"aruco_dictionary {name!r} is not an OpenCV dictionary (one of {', '.join(known)})")
+    return cv2.aruco.getPredefinedDictionary(code)
 
 
 @dataclass(frozen=True)
@@ -158,6 +240,8 @@ def refine_cross_center(
     py = yy + 0.5
     inside = (px - x0) ** 2 + (py - y0) ** 2 <= r_in * r_in
     black = float(np.percentile(patch[inside], 2)) if inside.any() else 0.0
+    if disk_level - black < options.min_contrast_dn:
+        return None  # no cross darker than the disk (a uniform patch, or a cross of the other polarity)
     w = np.clip((disk_level - patch) / max(disk_level - black, 1e-6), 0, 1)
     w[~inside] = 0
     w[w < 0.15] = 0  # noise on the uniform quadrants
@@ -211,35 +295,219 @@ def refine_cross_center(
     return xc, rms, (u1, u2)
 
 
-def detect_markers(image: np.ndarray, options: MarkerOptions = MarkerOptions()) -> list[dict]:
+def detect_markers(
+    image: np.ndarray,
+    options: MarkerOptions = MarkerOptions(),
+    *,
+    cross: str = "darker",
+    cross_ratio: float | None = None,
+    candidates: list | None = None,
+) -> list[dict]:
     """Find marker disks with a cross in a grey image (coarse search, full-resolution centre).
 
     Large images are searched at a reduced size (longest side about ``options.search_size_px``,
     an integer factor, area averaging), and every marker found there gets its sub-pixel centre
     from the arms at full resolution.
+
+    Parameters
+    ----------
+    image : (H, W) uint8 or uint16 ndarray
+    options : MarkerOptions
+    cross : str
+        ``darker`` (the cross darker than the disk), ``brighter`` (searched in the negative image)
+        or ``auto`` (both; every detection says which).
+    cross_ratio : float, optional
+        Arm width over disk radius (:attr:`MarkerDesign.cross_ratio`): the gap to bridge is
+        tried first at that width.
+    candidates : list, optional
+        Filled with the disk-like blobs that were rejected (``level`` DN of the disk in
+        ``image``, ``radius_px``, ``cross``, ``reason``), for an error that says what was seen.
+
+    Returns
+    -------
+    list of dict
+        ``xy`` (2,) sub-pixel centre (COLMAP pixel convention), ``radius_px`` (the disk's smaller
+        semi-axis), ``level`` (disk grey level in ``image``), ``line_rms_px`` (scatter of the arm
+        pixels about the fitted lines), ``cross`` (``darker`` or ``brighter``).
     """
     img = np.asarray(image)
+    if cross == "auto":
+        return [d for c in ("darker", "brighter")
+                for d in detect_markers(img, options, cross=c, cross_ratio=cross_ratio, candidates=candidates)]
+    if cross not in ("darker", "brighter"):
+        raise ValueError(f"cross must be darker, brighter or auto, got {cross!r}")
+    lo, hi = options.min_level_dn, options.max_level_dn
+    top = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else float(np.max(img))
+    if cross == "brighter":
+        # A brighter cross is a darker one in the negative: levels and limits map by top - x.
+        img = (top - img.astype(np.float32)).astype(img.dtype) if np.issubdtype(img.dtype, np.integer) else top - img
+        lo, hi = (None if hi is None else top - hi), (None if lo is None else top - lo)
+
+    def level_of(x: float) -> float:
+        return top - x if cross == "brighter" else x
+
+    seen: list | None = [] if candidates is not None else None
     k = max(1, int(round(max(img.shape) / options.search_size_px)))
     if k == 1:
-        return _detect(img, options)
-    H, W = img.shape
-    small = cv2.resize(img[: H - H % k, : W - W % k], (W // k, H // k), interpolation=cv2.INTER_AREA)
-    out = []
-    full = img.astype(np.float32)
-    for d in _detect(small, options):
-        # Pixel corners line up under integer area averaging: coordinates scale by k exactly.
-        ref = refine_cross_center(full, d["xy"] * k, d["radius_px"] * k, d["level"], options)
-        if ref is None:
-            continue
-        xy, rms, _ = ref
-        if np.linalg.norm(xy - d["xy"] * k) > 0.3 * d["radius_px"] * k or rms > options.max_line_rms_ratio * d["radius_px"] * k:
-            continue
-        out.append({"xy": xy, "radius_px": d["radius_px"] * k, "level": d["level"], "line_rms_px": rms})
+        out = _detect(img, options, lo, hi, cross_ratio, seen, top if cross == "brighter" else None)
+    else:
+        H, W = img.shape
+        small = cv2.resize(img[: H - H % k, : W - W % k], (W // k, H // k), interpolation=cv2.INTER_AREA)
+        out = []
+        full = img.astype(np.float32)
+        for d in _detect(small, options, lo, hi, cross_ratio, seen, top if cross == "brighter" else None):
+            # Pixel corners line up under integer area averaging: coordinates scale by k exactly.
+            ref = refine_cross_center(full, d["xy"] * k, d["radius_px"] * k, d["level"], options)
+            reason = None
+            if ref is None:
+                reason = "no cross at full resolution"
+            else:
+                xy, rms, _ = ref
+                if np.linalg.norm(xy - d["xy"] * k) > 0.3 * d["radius_px"] * k or rms > options.max_line_rms_ratio * d["radius_px"] * k:
+                    reason = "cross off centre or arms not straight at full resolution"
+            if reason is not None:
+                if seen is not None:
+                    seen.append({"level": d["level"], "radius_px": d["radius_px"], "reason": reason})
+                continue
+            out.append({"xy": xy, "radius_px": d["radius_px"] * k, "level": d["level"], "line_rms_px": rms})
+        if seen is not None:
+            for c in seen:
+                c["radius_px"] *= k
+    for d in out:
+        d["level"] = level_of(d["level"])
+        d["cross"] = cross
+    if candidates is not None:
+        for c in seen:
+            candidates.append({**c, "level": level_of(c["level"]), "cross": cross})
     return out
 
 
-def _detect(image: np.ndarray, options: MarkerOptions) -> list[dict]:
-    """Find marker disks with a cross in a grey image.
+def detect_coded_markers(image: np.ndarray, dictionary: str = "DICT_4X4_50", *, candidates: list | None = None) -> list[dict]:
+    """Find coded square markers (ArUco, AprilTag) of an OpenCV dictionary in a grey image.
+
+    ``cv2.aruco.ArucoDetector`` finds and decodes the squares; each of the four outer edges is
+    then fitted as a line through the pixels of a band about it, weighted by the squared image
+    gradient across it (twice, from the corners of the last fit), and the centre is the
+    intersection of the diagonals of the corners the lines give. On the small virtual rig this
+    halves the error of OpenCV's own corners (0.09 against 0.22 px RMS).
+
+    Parameters
+    ----------
+    image : (H, W) uint8 ndarray
+    dictionary : str
+        An OpenCV predefined dictionary name (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``, ...).
+    candidates : list, optional
+        Filled with the square candidates that did not decode (``side_px``, ``reason``).
+
+    Returns
+    -------
+    list of dict
+        ``xy`` (2,) sub-pixel centre (COLMAP pixel convention: OpenCV's corners, whose pixel
+        centres are integers, plus 0.5), ``id`` (the code), ``side_px`` (mean side),
+        ``corners`` (4, 2).
+    """
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
+    d = aruco_dictionary(dictionary)
+    corners, ids, rejected = cv2.aruco.ArucoDetector(d, params).detectMarkers(img)
+    out = []
+    if ids is not None:
+        g = img.astype(np.float32)
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+        for c, i in zip(corners, ids.ravel()):
+            q = c.reshape(4, 2).astype(np.float64) + 0.5
+            for _ in range(2):
+                q = _square_edges(gx, gy, q, d.markerSize + 2)
+                if q is None:
+                    break
+            if q is None:
+                continue
+            side = float(np.mean(np.linalg.norm(q - np.roll(q, 1, 0), axis=1)))
+            out.append({"xy": _diagonals(q), "id": int(i), "side_px": side, "corners": q})
+    if candidates is not None:
+        for c in rejected:
+            q = c.reshape(4, 2)
+            candidates.append({"side_px": float(np.mean(np.linalg.norm(q - np.roll(q, 1, 0), axis=1))),
+                               "reason": "squares that do not decode"})
+    return out
+
+
+def _diagonals(q: np.ndarray) -> np.ndarray:
+    """Intersection of the diagonals q0-q2 and q1-q3 of a quadrilateral (4, 2)."""
+    s = np.linalg.solve(np.stack([q[2] - q[0], q[1] - q[3]], 1), q[1] - q[0])
+    return q[0] + s[0] * (q[2] - q[0])
+
+
+def _square_edges(gx: np.ndarray, gy: np.ndarray, q: np.ndarray, cells: int) -> np.ndarray | None:
+    """Corners (4, 2) of a coded square from lines fitted to its four outer edges.
+
+    Each edge's pixels lie within a band of 0.4 cell about the side between two corners
+    (leaving out 15 % at each end, near the corners); they weigh by the squared gradient across
+    the side, so the line follows the step from the black border to the white quiet zone.
+    """
+    H, W = gx.shape
+    side = float(np.mean(np.linalg.norm(q - np.roll(q, 1, 0), axis=1)))
+    band = max(1.5, 0.4 * side / cells)
+    lines = []
+    for k in range(4):
+        a, b = q[k], q[(k + 1) % 4]
+        length = float(np.linalg.norm(b - a))
+        u = (b - a) / length
+        nrm = np.array([-u[1], u[0]])
+        lo = np.maximum(np.floor(np.minimum(a, b) - band - 1).astype(int), 0)
+        hi = np.minimum(np.ceil(np.maximum(a, b) + band + 1).astype(int), [W - 1, H - 1])
+        yy, xx = np.mgrid[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
+        yy, xx = yy.ravel(), xx.ravel()
+        P = np.stack([xx + 0.5, yy + 0.5], 1)
+        t = (P - a) @ u / length
+        sel = (t > 0.15) & (t < 0.85) & (np.abs((P - a) @ nrm) < band)
+        w = (gx[yy, xx] * nrm[0] + gy[yy, xx] * nrm[1])[sel] ** 2
+        if sel.sum() < 4 or w.sum() <= 0:
+            return None
+        lines.append(_line_fit(P[sel], w))
+    out = []
+    for k in range(4):
+        (p1, u1), (p2, u2) = lines[k - 1], lines[k]
+        A = np.stack([u1, -u2], 1)
+        if abs(np.linalg.det(A)) < 0.3:
+            return None
+        s = np.linalg.solve(A, p2 - p1)
+        out.append(p1 + s[0] * u1)
+    return np.array(out)
+
+
+def summarize_candidates(candidates: list[dict], limit: int = 3) -> str:
+    """What the detector saw but rejected, in a few words per kind (for a one-line error)."""
+    if not candidates:
+        return "no disk-like or square candidate"
+    groups: dict[tuple, list[dict]] = {}
+    for c in candidates:
+        groups.setdefault((c.get("cross"), c["reason"]), []).append(c)
+    parts = []
+    for (cross, reason), cs in sorted(groups.items(), key=lambda kv: -len(kv[1]))[:limit]:
+        if "side_px" in cs[0]:
+            sz = [c["side_px"] for c in cs]
+            parts.append(f"{len(cs)} {reason} (sides {min(sz):.0f}-{max(sz):.0f} px)")
+            continue
+        lv = np.array([c["level"] for c in cs])
+        r = np.array([c["radius_px"] for c in cs])
+        # The most common level (a 10 DN window): markers repeat at one level, a print does not.
+        lo = max(range(int(lv.min()), int(lv.max()) + 1), key=lambda x: int(np.sum((lv >= x) & (lv < x + 10))))
+        near = (lv >= lo) & (lv < lo + 10)
+        parts.append(f"{len(cs)} uniform disk-like blobs of {lv.min():.0f}-{lv.max():.0f} DN (most, {near.sum()}, at "
+                     f"{lo}-{lo + 10} DN, radius {np.median(r[near]):.0f} px), radius {r.min():.0f}-{r.max():.0f} px, "
+                     f"searched for a {cross} cross: {reason}")
+    more = len(groups) - limit
+    return "; ".join(parts) + (f"; and {more} other kinds" if more > 0 else "")
+
+
+def _detect(image: np.ndarray, options: MarkerOptions, lo: float | None = None, hi: float | None = None,
+            cross_ratio: float | None = None, seen: list | None = None, negative_of: float | None = None) -> list[dict]:
+    """Find marker disks with a darker cross in a grey image.
 
     Uniform patches (local standard deviation at the noise level) are candidate quadrants of a
     disk. For each, the patches of the same grey level nearby are joined by a morphological
@@ -249,6 +517,15 @@ def _detect(image: np.ndarray, options: MarkerOptions) -> list[dict]:
     Parameters
     ----------
     image : (H, W) uint8 or uint16 ndarray
+    lo, hi : float, optional
+        Limits of the disk's grey level (DN).
+    cross_ratio : float, optional
+        Arm width over disk radius: the closing of that width is tried first.
+    seen : list, optional
+        Filled with the disk-like blobs rejected (``level``, ``radius_px``, ``reason``).
+    negative_of : float, optional
+        ``image`` is the negative ``negative_of - original``: the level tolerance follows the
+        original level (shading scales it, noise does not).
 
     Returns
     -------
@@ -263,7 +540,13 @@ def _detect(image: np.ndarray, options: MarkerOptions) -> list[dict]:
     mean = cv2.blur(img, (k, k))
     sq = cv2.blur(img * img, (k, k))
     std = np.sqrt(np.maximum(sq - mean * mean, 0))
-    uniform = (std < options.uniform_std_dn) & (mean > options.min_level_dn) & (mean < options.max_level_dn)
+    # Uniform: local scatter at the noise level of that grey level (3 sigma, at most
+    # uniform_std_dn), so that at the dark end a black disk stays apart from a dark print.
+    uniform = std < np.clip(3.0 * _noise_at(mean, std, negative_of), 1.5, options.uniform_std_dn)
+    if lo is not None:
+        uniform &= mean > lo
+    if hi is not None:
+        uniform &= mean < hi
     lab, n = ndimage.label(uniform)
     out: list[dict] = []
     if n == 0:
@@ -271,23 +554,39 @@ def _detect(image: np.ndarray, options: MarkerOptions) -> list[dict]:
     objs = ndimage.find_objects(lab)
     min_quadrant = 0.1 * np.pi * options.min_radius_px**2
     done = np.zeros(n + 1, bool)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    biggest = min(2 * options.max_radius_px, 0.5 * max(H, W))
     for i, sl in enumerate(objs, start=1):
-        if done[i]:
+        if done[i] or sizes[i] < min_quadrant:
             continue
-        m = lab[sl] == i
-        if m.sum() < min_quadrant:
-            continue
-        level = float(np.median(img[sl][m]))
-        tol = max(3.0 * options.uniform_std_dn / 2, 0.08 * level)
         ext = max(sl[0].stop - sl[0].start, sl[1].stop - sl[1].start)
+        if ext > biggest:
+            continue  # the dark room or a large uniform region: no disk's quadrant
+        m = lab[sl] == i
+        level = float(np.median(img[sl][m]))
+        # Same level: within the seed's own scatter (noise and the shading across it) or 3 % of
+        # the disk's level in the image given, which keeps a disk apart from a print of a nearby
+        # grey beside it at any level (a black disk at 4 DN beside a print at 11 DN).
+        tol = max(3.0 * float(np.std(img[sl][m])), 2.0, 0.03 * (level if negative_of is None else negative_of - level))
         r0, r1 = max(0, sl[0].start - 2 * ext), min(H, sl[0].stop + 2 * ext)
         c0, c1 = max(0, sl[1].start - 2 * ext), min(W, sl[1].stop + 2 * ext)
         same = uniform[r0:r1, c0:c1] & (np.abs(img[r0:r1, c0:c1] - level) < tol)
-        for rc in options.close_radii_px:
-            found = _disk_from_seed(img, same, lab[r0:r1, c0:c1] == i, rc, (r0, c0), level, options)
-            if found is not None:
+        radii = tuple(options.close_radii_px)
+        if cross_ratio is not None:
+            # A quadrant spans about the disk's radius: bridge an arm of cross_ratio radii first.
+            first = int(np.ceil(0.5 * cross_ratio * ext)) + 1
+            radii = (first,) + tuple(r for r in radii if r != first)
+        found, best_reason, best_b = None, None, None
+        for rc in radii:
+            res = _disk_from_seed(img, same, lab[r0:r1, c0:c1] == i, rc, (r0, c0), level, options)
+            if res[0] is not None:
+                found = res
                 break
+            if res[1] is not None and (best_reason is None or _REASONS.index(res[1]) > _REASONS.index(best_reason)):
+                best_reason, best_b = res[1], res[2]
         if found is None:
+            if seen is not None and best_reason is not None:
+                seen.append({"level": level, "radius_px": float(best_b), "reason": best_reason})
             continue
         xy, b, rms, blob = found
         done[np.unique(lab[r0:r1, c0:c1][blob & (lab[r0:r1, c0:c1] > 0)])] = True
@@ -295,44 +594,75 @@ def _detect(image: np.ndarray, options: MarkerOptions) -> list[dict]:
     return out
 
 
+def _noise_at(mean: np.ndarray, std: np.ndarray, negative_of: float | None, bins: int = 32) -> np.ndarray:
+    """Per pixel, the image's noise (DN) at that pixel's grey level: per level bin, the 10th
+    percentile of the local standard deviation (the flat patches of that level), interpolated."""
+    top = float(mean.max()) if negative_of is None else negative_of
+    edges = np.linspace(0.0, max(top, 1.0), bins + 1)
+    idx = np.clip(np.searchsorted(edges, mean.ravel(), side="right") - 1, 0, bins - 1)
+    order = np.argsort(idx, kind="stable")
+    counts = np.bincount(idx, minlength=bins)
+    sd = std.ravel()[order]
+    noise = np.full(bins, np.nan)
+    start = 0
+    for b, c in enumerate(counts):
+        if c >= 20:
+            noise[b] = np.percentile(sd[start:start + c], 10)
+        start += c
+    ok = np.isfinite(noise)
+    if not ok.any():
+        return np.full(mean.shape, np.inf, np.float32)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    return np.interp(mean, centres[ok], noise[ok]).astype(np.float32)
+
+
+# Why a disk-shaped blob was not taken as a marker, from the least to the most marker-like.
+_REASONS = ("no gap through its centre", "no cross of enough contrast", "cross off centre or arms not straight",
+            "uneven quadrants")
+
+
 def _disk_from_seed(img, same, seed_mask, rc, origin, level, options):
-    """Blob of same-level uniform pixels around a seed, closed with radius ``rc``; checked."""
+    """Blob of same-level uniform pixels around a seed, closed with radius ``rc``; checked.
+
+    Returns ``(xy, b, rms, blob)`` for a marker, else ``(None, reason, b)``: ``reason`` is one
+    of ``_REASONS`` once the blob is a filled ellipse of the allowed size (``b`` its smaller
+    semi-axis), None before.
+    """
     st = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rc + 1, 2 * rc + 1))
     closed = cv2.morphologyEx(same.astype(np.uint8), cv2.MORPH_CLOSE, st) > 0
     lab2, _ = ndimage.label(closed)
     seed = lab2[seed_mask & closed]
     if seed.size == 0:
-        return None
+        return None, None, None
     blob = lab2 == np.bincount(seed).argmax()
     r0, c0 = origin
-    H, W = img.shape
     if blob[0, :].any() or blob[-1, :].any() or blob[:, 0].any() or blob[:, -1].any():
-        return None  # runs beyond the search window (a large uniform region) or the image
+        return None, None, None  # runs beyond the search window (a large uniform region) or the image
     yy, xx = np.nonzero(blob)
     area = len(xx)
     if area < 10:
-        return None
+        return None, None, None
     xx = xx + c0 + 0.5
     yy = yy + r0 + 0.5
     cx, cy = xx.mean(), yy.mean()
     ev = np.linalg.eigvalsh(np.cov(np.stack([xx, yy])))
     if ev[0] <= 0:
-        return None
+        return None, None, None
     # A filled ellipse of semi-axes a, b has variances a^2/4, b^2/4.
     b, a = 2 * np.sqrt(ev[0]), 2 * np.sqrt(ev[1])
     if not (options.min_radius_px <= b and a <= options.max_radius_px):
-        return None
+        return None, None, None
     if area < options.fill_ratio * np.pi * a * b or area > 1.15 * np.pi * a * b or b < 0.3 * a:
-        return None
+        return None, None, None
     # The closing must have bridged a dark cross: the raw mask leaves a gap through the centre.
     if same[int(cy - r0 - 0.5), int(cx - c0 - 0.5)]:
-        return None
+        return None, _REASONS[0], b
     ref = refine_cross_center(img, np.array([cx, cy]), b, level, options)
     if ref is None:
-        return None
+        return None, _REASONS[1], b
     xy, rms, (u1, u2) = ref
     if np.hypot(xy[0] - cx, xy[1] - cy) > 0.3 * b or rms > options.max_line_rms_ratio * b:
-        return None
+        return None, _REASONS[2], b
     # The two arms cut the disk into four uniform sectors: each must hold its share of the
     # blob's raw (unclosed) pixels, which a corner of a blotchy print does not.
     sy, sx = np.nonzero(same & blob)
@@ -341,7 +671,7 @@ def _disk_from_seed(img, same, seed_mask, rc, origin, level, options):
     s2 = np.sign(v @ np.array([-u2[1], u2[0]]))
     sectors = np.bincount(((s1 > 0) * 2 + (s2 > 0)).astype(int), minlength=4) / max(len(v), 1)
     if sectors.min() < 0.12:
-        return None
+        return None, _REASONS[3], b
     return xy, float(b), rms, blob
 
 
@@ -473,7 +803,8 @@ def identify_markers(
             raise StageError(
                 f"the marker layout of {source} is symmetric: {len(ties)} assignments of the "
                 f"{n} markers fit equally well (RMS {best[0]:.3f} mm); make the layout asymmetric "
-                "or name the marker nearest to the first camera (--marker-nearest-first-camera)"
+                "or name the marker nearest to the first camera (gcp.nearest_first_camera in experiment.toml, "
+                "or --marker-nearest-first-camera)"
             )
         if nearest_to_first_camera not in layout_mm:
             raise StageError(f"marker {nearest_to_first_camera!r} is not in {source} ({', '.join(ids)})")
@@ -487,3 +818,50 @@ def identify_markers(
         best = ties[0]
     rms, perm, S = best
     return {k: i for i, k in enumerate(perm)}, S, rms
+
+
+def fit_coded_markers(
+    points: dict[int, np.ndarray],
+    layout_mm: dict[str, np.ndarray],
+    *,
+    camera_centers: np.ndarray | None = None,
+    source: str = "experiment.toml",
+) -> tuple[dict[str, int], Similarity, float]:
+    """The similarity (Eq. 4) of coded markers, whose ids name the layout's keys.
+
+    Parameters
+    ----------
+    points : dict
+        Code id -> triangulated centre (3,), reconstruction frame.
+    layout_mm : dict
+        Marker key (the code id as a decimal string) -> world position (3,), mm.
+    camera_centers : (M, 3) ndarray, optional
+        Camera centres, reconstruction frame: the fit must put them above the markers.
+
+    Returns
+    -------
+    assignment : dict
+        Layout key -> code id.
+    similarity : Similarity
+    rms_mm : float
+
+    Raises
+    ------
+    StageError
+        Fewer than 3 of the layout's codes located, or the cameras below the markers.
+    """
+    pairs = {k: int(k) for k in layout_mm if str(k).isdigit() and int(k) in points}
+    if len(pairs) < 3:
+        others = sorted(set(points) - {int(k) for k in layout_mm if str(k).isdigit()})
+        raise StageError(f"located {len(pairs)} of the {len(layout_mm)} coded markers of {source} "
+                         f"({', '.join(sorted(layout_mm))}), need at least 3"
+                         + (f"; codes seen that {source} does not list: {', '.join(map(str, others))}" if others else ""))
+    keys = sorted(pairs)
+    P = np.array([points[pairs[k]] for k in keys])
+    W = np.array([layout_mm[k] for k in keys])
+    S = umeyama(P, W)
+    if camera_centers is not None and np.median(S.apply(camera_centers)[:, 2]) < W[:, 2].mean():
+        raise StageError(f"the coded markers of {source} put the cameras below the markers "
+                         "(world Z must point up, towards the cameras)")
+    rms = float(np.sqrt(np.mean(np.sum((S.apply(P) - W) ** 2, axis=1))))
+    return pairs, S, rms

@@ -30,14 +30,16 @@ from ..io import atomic_write_text, ensure_results_dir, write_ply
 from ..options import to_mapping
 from ..records import check, recorded
 from .dense import DenseOptions, DenseView, dense_cloud, select_pairs
-from .gcp import MarkerOptions, detect_markers, identify_markers, refine_point, triangulate
+from .gcp import (MarkerDesign, MarkerOptions, detect_coded_markers, detect_markers, fit_coded_markers, identify_markers,
+                  refine_point, summarize_candidates, triangulate)
 from .mesh import MeshOptions, poisson_mesh
 from .segment import REGION_JSON, SegmentOptions, detect_shell, plate_plane, write_region_json
 from .sfm import SfmImage, SfmOptions, run_sfm
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ShapeConfig", "run_shape", "colmap_to_cameras", "locate_markers"]
+__all__ = ["ShapeConfig", "run_shape", "colmap_to_cameras", "locate_markers", "locate_coded_markers", "marker_design",
+           "find_gcps"]
 
 
 @dataclass(frozen=True)
@@ -59,7 +61,7 @@ class ShapeConfig:
     marker_match_px: float = 2.0
     """Reprojection distance (px) that ties a detection to a marker."""
     marker_nearest_first_camera: str | None = None
-    """Symmetric layouts only: id of the marker nearest the first camera."""
+    """Symmetric layouts only: id of the marker nearest the first camera (overrides gcp.nearest_first_camera)."""
     plate_margin_mm: float = 0.5
     """Dense points closer than this to the marker plane (the plate) are dropped."""
     roi_radius_mm: float | None = None
@@ -161,6 +163,54 @@ def locate_markers(
             {"point": Xr, "images": [names[k] for k in idx], "xy": xy[idx], "rms_px": float(np.sqrt(np.mean(res**2)))}
         )
     return markers
+
+
+def locate_coded_markers(
+    detections: dict[str, list[dict]],
+    cameras: dict[str, Camera],
+    *,
+    min_views: int = 3,
+    match_px: float = 2.0,
+) -> list[dict]:
+    """Coded marker detections (``id``) of many images as 3D markers (reconstruction frame).
+
+    The detections of one code are triangulated together; the detection farthest from the
+    point's reprojection is dropped while it is farther than ``match_px`` (a code misread in one
+    image, or a second marker of the same code), and a code seen in fewer than ``min_views``
+    images is left out.
+
+    Returns
+    -------
+    list of dict
+        ``id``, ``point`` (3,), ``images`` list of names, ``xy`` (K, 2) detections, ``rms_px``.
+    """
+    by_id: dict[int, list[tuple[str, np.ndarray]]] = {}
+    for name, ds in detections.items():
+        if name in cameras:
+            for d in ds:
+                by_id.setdefault(int(d["id"]), []).append((name, np.asarray(d["xy"], float)))
+    markers = []
+    for code, items in sorted(by_id.items()):
+        while len({n for n, _ in items}) >= max(2, min_views):
+            cams = [cameras[n] for n, _ in items]
+            xy = np.array([p for _, p in items])
+            X = refine_point(cams, xy, triangulate(cams, xy))
+            res = np.array([np.linalg.norm(c.project(X[None])[0][0] - q) for c, q in zip(cams, xy)])
+            worst = int(np.argmax(res))
+            if res[worst] <= match_px and len({n for n, _ in items}) == len(items):
+                markers.append({"id": code, "point": X, "images": [n for n, _ in items], "xy": xy,
+                                "rms_px": float(np.sqrt(np.mean(res**2)))})
+                break
+            items = items[:worst] + items[worst + 1:]
+    return markers
+
+
+def marker_design(exp: Experiment) -> MarkerDesign:
+    """The experiment's ``[gcp.marker]`` as a :class:`MarkerDesign` (defaults where a key is absent)."""
+    try:
+        return MarkerDesign(**exp.gcp_marker)
+    except (TypeError, ValueError) as exc:
+        raise StageError(f"[gcp.marker]: {exc}", exp.root / "experiment.toml") from None
 
 
 def _best_candidate(C, D, img_id, used, reproj, match_px: float, rng) -> tuple[int, np.ndarray] | None:
@@ -337,34 +387,85 @@ class _Gcp:
     S: object
     rms_mm: float
     last: dict[str, str]
+    cross: str = "code"
+    """The polarity the markers were found with (``darker``, ``brighter``), or ``code``."""
 
 
-def _find_gcps(exp: Experiment, rec, images, grey_images, config: ShapeConfig, image_root: Path) -> _Gcp:
-    """Detect the markers in every image, locate them in 3D and match them to experiment.toml's."""
+def find_gcps(exp: Experiment, rcams: dict[str, Camera], images: list[SfmImage], grey_images: dict[str, np.ndarray],
+              config: ShapeConfig, image_root: Path) -> _Gcp:
+    """Detect the markers in every image, locate them in 3D and match them to experiment.toml's.
+
+    ``rcams``: the registered images' cameras in the reconstruction frame (by image name);
+    ``images``: every multi-view image (``SfmImage``), ``grey_images`` their pixels.
+
+    Disks with a cross of unknown polarity (``cross = "auto"``) are searched with a darker cross
+    first (our rig's), then with a brighter one; the first polarity whose markers fit the layout
+    is kept (the other would be an extra pass over every image, and its detections, if any, are
+    not markers).
+    """
     cams = exp.camera_names
-    rcams = colmap_to_cameras(rec)
-    detections = {im.name: detect_markers(grey_images[im.name], config.markers) for im in images}
-    markers = locate_markers(detections, rcams, min_views=config.min_marker_views, match_px=config.marker_match_px)
-    if len(markers) < min(3, len(exp.gcp_mm)):
-        n_det = sum(len(d) for d in detections.values())
-        raise StageError(
-            f"found {len(markers)} markers seen in >= {config.min_marker_views} images "
-            f"({n_det} detections in {len(images)} images), need 3 or more of {sorted(exp.gcp_mm)}: "
-            "check that the markers (disk with a cross) are in view and in focus",
-            image_root,
-        )
-    if len(markers) > len(exp.gcp_mm):
-        markers = sorted(markers, key=lambda m: -len(m["images"]))[: len(exp.gcp_mm)]
+    design = marker_design(exp)
     last = {cam: max((im for im in images if im.camera == cam), key=lambda im: im.position).name for cam in cams}
-    first_center = rcams[last[cams[0]]].center_mm if last[cams[0]] in rcams else None
-    assignment, S, rms_mm = identify_markers(
-        [m["point"] for m in markers],
-        exp.gcp_mm,
-        first_camera_center=first_center,
-        nearest_to_first_camera=config.marker_nearest_first_camera,
-        camera_centers=np.array([c.center_mm for c in rcams.values()]),
-    )
-    return _Gcp(markers, assignment, S, rms_mm, last)
+    centers = np.array([c.center_mm for c in rcams.values()])
+    near = config.marker_nearest_first_camera or exp.gcp_nearest_first_camera
+    seen: list[tuple[str, int, list[dict]]] = []
+    failure: StageError | None = None
+    for cross in (("code",) if design.coded else design.polarities):
+        candidates: list[dict] = []
+        if design.coded:
+            detections = {im.name: detect_coded_markers(grey_images[im.name], design.aruco_dictionary,
+                                                        candidates=candidates) for im in images}
+            markers = locate_coded_markers(detections, rcams, min_views=config.min_marker_views,
+                                           match_px=config.marker_match_px)
+        else:
+            detections = {im.name: detect_markers(grey_images[im.name], config.markers, cross=cross,
+                                                  cross_ratio=design.cross_ratio, candidates=candidates)
+                          for im in images}
+            markers = locate_markers(detections, rcams, min_views=config.min_marker_views,
+                                     match_px=config.marker_match_px)
+        n_det = sum(len(d) for d in detections.values())
+        seen.append((cross, n_det, candidates))
+        if len(markers) < min(3, len(exp.gcp_mm)):
+            continue
+        try:
+            if design.coded:
+                by_id, S, rms_mm = fit_coded_markers({m["id"]: m["point"] for m in markers}, exp.gcp_mm,
+                                                     camera_centers=centers)
+                index = {m["id"]: i for i, m in enumerate(markers)}
+                assignment = {k: index[code] for k, code in by_id.items()}
+            else:
+                if len(markers) > len(exp.gcp_mm):
+                    markers = sorted(markers, key=lambda m: -len(m["images"]))[: len(exp.gcp_mm)]
+                first_center = rcams[last[cams[0]]].center_mm if last[cams[0]] in rcams else None
+                assignment, S, rms_mm = identify_markers(
+                    [m["point"] for m in markers],
+                    exp.gcp_mm,
+                    first_camera_center=first_center,
+                    nearest_to_first_camera=near,
+                    camera_centers=centers,
+                )
+        except StageError as exc:
+            failure = failure or exc
+            continue
+        return _Gcp(markers, assignment, S, rms_mm, last, cross)
+    if failure is not None:
+        raise failure
+    raise StageError(_not_found(exp, design, seen, len(images), config), image_root)
+
+
+def _not_found(exp: Experiment, design: MarkerDesign, seen, n_images: int, config: ShapeConfig) -> str:
+    """One line: what was expected and, per polarity tried, what the detector saw."""
+    parts = []
+    for cross, n_det, candidates in seen:
+        what = "coded" if cross == "code" else f"{cross} cross"
+        parts.append(f"{what}: {n_det} detections, {summarize_candidates(candidates)}")
+    hint = ""
+    if not design.coded and design.cross != "auto":
+        other = "brighter" if design.cross == "darker" else "darker"
+        hint = f' (cross = "auto" also tries a {other} cross)'
+    return (f"found fewer than 3 of the markers {', '.join(sorted(exp.gcp_mm))} in >= {config.min_marker_views} "
+            f"of {n_images} images; expected {design.describe()}; seen: {' | '.join(parts)}; check that the "
+            f"markers are in view and in focus, and [gcp.marker] of experiment.toml{hint}")
 
 
 def _gcp_summary(exp: Experiment, gcp: _Gcp, wcams: dict[str, Camera], config: ShapeConfig) -> dict:
@@ -393,9 +494,18 @@ def _gcp_summary(exp: Experiment, gcp: _Gcp, wcams: dict[str, Camera], config: S
         "reprojection_px_per_camera": {c: _rms(v) for c, v in per_cam.items()},
         "reprojection_px_measuring": _rms([e for v in per_cam_meas.values() for e in v]),
         "reprojection_px_measuring_per_camera": {c: _rms(v) for c, v in per_cam_meas.items()},
-        "identity": "layout match" if config.marker_nearest_first_camera is None
-        else f"nearest to first camera = {config.marker_nearest_first_camera}",
+        "identity": _identity(exp, config),
+        "design": dataclasses.asdict(marker_design(exp)),
+        "found_as": gcp.cross,
     }
+
+
+def _identity(exp: Experiment, config: ShapeConfig) -> str:
+    """How the markers got their ids: codes, the layout, or the named nearest marker."""
+    if marker_design(exp).coded:
+        return "code ids"
+    near = config.marker_nearest_first_camera or exp.gcp_nearest_first_camera
+    return "layout match" if near is None else f"nearest to first camera = {near}"
 
 
 def _sparse_tracks(rec, reg: list[str]):
@@ -473,7 +583,7 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> tup
     t0 = time.perf_counter()
     prog(0.45, "markers")
     grey_images = {im.name: _grey(paths[im.name]) for im in images}
-    gcp = _find_gcps(exp, rec, images, grey_images, config, image_root)
+    gcp = find_gcps(exp, colmap_to_cameras(rec), images, grey_images, config, image_root)
     rec.transform(_sim3d(gcp.S))
     wcams = colmap_to_cameras(rec)
     gcp_info = _gcp_summary(exp, gcp, wcams, config)
