@@ -409,8 +409,8 @@ def content_digest(results_dir: str | Path, experiment_root: str | Path | None =
     ``<experiment>``, to compare copies of an experiment). Other files are digested by
     their bytes, except the stage records (``.stages/``), of which the options and the names of
     the input and output files are digested (they also hold times and process ids), and JSON
-    files. Wall-clock timings (HDF5 attributes and JSON keys named ``timings...``) are left out,
-    they differ from run to run. Locks and
+    files. Wall-clock timings (HDF5 attributes and JSON keys named ``timings...``, ``seconds`` or
+    ``wall_s``) are left out, they differ from run to run. Locks and
     temporary files are left out.
     """
     import hashlib
@@ -468,7 +468,8 @@ def _without_h5_digests(text: str) -> str:
 
 
 def _is_timing(key: str) -> bool:
-    return key.startswith("timings")
+    """A wall-clock measurement (``timings_json``, ``timings``, ``seconds``, ``wall_s``)."""
+    return key.startswith("timings") or key in ("seconds", "wall_s")
 
 
 def _drop_timings(value):

@@ -119,11 +119,16 @@ def test_run_with_an_unreachable_scheduler_is_one_line(small_exp, cli_main, caps
 
 @pytest.mark.slow
 def test_run_scheduler_full_chain_equals_espi3d_run(small_exp, client, tmp_path):
-    """Every stage (strain, exports, report included) through ``espi3d run --scheduler``."""
-    one, many = copy_experiment(small_exp, tmp_path / "one"), copy_experiment(small_exp, tmp_path / "many")
-    assert espi3d("run", one, "--shape-from", "truth", "-q").returncode == 0
-    r = espi3d("run", many, "--shape-from", "truth", "--scheduler", client.scheduler.address, "--json")
+    """Every stage (strain, exports, report included) through ``espi3d run --scheduler``, at the
+    path where ``espi3d run`` ran (the report and the exports write the experiment's path)."""
+    exp = copy_experiment(small_exp, tmp_path / "exp")
+    assert espi3d("run", exp, "--shape-from", "truth", "-q").returncode == 0
+    single = content_digest(exp / "results", exp)
+    exp.rename(tmp_path / "single")
+    copy_experiment(small_exp, exp)
+    r = espi3d("run", exp, "--shape-from", "truth", "--scheduler", client.scheduler.address, "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert [s["action"] for s in json.loads(r.stdout)["stages"]][2:] == ["ran"] * (len(json.loads(r.stdout)["stages"]) - 2)
-    a, b = content_digest(one / "results", one), content_digest(many / "results", many)
-    assert a == b, sorted(k for k in a if a[k] != b.get(k))
+    stages = json.loads(r.stdout)["stages"]
+    assert [s["action"] for s in stages] == ["ran", "from truth"] + ["ran"] * (len(stages) - 2)
+    many = content_digest(exp / "results", exp)
+    assert many == single, sorted(k for k in single if single[k] != many.get(k))
