@@ -70,13 +70,13 @@ def test_bad_marker_keys_are_one_line(exp_dir, table, match):
         load_experiment(exp_dir)
 
 
-def test_the_shape_stage_takes_the_hint_from_the_experiment(exp_dir, monkeypatch):
-    """A square layout: the marker step fails without the hint, and names the markers with the
-    hint of experiment.toml (what `espi3d run`, which passes no option, relies on)."""
+def _square_step(exp_dir, image_shape=(400, 480)):
+    """A square layout seen by three cameras; the detector faked from the true projections.
+
+    Returns (cameras, images, grey images, world layout, fake detector factory)."""
     import numpy as np
 
     from espi3d.camera import Camera, look_at
-    from espi3d.shape import ShapeConfig, stage
     from espi3d.shape.sfm import SfmImage
 
     square = {"M1": [-15.0, -15.0, 0.0], "M2": [15.0, -15.0, 0.0], "M3": [15.0, 15.0, 0.0], "M4": [-15.0, 15.0, 0.0]}
@@ -91,11 +91,32 @@ def test_the_shape_stage_takes_the_hint_from_the_experiment(exp_dir, monkeypatch
         R, t = look_at(ctr, [0.0, 0.0, 0.0])
         cams[f"{c}/0000.png"] = Camera(c, "PINHOLE", 480, 400, (1600.0, 1600.0, 240.0, 200.0), R, t)
     images = [SfmImage(n, n.split("/")[0], 0) for n in cams]
+    grey = {n: np.zeros(image_shape, np.uint8) for n in cams}
     world = np.array(list(square.values()))
-    # The detector's output: every marker's projection (the images' pixels are not looked at).
-    monkeypatch.setattr(stage, "detect_markers", lambda img, *a, **k: [
-        {"xy": xy} for xy in cams[img].project(world)[0]])
-    grey = {n: n for n in cams}  # the "image" handed to the detector is the image's name
+    calls = []
+
+    def fake(min_search_px=0):
+        """The detector's output: every marker's projection, when searched at >= min_search_px."""
+        def detect(img, options, *a, **k):
+            name = next(n for n, g in grey.items() if g is img)
+            calls.append((name, options.search_size_px))
+            if options.search_size_px < min_search_px:
+                return []
+            return [{"xy": xy} for xy in cams[name].project(world)[0]]
+        return detect
+
+    return cams, images, grey, square, fake, calls
+
+
+def test_the_shape_stage_takes_the_hint_from_the_experiment(exp_dir, monkeypatch):
+    """A square layout: the marker step fails without the hint, and names the markers with the
+    hint of experiment.toml (what `espi3d run`, which passes no option, relies on)."""
+    import numpy as np
+
+    from espi3d.shape import ShapeConfig, stage
+
+    cams, images, grey, square, fake, calls = _square_step(exp_dir)
+    monkeypatch.setattr(stage, "detect_markers", fake())
     exp = load_experiment(exp_dir)
     with pytest.raises(StageError, match="symmetric"):
         stage.find_gcps(exp, cams, images, grey, ShapeConfig(), exp_dir / "multiview")
@@ -105,3 +126,20 @@ def test_the_shape_stage_takes_the_hint_from_the_experiment(exp_dir, monkeypatch
     assert gcp.rms_mm < 1e-6
     for k, i in gcp.assignment.items():
         np.testing.assert_allclose(gcp.S.apply(gcp.markers[i]["point"][None])[0], square[k], atol=1e-6)
+
+
+def test_markers_too_small_for_the_coarse_search_are_searched_at_full_resolution(exp_dir, monkeypatch):
+    from espi3d.shape import ShapeConfig, stage
+
+    cams, images, grey, square, fake, calls = _square_step(exp_dir, image_shape=(1000, 1200))
+    _edit(exp_dir, "[gcp]\n", '[gcp]\nnearest_first_camera = "M3"\n')
+    monkeypatch.setattr(stage, "detect_markers", fake(min_search_px=1200))
+    gcp = stage.find_gcps(load_experiment(exp_dir), cams, images, grey, ShapeConfig(), exp_dir / "multiview")
+    assert len(gcp.assignment) == 4 and gcp.cross == "darker"
+    # Coarse: both polarities on the 3 images; then the measuring images probe, then all images.
+    assert [s for _, s in calls] == [480] * 6 + [1200] * 6
+    # Found at the coarse size: no full-resolution search.
+    calls.clear()
+    monkeypatch.setattr(stage, "detect_markers", fake())
+    stage.find_gcps(load_experiment(exp_dir), cams, images, grey, ShapeConfig(), exp_dir / "multiview")
+    assert {s for _, s in calls} == {480}

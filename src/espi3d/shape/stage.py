@@ -401,7 +401,10 @@ def find_gcps(exp: Experiment, rcams: dict[str, Camera], images: list[SfmImage],
     Disks with a cross of unknown polarity (``cross = "auto"``) are searched with a darker cross
     first (our rig's), then with a brighter one; the first polarity whose markers fit the layout
     is kept (the other would be an extra pass over every image, and its detections, if any, are
-    not markers).
+    not markers). Large images are searched at a reduced size first; when no polarity finds the
+    markers there, they are searched again at full resolution (markers too small for the coarse
+    search: a disk under ``min_radius_px`` there) if the measuring images, searched first, show
+    3 or more markers at that resolution (a few times the coarse search's cost per image).
     """
     cams = exp.camera_names
     design = marker_design(exp)
@@ -410,21 +413,36 @@ def find_gcps(exp: Experiment, rcams: dict[str, Camera], images: list[SfmImage],
     near = config.marker_nearest_first_camera or exp.gcp_nearest_first_camera
     seen: list[tuple[str, int, list[dict]]] = []
     failure: StageError | None = None
-    for cross in (("code",) if design.coded else design.polarities):
+    max_side = max(max(np.shape(g)) for g in grey_images.values())
+    passes = [(config.markers, cross) for cross in (("code",) if design.coded else design.polarities)]
+    if not design.coded and max_side > 1.5 * config.markers.search_size_px:
+        full = dataclasses.replace(config.markers, search_size_px=int(max_side))
+        passes += [(full, cross) for cross in design.polarities]
+    for options, cross in passes:
         candidates: list[dict] = []
+        if options is not config.markers:
+            if failure is not None:
+                break  # found at the coarse size, and refused (a symmetric layout): no finer search
+            probe = sum(len(detect_markers(grey_images[last[c]], options, cross=cross, cross_ratio=design.cross_ratio,
+                                           candidates=candidates)) for c in cams if last[c] in grey_images)
+            if probe < 3:
+                seen.append((f"{cross} cross at full resolution (measuring images)", probe, candidates))
+                continue
+            candidates = []
         if design.coded:
             detections = {im.name: detect_coded_markers(grey_images[im.name], design.aruco_dictionary,
                                                         candidates=candidates) for im in images}
             markers = locate_coded_markers(detections, rcams, min_views=config.min_marker_views,
                                            match_px=config.marker_match_px)
         else:
-            detections = {im.name: detect_markers(grey_images[im.name], config.markers, cross=cross,
+            detections = {im.name: detect_markers(grey_images[im.name], options, cross=cross,
                                                   cross_ratio=design.cross_ratio, candidates=candidates)
                           for im in images}
             markers = locate_markers(detections, rcams, min_views=config.min_marker_views,
                                      match_px=config.marker_match_px)
         n_det = sum(len(d) for d in detections.values())
-        seen.append((cross, n_det, candidates))
+        label = "coded" if design.coded else f"{cross} cross" + ("" if options is config.markers else " at full resolution")
+        seen.append((label, n_det, candidates))
         if len(markers) < min(3, len(exp.gcp_mm)):
             continue
         try:
@@ -454,11 +472,10 @@ def find_gcps(exp: Experiment, rcams: dict[str, Camera], images: list[SfmImage],
 
 
 def _not_found(exp: Experiment, design: MarkerDesign, seen, n_images: int, config: ShapeConfig) -> str:
-    """One line: what was expected and, per polarity tried, what the detector saw."""
+    """One line: what was expected and, per pass (polarity, scale), what the detector saw."""
     parts = []
-    for cross, n_det, candidates in seen:
-        what = "coded" if cross == "code" else f"{cross} cross"
-        parts.append(f"{what}: {n_det} detections, {summarize_candidates(candidates)}")
+    for label, n_det, candidates in seen:
+        parts.append(f"{label}: {n_det} detections, {summarize_candidates(candidates)}")
     hint = ""
     if not design.coded and design.cross != "auto":
         other = "brighter" if design.cross == "darker" else "darker"
