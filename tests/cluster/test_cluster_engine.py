@@ -9,7 +9,6 @@ import time
 import pytest
 from cluster_helpers import STAGES, KillOnce, copy_experiment, espi3d, espi3d_batch, truth_config
 
-from espi3d.batch import run_batch
 from espi3d.engine import content_digest, run_on_dask
 from espi3d.evaluate import evaluate
 from espi3d.experiment import load_experiment
@@ -64,9 +63,10 @@ def test_a_study_carries_on_past_a_broken_experiment(small_exp, reference, clien
         assert 0 < float(row["wall_s"]) < time.perf_counter() - t0
     for name in ("a", "b"):
         assert content_digest(study / name / "results", study / name) == reference[1]
-    # Again (in-process, same graph): nothing to do for a and b, c still failing.
-    again = run_batch(study, None, truth_config(), stages=STAGES, client=client)
-    assert [row["status"] for row in again["rows"]] == ["skipped", "skipped", "failed"] and again["failed"] == 1
+    # Again, on the local pool of batch itself (no --scheduler): nothing to do for a and b, c still failing.
+    r = espi3d_batch(study, "--workers", "1", "--until", "displacement", "--shape-from", "truth", "--json")
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert [row["status"] for row in json.loads(r.stdout)["rows"]] == ["skipped", "skipped", "failed"]
 
 
 @pytest.fixture
