@@ -81,8 +81,11 @@ _GCP_MARKER = {
     "disk_diameter_mm": ("num", False),
     "cross_width_mm": ("num", False),
     "aruco_dictionary": ("str", False),
+    "charuco_squares": ("numlist", False),
+    "charuco_square_mm": ("num", False),
+    "charuco_marker_mm": ("num", False),
 }
-_MARKER_DESIGNS = ("auto", "disk_cross", "aruco")  # espi3d.shape.gcp.MARKER_DESIGNS
+_MARKER_DESIGNS = ("auto", "disk_cross", "aruco", "charuco")  # espi3d.shape.gcp.MARKER_DESIGNS
 _CROSS_POLARITIES = ("auto", "darker", "brighter")
 _MULTIVIEW = {"table_angles_deg": ("numlist", False), "table_axis": ("vec3", False)}
 _SHELL = {"detect": ("bool", False), "max_radius_mm": ("num", False), "min_height_mm": ("num", False),
@@ -623,11 +626,22 @@ def _check_gcp_marker(path: Path, gcp: dict) -> None:
     for key, allowed in (("design", _MARKER_DESIGNS), ("cross", _CROSS_POLARITIES)):
         if key in m and m[key] not in allowed:
             raise ExperimentError(f"key 'gcp.marker.{key}' is {m[key]!r}; expected one of {', '.join(allowed)}", path)
-    for key in ("disk_diameter_mm", "cross_width_mm"):
+    for key in ("disk_diameter_mm", "cross_width_mm", "charuco_square_mm", "charuco_marker_mm"):
         if key in m and m[key] <= 0:
             raise ExperimentError(f"key 'gcp.marker.{key}' is {m[key]!r}; expected > 0", path)
-    if m.get("design") != "aruco":
+    if m.get("design") not in ("aruco", "charuco"):
         return
+    n_ids = None
+    if m["design"] == "charuco":
+        sq = m.get("charuco_squares")
+        if not (isinstance(sq, list) and len(sq) == 2 and all(isinstance(x, int) and x >= 2 for x in sq)):
+            raise ExperimentError(f"key 'gcp.marker.charuco_squares' is {sq!r}; expected [columns, rows] of the "
+                                  "ChArUco board, integers >= 2", path)
+        sq_mm, mk_mm = m.get("charuco_square_mm"), m.get("charuco_marker_mm")
+        if sq_mm is None or mk_mm is None or mk_mm >= sq_mm:
+            raise ExperimentError("design 'charuco' needs 'gcp.marker.charuco_square_mm' and "
+                                  "'gcp.marker.charuco_marker_mm', the marker smaller than the square", path)
+        n_ids = (sq[0] - 1) * (sq[1] - 1)
     import cv2
 
     name = m.get("aruco_dictionary", "DICT_4X4_50")
@@ -636,7 +650,10 @@ def _check_gcp_marker(path: Path, gcp: dict) -> None:
                               "dictionary such as DICT_4X4_50 or DICT_APRILTAG_36h11", path)
     n_codes = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0]
     for k in gcp["markers_mm"]:
-        if not (str(k).isdigit() and int(k) < n_codes):
+        if n_ids is not None and not (str(k).isdigit() and int(k) < n_ids):
+            raise ExperimentError(f"key 'gcp.markers_mm.{k}': with design 'charuco' a marker is an inner corner of "
+                                  f"the board, named by its id 0..{n_ids - 1} (row by row)", path)
+        if n_ids is None and not (str(k).isdigit() and int(k) < n_codes):
             raise ExperimentError(f"key 'gcp.markers_mm.{k}': with design 'aruco' a marker is named by its code id, "
                                   f"0..{n_codes - 1} for {name}", path)
 

@@ -58,6 +58,23 @@ def test_coded_markers_are_named_by_their_ids(exp_dir):
         load_experiment(exp_dir)
 
 
+def test_charuco_corners_are_named_by_their_ids(exp_dir):
+    from espi3d.shape.stage import marker_design
+
+    for old, new in (("M1 =", "0 ="), ("M2 =", "3 ="), ("M3 =", "8 ="), ("M4 =", "11 =")):
+        _edit(exp_dir, old, new)
+    _edit(exp_dir, "[gcp.markers_mm]", '[gcp.marker]\ndesign = "charuco"\ncharuco_squares = [5, 4]\n'
+          'charuco_square_mm = 10.0\ncharuco_marker_mm = 7.0\n\n[gcp.markers_mm]')
+    d = marker_design(load_experiment(exp_dir))
+    assert d.coded and d.charuco_squares == (5, 4) and "5x4 ChArUco board" in d.describe()
+    _edit(exp_dir, "11 =", "12 =")  # a 5x4 board has 12 inner corners, 0..11
+    with pytest.raises(ExperimentError, match=r"'gcp.markers_mm.12'.*0..11"):
+        load_experiment(exp_dir)
+    _edit(exp_dir, "charuco_marker_mm = 7.0", "charuco_marker_mm = 12.0")
+    with pytest.raises(ExperimentError, match="the marker smaller than the square"):
+        load_experiment(exp_dir)
+
+
 @pytest.mark.parametrize("table, match", [
     ('colour = "red"', r"unknown key 'gcp.marker.colour'"),
     ('cross = "black"', r"'gcp.marker.cross' is 'black'; expected one of auto, darker, brighter"),

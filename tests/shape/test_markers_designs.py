@@ -17,7 +17,8 @@ import pytest
 
 from espi3d.camera import Camera
 from espi3d.errors import StageError
-from espi3d.shape.gcp import MarkerDesign, MarkerOptions, Similarity, detect_coded_markers, detect_markers
+from espi3d.shape.gcp import (MarkerDesign, MarkerOptions, Similarity, detect_charuco_corners, detect_coded_markers,
+                              detect_markers)
 
 from test_shape_gcp import MARKERS, _camera, _render_plate
 
@@ -87,6 +88,30 @@ def test_coded_marker_id_and_subpixel_centre():
     # The square's edges fitted as lines: a few hundredths of a pixel on a 170 px marker.
     assert np.linalg.norm(det[0]["xy"] - centre) < 0.05
     assert detect_coded_markers(np.full((120, 160), 90, np.uint8)) == []
+
+
+def test_charuco_corners_with_their_ids():
+    """A 5x4 ChArUco board under a homography: the 12 inner corners, each with its id, sub-pixel."""
+    d = MarkerDesign(design="charuco", charuco_squares=(5, 4), charuco_square_mm=10.0, charuco_marker_mm=7.0)
+    board = cv2.aruco.CharucoBoard((5, 4), 10.0, 7.0, cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    tex = board.generateImage((1000, 800), marginSize=0).astype(np.float64) / 255 * 0.82 + 0.03  # 200 px squares
+    ss = 4
+    src = np.array([[0, 0], [1000, 0], [1000, 800], [0, 800]], np.float32)
+    dst = np.array([[40.3, 52.1], [420.6, 30.2], [455.1, 330.8], [25.7, 300.4]], np.float32)
+    H = cv2.getPerspectiveTransform(src, dst * ss)
+    big = cv2.warpPerspective(tex, H, (480 * ss, 360 * ss), flags=cv2.INTER_LINEAR, borderValue=0.5)
+    img = cv2.resize(big, (480, 360), interpolation=cv2.INTER_AREA) * 0.55 * 255
+    img = np.clip(np.rint(img + np.random.default_rng(1).normal(0, 1.2, img.shape)), 0, 255).astype(np.uint8)
+    det = detect_charuco_corners(img, d)
+    assert sorted(c["id"] for c in det) == list(range(12))
+    # True corner k: board corner (mm, row by row) -> texture pixel corner (20 px/mm, OpenCV centres
+    # at integers: -0.5) -> H -> /ss, +0.5 (COLMAP).
+    corners_mm = board.getChessboardCorners()[:, :2]
+    q = np.c_[corners_mm * 20.0 - 0.5, np.ones(len(corners_mm))] @ H.T
+    truth = (q[:, :2] / q[:, 2:] + 0.5) / ss
+    err = np.array([np.linalg.norm(c["xy"] - truth[c["id"]]) for c in det])
+    bias = np.mean([c["xy"] - truth[c["id"]] for c in det], axis=0)
+    assert err.max() < 0.15 and np.linalg.norm(bias) < 0.05, (err, bias)  # OpenCV's saddle-point refinement, ~75 px squares
 
 
 def test_marker_design_checks_its_values():

@@ -49,6 +49,7 @@ __all__ = [
     "CROSS_POLARITIES",
     "detect_markers",
     "detect_coded_markers",
+    "detect_charuco_corners",
     "summarize_candidates",
     "fit_coded_markers",
     "refine_cross_center",
@@ -89,7 +90,7 @@ class MarkerOptions:
     """Closings tried to bridge the cross (its width varies with scale)."""
 
 
-MARKER_DESIGNS = ("auto", "disk_cross", "aruco")
+MARKER_DESIGNS = ("auto", "disk_cross", "aruco", "charuco")
 CROSS_POLARITIES = ("auto", "darker", "brighter")
 
 
@@ -106,7 +107,13 @@ class MarkerDesign:
     cross_width_mm: float | None = None
     """``disk_cross``: the width of the cross's arms."""
     aruco_dictionary: str = "DICT_4X4_50"
-    """``aruco``: an OpenCV predefined dictionary (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``, ...)."""
+    """``aruco``, ``charuco``: an OpenCV predefined dictionary (``DICT_4X4_50``, ``DICT_APRILTAG_36h11``, ...)."""
+    charuco_squares: tuple[int, int] | None = None
+    """``charuco``: the board's squares (columns, rows); its inner corners are the markers."""
+    charuco_square_mm: float | None = None
+    """``charuco``: side of a chessboard square."""
+    charuco_marker_mm: float | None = None
+    """``charuco``: side of a coded marker in a white square."""
 
     def __post_init__(self):
         if self.design not in MARKER_DESIGNS:
@@ -115,11 +122,16 @@ class MarkerDesign:
             raise ValueError(f"cross must be one of {', '.join(CROSS_POLARITIES)}, got {self.cross!r}")
         if self.coded:
             aruco_dictionary(self.aruco_dictionary)
+        if self.design == "charuco":
+            if self.charuco_squares is None or len(self.charuco_squares) != 2 or min(self.charuco_squares) < 2:
+                raise ValueError("charuco needs charuco_squares = [columns, rows], each >= 2")
+            if not (self.charuco_square_mm and self.charuco_marker_mm and 0 < self.charuco_marker_mm < self.charuco_square_mm):
+                raise ValueError("charuco needs charuco_square_mm > charuco_marker_mm > 0")
 
     @property
     def coded(self) -> bool:
         """The markers carry their id in a code."""
-        return self.design == "aruco"
+        return self.design in ("aruco", "charuco")
 
     @property
     def polarities(self) -> tuple[str, ...]:
@@ -135,6 +147,9 @@ class MarkerDesign:
 
     def describe(self) -> str:
         """The expected marker in words (for the error that markers were not found)."""
+        if self.design == "charuco":
+            c, r = self.charuco_squares
+            return f"the inner corners of a {c}x{r} ChArUco board of {self.aruco_dictionary} codes"
         if self.coded:
             return f"{self.aruco_dictionary} coded squares"
         cross = {"auto": "a darker or brighter cross", "darker": "a darker cross", "brighter": "a brighter cross"}
@@ -478,6 +493,40 @@ def _square_edges(gx: np.ndarray, gy: np.ndarray, q: np.ndarray, cells: int) -> 
         s = np.linalg.solve(A, p2 - p1)
         out.append(p1 + s[0] * u1)
     return np.array(out)
+
+
+def detect_charuco_corners(image: np.ndarray, design: MarkerDesign, *, candidates: list | None = None) -> list[dict]:
+    """The inner chessboard corners of a ChArUco board (``cv2.aruco.CharucoDetector``), each with its id.
+
+    Parameters
+    ----------
+    image : (H, W) uint8 ndarray
+    design : MarkerDesign
+        ``design = "charuco"`` with the board's squares, square and marker sides.
+    candidates : list, optional
+        Filled with the board's codes that were seen (``side_px``, ``reason``) when no corner
+        could be interpolated from them.
+
+    Returns
+    -------
+    list of dict
+        ``xy`` (2,) sub-pixel corner (COLMAP pixel convention: OpenCV's plus 0.5), ``id`` (the
+        corner's index on the board, row by row).
+    """
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    board = cv2.aruco.CharucoBoard(tuple(int(x) for x in design.charuco_squares), float(design.charuco_square_mm),
+                                   float(design.charuco_marker_mm), aruco_dictionary(design.aruco_dictionary))
+    corners, ids, marker_corners, marker_ids = cv2.aruco.CharucoDetector(board).detectBoard(img)
+    if ids is None or len(ids) == 0:
+        if candidates is not None and marker_ids is not None:
+            for c in marker_corners:
+                q = c.reshape(4, 2)
+                candidates.append({"side_px": float(np.mean(np.linalg.norm(q - np.roll(q, 1, 0), axis=1))),
+                                   "reason": "board codes with no corner between them"})
+        return []
+    return [{"xy": c.reshape(2).astype(np.float64) + 0.5, "id": int(i)} for c, i in zip(corners, ids.ravel())]
 
 
 def summarize_candidates(candidates: list[dict], limit: int = 3) -> str:

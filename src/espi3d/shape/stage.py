@@ -30,7 +30,7 @@ from ..io import atomic_write_text, ensure_results_dir, write_ply
 from ..options import to_mapping
 from ..records import check, recorded
 from .dense import DenseOptions, DenseView, dense_cloud, select_pairs
-from .gcp import (MarkerDesign, MarkerOptions, detect_coded_markers, detect_markers, fit_coded_markers, identify_markers,
+from .gcp import (MarkerDesign, MarkerOptions, detect_charuco_corners, detect_coded_markers, detect_markers, fit_coded_markers, identify_markers,
                   refine_point, summarize_candidates, triangulate)
 from .mesh import MeshOptions, poisson_mesh
 from .segment import REGION_JSON, SegmentOptions, detect_shell, plate_plane, write_region_json
@@ -208,7 +208,10 @@ def locate_coded_markers(
 def marker_design(exp: Experiment) -> MarkerDesign:
     """The experiment's ``[gcp.marker]`` as a :class:`MarkerDesign` (defaults where a key is absent)."""
     try:
-        return MarkerDesign(**exp.gcp_marker)
+        keys = dict(exp.gcp_marker)
+        if "charuco_squares" in keys:
+            keys["charuco_squares"] = tuple(keys["charuco_squares"])
+        return MarkerDesign(**keys)
     except (TypeError, ValueError) as exc:
         raise StageError(f"[gcp.marker]: {exc}", exp.root / "experiment.toml") from None
 
@@ -429,7 +432,12 @@ def find_gcps(exp: Experiment, rcams: dict[str, Camera], images: list[SfmImage],
                 seen.append((f"{cross} cross at full resolution (measuring images)", probe, candidates))
                 continue
             candidates = []
-        if design.coded:
+        if design.design == "charuco":
+            detections = {im.name: detect_charuco_corners(grey_images[im.name], design, candidates=candidates)
+                          for im in images}
+            markers = locate_coded_markers(detections, rcams, min_views=config.min_marker_views,
+                                           match_px=config.marker_match_px)
+        elif design.coded:
             detections = {im.name: detect_coded_markers(grey_images[im.name], design.aruco_dictionary,
                                                         candidates=candidates) for im in images}
             markers = locate_coded_markers(detections, rcams, min_views=config.min_marker_views,
