@@ -308,6 +308,9 @@ def open_client(scheduler: str | None = None, workers: int | None = None):
     n = workers if workers is not None else default_workers()
     if n < 1:
         raise Espi3dError(f"--workers must be at least 1, got {n}")
+    if not log.isEnabledFor(logging.DEBUG):  # the local cluster's start and stop lines only with -v
+        for name in ("distributed", "bokeh", "tornado"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     # No per-worker memory limit: a stage bounds its own memory (about 2 GB), and dask's limit,
     # memory / workers, would kill a worker that a stage's peak crosses; the default count leaves
     # each worker that much instead.
