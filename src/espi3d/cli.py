@@ -17,7 +17,7 @@ import sys
 # make cv2's PNG writer abort when pycolmap comes first.
 import cv2  # noqa: F401, I001
 
-from . import __version__, experiment_cli, displacement_cli, pipeline_cli
+from . import __version__, batch_cli, experiment_cli, displacement_cli, pipeline_cli
 from .errors import Espi3dError
 from .export import cli as export_cli
 from .faults import Terminated, disk_full_message, install_sigterm_handler
@@ -30,7 +30,7 @@ from .strain import cli as strain_cli
 
 # In the order of the pipeline.
 COMMAND_MODULES = (experiment_cli, rig_cli, phase_cli, shape_cli, reconstruct_cli, displacement_cli, strain_cli, export_cli, report_cli,
-                   pipeline_cli)
+                   pipeline_cli, batch_cli)
 
 
 def _common() -> argparse.ArgumentParser:

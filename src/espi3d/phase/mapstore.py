@@ -80,6 +80,7 @@ def create_map_dataset(f, name: str, shape: tuple, dtype):
     dcpl.set_layout(h5py.h5d.CONTIGUOUS)
     dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
     dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
+    dcpl.set_obj_track_times(False)  # no creation time stamp: the same maps give the same bytes
     space = h5py.h5s.create_simple(tuple(int(x) for x in shape))
     tid = h5py.h5t.py_create(np.dtype(dtype), logical=True)
     dsid = h5py.h5d.create(f.id, name.encode(), tid, space, dcpl=dcpl)
