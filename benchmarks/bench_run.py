@@ -9,8 +9,8 @@ Sub-steps are taken from what the stages record: the shape stage's ``shape/summa
 ``timings_json`` attribute (read, sampling, solve, checks, write).
 
 ``--against REV`` runs the same stages with the code of a git revision (checked out into a
-temporary worktree and put first on ``PYTHONPATH``, which wins over the editable install), in
-the same run: the two versions take turns stage by stage (and which goes first alternates), so
+temporary worktree and put first on ``PYTHONPATH``, which wins over the editable install; that
+revision also simulates the experiment, which both read), in the same run: the two versions take turns stage by stage (and which goes first alternates), so
 that a ratio holds on a machine whose load changes. The JSON states the machine (CPU count, load
 average at the start and the end).
 
@@ -206,7 +206,10 @@ def main(argv=None) -> dict:
             if experiment.exists():
                 shutil.rmtree(experiment)
             cmd = [sys.executable, "-c", _CLI, "-q", "simulate", "--specimen", args.specimen, "--out", str(experiment)]
-            result["simulate"] = run_timed(cmd + (["--small"] if args.small else []), current.env, work / "simulate.log")
+            # the older revision writes it: a newer espi3d reads older experiments, not the reverse
+            maker = versions[-1]
+            result["simulate"] = run_timed(cmd + (["--small"] if args.small else []), maker.env, work / "simulate.log")
+            result["simulate"]["code"] = maker.label
             if result["simulate"]["returncode"] != 0:
                 raise SystemExit(f"simulate failed; see {work / 'simulate.log'}")
         result["experiment"] = str(Path(experiment).resolve())

@@ -515,7 +515,7 @@ def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.nda
     float
         Correlation in [-1, 1]; NaN with fewer than 20 pairs of cells.
     """
-    sel = (dof > 0) & np.isfinite(residuals).all(axis=1) & (np.abs(residuals).sum(axis=1) > 0)
+    sel = _redundant_rows(np.ascontiguousarray(residuals), np.ascontiguousarray(dof))
     if sel.sum() < 40:
         return float("nan")
     r = residuals[sel]
@@ -533,6 +533,27 @@ def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.nda
     if len(a) < 20 or np.std(a) == 0 or np.std(b) == 0:
         return float("nan")
     return float(np.corrcoef(a, b)[0, 1])
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _redundant_rows(residuals, dof):  # pragma: no cover - numba
+    # dof > 0, every residual finite, not all zero: the rows residual_coherence uses (the test of
+    # np.isfinite(r).all(1) & (np.abs(r).sum(1) > 0) in one pass)
+    n, k = residuals.shape
+    sel = np.zeros(n, dtype=np.bool_)
+    for i in prange(n):
+        if dof[i] <= 0:
+            continue
+        finite = True
+        nonzero = False
+        for j in range(k):
+            x = residuals[i, j]
+            if not np.isfinite(x):
+                finite = False
+            elif x != 0.0:
+                nonzero = True
+        sel[i] = finite and nonzero
+    return sel
 
 
 # --- stage ------------------------------------------------------------------------------------
@@ -658,13 +679,22 @@ def _check_solvable(solver: Solver, tuple_size: np.ndarray, config: Displacement
 
 def sample_phases(heads, match: Matching, s0: int, s1: int, to_nm: float, jump_rad: float) -> np.ndarray:
     """(s1 - s0, K, N) phase changes of the states s0..s1 at the matched vertices, in nm along each camera."""
-    k, n = match.matched.shape
-    d = np.empty((s1 - s0, k, n))
+    return sample_read_maps(read_phase_maps(heads, s0, s1), match, to_nm, jump_rad)
+
+
+def read_phase_maps(heads, s0: int, s1: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per camera, the phase maps (s1 - s0, H, W) float32 and masks (uint8) of states s0..s1 (float32 or int16 files)."""
     from .phase.mapstore import read_maps
 
-    for j, (_, f) in enumerate(heads):
-        ph, mk = read_maps(f, s0, s1)  # float32 or int16 maps, as float32 and a uint8 mask
-        for b in range(s1 - s0):
+    return [read_maps(f, s0, s1) for _, f in heads]
+
+
+def sample_read_maps(maps, match: Matching, to_nm: float, jump_rad: float) -> np.ndarray:
+    """(B, K, N) path-length changes (nm) from :func:`read_phase_maps`'s maps: NaN where not matched or invalid."""
+    k, n = match.matched.shape
+    d = np.empty((len(maps[0][0]), k, n))
+    for j, (ph, mk) in enumerate(maps):
+        for b in range(len(ph)):
             sample_map_scaled(ph[b], match.plans[j], mk[b], match.matched[j], to_nm, d[b, j], jump_rad=jump_rad)
     return d
 
@@ -782,7 +812,8 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
                       config: DisplacementConfig, report, timings: dict | None = None) -> tuple[StateChecks, np.ndarray]:
     """Sample, solve, calibrate and write every state, by chunks; returns the checks and mean u_n.
 
-    ``timings``, when given, gets the seconds spent in ``sample``, ``solve``, ``checks`` and ``write``.
+    ``timings``, when given, gets the seconds spent in ``read`` (phase maps), ``sample``, ``solve``,
+    ``checks``, ``write`` (on the writing thread) and ``write_wait`` (waiting for it).
     """
     clock = _Clock(timings)
     verts, normals, match = mm.vertices, mm.normals, mm.matching
@@ -798,26 +829,53 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
     checks = StateChecks.empty(n_s)
     cache = OperatorCache(*match.matched.shape[::-1])
     mean_un = []
-    for s0 in range(0, n_s, cs):
-        s1 = min(s0 + cs, n_s)
-        clock.start()
-        d = sample_phases(heads, match, s0, s1, to_nm, config.jump_rad)
-        clock.lap("sample")
-        sig = np.abs(to_nm) * noise[:, s0:s1].T[:, :, None] * scale[None]
-        u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True, cache=cache)
-        clock.lap("solve")
-        for b in range(s1 - s0):
-            calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
-                            config, checks)
-        clock.lap("checks")
+
+    def write(s0, s1, u, su, chi2, dof):
+        t0 = time.perf_counter()
         ds["u"][s0:s1] = ds["round"](u, "u_nm")
         ds["sigma"][s0:s1] = ds["round"](su, "sigma_nm")
         ds["chi2"][s0:s1] = ds["round"](chi2, "residual_chi2")
         ds["dof"][s0:s1] = dof.astype(np.int8)
-        clock.lap("write")
-        mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
-                       if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
-        report(0.05 + 0.9 * s1 / n_s, f"displacement: state {s1}/{n_s}")
+        return time.perf_counter() - t0
+
+    # A chunk is written on a second thread while the next one is sampled and solved (HDF5's
+    # compression runs without the GIL); the phase maps are read while no write is in flight (one
+    # HDF5 call at a time). Every chunk's numbers are computed as on one thread.
+    from concurrent.futures import ThreadPoolExecutor
+
+    starts = list(range(0, n_s, cs))
+    pending = None
+    with ThreadPoolExecutor(1, thread_name_prefix="displacement-write") as writer:
+        clock.start()
+        maps = read_phase_maps(heads, 0, min(cs, n_s))
+        clock.lap("read")
+        for i, s0 in enumerate(starts):
+            s1 = min(s0 + cs, n_s)
+            d = sample_read_maps(maps, match, to_nm, config.jump_rad)
+            del maps
+            clock.lap("sample")
+            sig = np.abs(to_nm) * noise[:, s0:s1].T[:, :, None] * scale[None]
+            u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True, cache=cache)
+            del d, sig
+            clock.lap("solve")
+            for b in range(s1 - s0):
+                calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
+                                config, checks)
+            del rn
+            mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
+                           if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
+            clock.lap("checks")
+            if pending is not None:
+                clock.add("write", pending.result())
+                clock.lap("write_wait")
+            if i + 1 < len(starts):
+                maps = read_phase_maps(heads, s1, min(s1 + cs, n_s))
+                clock.lap("read")
+            pending = writer.submit(write, s0, s1, u, su, chi2, dof)
+            report(0.05 + 0.9 * s1 / n_s, f"displacement: state {s1}/{n_s}")
+        if pending is not None:
+            clock.add("write", pending.result())
+            clock.lap("write_wait")
     return checks, np.concatenate(mean_un)
 
 
@@ -830,6 +888,10 @@ class _Clock:
 
     def start(self) -> None:
         self.t = time.perf_counter()
+
+    def add(self, name: str, seconds: float) -> None:
+        if self.timings is not None:
+            self.timings[name] = self.timings.get(name, 0.0) + seconds
 
     def lap(self, name: str) -> None:
         now = time.perf_counter()

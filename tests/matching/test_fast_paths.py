@@ -163,3 +163,17 @@ def test_singular_values_on_two_threads_equal_one_call():
 
     A = np.random.default_rng(2).normal(size=(5001, 4, 3))
     assert np.array_equal(_singular_values(A, min_split=100), np.linalg.svd(A, compute_uv=False))
+
+
+def test_redundant_rows_equal_the_numpy_test():
+    from espi3d.displacement import _redundant_rows
+
+    rng = np.random.default_rng(4)
+    r = rng.normal(size=(20_000, 4))
+    r[rng.random(r.shape) < 0.05] = 0.0
+    r[rng.random(len(r)) < 0.3] = 0.0  # unused rows
+    for bad in (np.nan, np.inf, 5e-324, 1e308):
+        r[rng.random(r.shape) < 0.01] = bad
+    dof = rng.integers(-1, 3, len(r))
+    want = (dof > 0) & np.isfinite(r).all(axis=1) & (np.abs(r).sum(axis=1) > 0)
+    assert np.array_equal(_redundant_rows(r, dof), want)
