@@ -72,6 +72,8 @@ def measure(n_states: int, stages, work: Path, env: dict, specimen: str) -> dict
             out["failed"] = f"{stage} exited with {res['returncode']} (see {log})"
             break
     out["files_mb"] = _file_sizes(results)
+    # each run's figures are kept beside its results too (a long second run may be cut short)
+    (work / f"states_{n_states}" / "result.json").write_text(json.dumps(out, indent=1))
     return out
 
 
