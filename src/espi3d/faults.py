@@ -74,11 +74,12 @@ def results_lock(results_dir: str | Path, what: str = "espi3d"):
     results_dir = ensure_results_dir(results_dir)
     key = str(results_dir.resolve())
     if key in _held:
-        _held[key][1] += 1
+        entry = _held[key]  # this object, not a second look-up: a Ctrl-C may close the outer hold first
+        entry[1] += 1
         try:
             yield
         finally:
-            _held[key][1] -= 1
+            entry[1] -= 1
         return
     lock_path = results_dir / ".lock"
     fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -96,7 +97,7 @@ def results_lock(results_dir: str | Path, what: str = "espi3d"):
         try:
             yield
         finally:
-            del _held[key]
+            _held.pop(key, None)
     finally:
         os.close(fd)  # releases the flock
 
