@@ -227,6 +227,7 @@ def solve_states(
     white_factor: np.ndarray | None = None,
     return_residuals: bool = False,
     cache: "OperatorCache | None" = None,
+    out: "SolveBuffers | None" = None,
 ):
     """Solve Eq. (2) for a block of states.
 
@@ -244,6 +245,9 @@ def solve_states(
     cache : OperatorCache, optional
         Keeps the operators of vertices that lost a camera, for the next blocks of states (the
         same pixels are usually masked in every state); the results are the same without it.
+    out : SolveBuffers, optional
+        Arrays to write the results into (reused over blocks of states: fresh arrays of this size
+        cost more in page faults than the solve itself); the returned arrays are views of them.
 
     Returns
     -------
@@ -264,12 +268,11 @@ def solve_states(
         sg = sg * np.asarray(white_factor)[None]
     sg = np.ascontiguousarray(np.broadcast_to(sg, d.shape))
     nb, k, n = d.shape
-    u = np.empty((nb, n, 3))
-    sd = np.empty((nb, n, 3))
-    rn = np.zeros((nb, n, k))
-    chi2 = np.empty((nb, n))
-    dof = np.empty((nb, n), dtype=np.int64)
-    changed = np.zeros((nb, n), dtype=np.bool_)
+    if out is None:
+        out = SolveBuffers(nb, k, n)
+    u, sd, rn, chi2, dof, changed = out.views(nb)
+    rn[...] = 0.0
+    changed[...] = False
     _apply_operators(solver.P, solver.E, solver.matched, solver.solvable, d, sg, u, sd, rn, chi2, dof, changed)
     # vertices that lost a camera in a state (a masked pixel): their own operator for that state
     for s in np.flatnonzero(changed.any(axis=1)):
@@ -300,6 +303,24 @@ def solve_states(
     if return_residuals:
         return u, sd, chi2, dof, rn
     return u, sd, chi2, dof
+
+
+class SolveBuffers:
+    """Output arrays of :func:`solve_states` for blocks of up to ``n_states`` states, reused block by block."""
+
+    def __init__(self, n_states: int, n_cameras: int, n_vertices: int):
+        self.u = np.empty((n_states, n_vertices, 3))
+        self.sd = np.empty((n_states, n_vertices, 3))
+        self.rn = np.empty((n_states, n_vertices, n_cameras))
+        self.chi2 = np.empty((n_states, n_vertices))
+        self.dof = np.empty((n_states, n_vertices), dtype=np.int64)
+        self.changed = np.empty((n_states, n_vertices), dtype=np.bool_)
+
+    def views(self, nb: int):
+        """(u, sd, rn, chi2, dof, changed) for a block of ``nb`` states (contiguous leading slices)."""
+        if nb > len(self.u):
+            raise ValueError(f"block of {nb} states, buffers for {len(self.u)}")
+        return self.u[:nb], self.sd[:nb], self.rn[:nb], self.chi2[:nb], self.dof[:nb], self.changed[:nb]
 
 
 class OperatorCache:
@@ -689,10 +710,14 @@ def read_phase_maps(heads, s0: int, s1: int) -> list[tuple[np.ndarray, np.ndarra
     return [read_maps(f, s0, s1) for _, f in heads]
 
 
-def sample_read_maps(maps, match: Matching, to_nm: float, jump_rad: float) -> np.ndarray:
-    """(B, K, N) path-length changes (nm) from :func:`read_phase_maps`'s maps: NaN where not matched or invalid."""
+def sample_read_maps(maps, match: Matching, to_nm: float, jump_rad: float, out: np.ndarray | None = None) -> np.ndarray:
+    """(B, K, N) path-length changes (nm) from :func:`read_phase_maps`'s maps: NaN where not matched or invalid.
+
+    ``out``: a (>= B, K, N) float64 array to fill (its first B states are returned).
+    """
     k, n = match.matched.shape
-    d = np.empty((len(maps[0][0]), k, n))
+    nb = len(maps[0][0])
+    d = np.empty((nb, k, n)) if out is None else out[:nb]
     for j, (ph, mk) in enumerate(maps):
         for b in range(len(ph)):
             sample_map_scaled(ph[b], match.plans[j], mk[b], match.matched[j], to_nm, d[b, j], jump_rad=jump_rad)
@@ -845,17 +870,23 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
 
     starts = list(range(0, n_s, cs))
     pending = None
+    # two sets of output arrays: one being written, one being computed (see solve_states' out)
+    n_k, n_v = match.matched.shape
+    bufs = [SolveBuffers(min(cs, n_s), n_k, n_v) for _ in range(2 if len(starts) > 1 else 1)]
+    d_buf = np.empty((min(cs, n_s), n_k, n_v))
+    sig_buf = np.empty((min(cs, n_s), n_k, n_v))
     with ThreadPoolExecutor(1, thread_name_prefix="displacement-write") as writer:
         clock.start()
         maps = read_phase_maps(heads, 0, min(cs, n_s))
         clock.lap("read")
         for i, s0 in enumerate(starts):
             s1 = min(s0 + cs, n_s)
-            d = sample_read_maps(maps, match, to_nm, config.jump_rad)
+            d = sample_read_maps(maps, match, to_nm, config.jump_rad, out=d_buf)
             del maps
             clock.lap("sample")
-            sig = np.abs(to_nm) * noise[:, s0:s1].T[:, :, None] * scale[None]
-            u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True, cache=cache)
+            sig = np.multiply(np.abs(to_nm) * noise[:, s0:s1].T[:, :, None], scale[None], out=sig_buf[:s1 - s0])
+            u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True, cache=cache,
+                                                out=bufs[i % len(bufs)])
             del d, sig
             clock.lap("solve")
             for b in range(s1 - s0):
