@@ -298,7 +298,7 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
         data = collect(r, regions, display_vertices=config.display_vertices,
                        progress=lambda f, m="": say(0.05 + 0.55 * f, m))
         truth = exp.truth_dir
-        if evaluation is None and config.evaluate and truth is not None and (Path(truth) / "rig.json").is_file():
+        if evaluation is None and config.evaluate and truth is not None and (Path(truth) / "displacement.h5").is_file():
             say(0.6, "evaluating against the truth")
             from ..evaluate import evaluate
 

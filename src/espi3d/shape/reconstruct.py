@@ -170,7 +170,7 @@ def _seen(detections: dict[str, list[dict]], located: list[dict], min_views: int
     n_det = sum(len(d) for d in detections.values())
     with_det = {n: len(d) for n, d in detections.items() if d}
     if not n_det:
-        return f"no marker (a disk with a black cross) detected in any of the {len(detections)} registered images"
+        return f"no marker (a disk with a cross) detected in any of the {len(detections)} registered images"
     listed = ", ".join(f"{n} {k}" for n, k in sorted(with_det.items())[:4]) + (", ..." if len(with_det) > 4 else "")
     views = ", ".join(str(len(m["images"])) for m in located) or "none"
     return (f"{n_det} detections in {len(with_det)} of {len(detections)} registered images ({listed}); "
@@ -218,7 +218,8 @@ def transform_to_markers(rec: pycolmap.Reconstruction, image_root: Path, markers
     """
     image_root = Path(image_root)
     cams = colmap_to_cameras(rec)
-    detections = {n: detect_markers(_grey(image_root / n), config.marker_detection) for n in sorted(cams)}
+    detections = {n: detect_markers(_grey(image_root / n), config.marker_detection, cross="auto")
+                  for n in sorted(cams)}
     found = locate_markers(detections, cams, min_views=config.min_marker_views, match_px=config.marker_match_px)
     ids = sorted(markers_mm)
     need = 2 if len(ids) == 2 else 3
