@@ -105,8 +105,10 @@ def _default(stage: str, **changes):
 class RunConfig:
     """Options of ``espi3d run``: one table per stage, as in ``run.toml``."""
 
-    phase: PhaseConfig = field(default_factory=_default("phase"))
-    """Phase stage (:class:`espi3d.phase.PhaseConfig`)."""
+    phase: PhaseConfig = field(default_factory=_default("phase", map_format="int16"))
+    """Phase stage (:class:`espi3d.phase.PhaseConfig`). ``run`` stores the maps in the int16 format
+    (2 bytes per pixel instead of 5, within 0.51 step of 2e-3 rad or less); ``espi3d phase`` alone
+    keeps float32 unless ``--map-format int16``."""
     shape: ShapeConfig = field(default_factory=_default("shape"))
     """Shape stage (:class:`espi3d.shape.ShapeConfig`)."""
     matching: MatchingConfig = field(default_factory=_default("matching"))

@@ -37,7 +37,9 @@ def test_run_keeps_a_phase_made_by_hand_then_reruns_only_what_an_option_changes(
     r = _espi3d("run", str(exp), "--shape-from", "truth")
     assert r.returncode == 0, r.stderr[-2000:]
     st = _stages(r.stdout)
-    assert st["phase"].startswith("kept: made by hand with other options (spin False -> True"), st["phase"]
+    # (run also stores the maps as int16, another option `espi3d phase` alone was not given)
+    assert st["phase"].startswith("kept: made by hand with other options ("), st["phase"]
+    assert "spin False -> True" in st["phase"] and "map_format 'float32' -> 'int16'" in st["phase"], st["phase"]
     assert phase_file.stat().st_mtime_ns == made  # not recomputed
     assert st["shape"].startswith("from truth")
     assert "s  (" in st["displacement"]  # ran
@@ -65,7 +67,7 @@ def test_run_keeps_a_phase_made_by_hand_then_reruns_only_what_an_option_changes(
     toml.write_text('shape_from = "truth"\n[phase]\nspin = true\n[matching]\nmax_view_angle_deg = 75.0\n')
     r = _espi3d("run", str(exp), "--config", str(toml))
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "options changed: spin False -> True" in _stages(r.stdout)["phase"]
+    assert "options changed: " in _stages(r.stdout)["phase"] and "spin False -> True" in _stages(r.stdout)["phase"]
 
 
 def test_print_config_round_trips_and_unknown_keys_are_one_line(tmp_path):

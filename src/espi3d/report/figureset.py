@@ -35,7 +35,9 @@ def camera_arrays(results, camera: str, state: int) -> dict:
     ph = Path(results.results_dir) / "phase" / f"{camera}.h5"
     if ph.is_file():
         with h5py.File(ph, "r") as f:
-            out["phase_rad"] = f["phase_rad"][state]
+            from ..phase.mapstore import read_maps
+
+            out["phase_rad"] = read_maps(f, state, state + 1)[0][0]  # float32 or int16 maps
             out["image"] = f["mean_intensity"][:] if "mean_intensity" in f else f["modulation"][:]
     return out
 
