@@ -798,7 +798,7 @@ def consistency_flags(checks: StateChecks, mean_un: np.ndarray, iop_mmhg: np.nda
     return flags, summary
 
 
-def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: DisplacementConfig) -> dict:
+def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: DisplacementConfig, shell) -> dict:
     """The per-vertex datasets and the empty (S, N) datasets of displacement.h5."""
     m = mm.matching
     n_s, n_pts = exp.n_states, len(mm.vertices)
@@ -817,6 +817,7 @@ def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: Displace
     put("pixels_xy", np.where(m.visible[..., None], m.xy, np.nan).astype(np.float32))
     put("condition", np.where(np.isfinite(solver.cond), solver.cond, np.nan).astype(np.float32))
     put("vertex_area_mm2", mm.areas)
+    put("shell", np.asarray(shell, np.uint8))
     out["time_s"] = np.asarray(exp.time_s, dtype=np.float64)
     out["iop_mmhg"] = np.asarray(exp.iop_mmhg, dtype=np.float64)
     # Compressed chunks of one state (reading a state decompresses nothing of the others; a
@@ -941,13 +942,13 @@ def _log_checks(checks: StateChecks, config: DisplacementConfig) -> None:
                  np.min(checks.noise_scale[1:]), np.max(checks.noise_scale[1:]))
 
 
-def _write_attrs(out, exp, names, mm: MeshMatching, flags, consistency, config, sources) -> None:
+def _write_attrs(out, exp, names, mm: MeshMatching, flags, consistency, config, sources, shell_cov) -> None:
     out.attrs["wavelength_nm"] = float(exp.wavelength_nm)
     out.attrs["phase_sign"] = int(exp.phase_sign)
     out.attrs["camera_names"] = json.dumps(names)
     out.attrs["units_json"] = json.dumps({"points_mm": "mm", "u_nm": "nm", "sigma_nm": "nm", "time_s": "s",
                                           "iop_mmhg": "mmHg", "frame": "world (Z up)"})
-    out.attrs["coverage_json"] = json.dumps({"area": mm.coverage, "vertex": mm.coverage_vertex})
+    out.attrs["coverage_json"] = json.dumps({"area": mm.coverage, "vertex": mm.coverage_vertex, "shell": shell_cov})
     out.attrs["consistency_json"] = json.dumps(consistency)
     out.attrs["consistency_ok"] = int(not flags)
     out.attrs["config_json"] = json.dumps(asdict(config))
@@ -1023,6 +1024,10 @@ def run_displacement(
     t_start = time.perf_counter()
     mm = read_matching(mpath)
     timings = {"read_matching": time.perf_counter() - t_start}
+    from .shape.segment import shell_coverage
+
+    shell = _shell(exp, out_dir, mm, shape_files(out_dir, cameras_json, mesh_ply, None)[1])
+    shell_cov = shell_coverage(mm.matching.tuple_size, mm.areas, shell)
     cameras, names = mm.cameras, mm.matching.camera_names
     if names != list(exp.camera_names):
         raise StageError(f"matching.h5 is for cameras {names}, the experiment has {list(exp.camera_names)}", mpath)
@@ -1036,7 +1041,7 @@ def run_displacement(
         require_space(out_dir, exp.n_states * n_pts * 29 + n_pts * (60 + 12 * len(cameras)), "displacement.h5")
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
-                ds = _create_outputs(out, mm, solver, exp, config)
+                ds = _create_outputs(out, mm, solver, exp, config, shell)
                 checks, mean_un = _solve_all_states(heads, mm, solver, (noise, scale), white, ds, exp, config, report,
                                                     timings)
                 out["residual_ratio"] = checks.ratios.astype(np.float32)
@@ -1051,16 +1056,28 @@ def run_displacement(
                 if flags and config.strict:
                     raise StageError("consistency check failed: " + "; ".join(flags), out_path)
                 _write_attrs(out, exp, names, mm, flags, {"ok": not flags, "flags": flags, **summary}, config,
-                             {"matching": str(mpath), "phase_dir": str(phase_dir)})
+                             {"matching": str(mpath), "phase_dir": str(phase_dir)}, shell_cov)
                 # seconds per part (benchmarks/bench_run.py); the file's closing is not in them
                 out.attrs["timings_json"] = json.dumps({**timings, "total": time.perf_counter() - t_start})
     finally:
         for _, f in heads:
             f.close()
     report(1.0, "displacement done")
-    log.info("displacement: %d vertices, %.1f%% of the surface with a tuple (%.1f%% 4-tuples)",
-             len(mm.vertices), mm.coverage["coverage_pct"], mm.coverage["coverage_4_pct"])
+    log.info("displacement: %d vertices, %.1f%% of the shell with a tuple (%.1f%% 4-tuples; shell %.0f mm2 = %.1f%% "
+             "of the mesh; whole mesh %.1f%%)", len(mm.vertices), shell_cov["coverage_pct"], shell_cov["coverage_4_pct"],
+             shell_cov["shell_area_mm2"], shell_cov["shell_area_pct"], mm.coverage["coverage_pct"])
     return out_path
+
+
+def _shell(exp, out_dir: Path, mm: MeshMatching, mesh_path) -> np.ndarray:
+    """(N,) bool: the specimen's vertices (:func:`espi3d.shape.segment.shell_mask`): the shape
+    stage's label, as ``[shell]`` of experiment.toml states or corrects it; all of a mesh without
+    labels (a truth mesh) unless ``[shell]`` restricts it."""
+    from .shape.segment import shell_mask
+
+    if mesh_path is None or not Path(mesh_path).is_file():
+        return np.ones(len(mm.vertices), bool)
+    return shell_mask(exp, out_dir, mm.vertices, mesh_ply=mesh_path)
 
 
 def _check_inflation_means(mean_un: np.ndarray, iop: np.ndarray) -> tuple[float, float] | None:

@@ -15,11 +15,11 @@ log = logging.getLogger(__name__)
 def _print_summary(path: Path) -> None:
     import h5py
 
+    from .pipeline_cli import shell_coverage_line
+
     with h5py.File(path, "r") as f:
-        cov = json.loads(f.attrs["coverage_json"])["area"]
         cons = json.loads(f.attrs["consistency_json"])
-    print(f"{path}: coverage {cov['coverage_pct']:.1f}% of the surface "
-          f"({cov['coverage_4_pct']:.1f}% 4-tuples, {cov['coverage_3_pct']:.1f}% 3-tuples)")
+    print(f"{path}: {shell_coverage_line(Path(path))}")
     if cons.get("residual_ratio_median") is not None:
         print(f"4-tuple residuals / the phase stage's noise_rad: median {cons['residual_ratio_median']:.2f}, "
               f"max {cons['residual_ratio_max']:.2f} (about 1 when both are right)")

@@ -341,6 +341,23 @@ def _median_of_positive(values, n_states: int, n_comp: int = 3) -> list[float]:
     return out
 
 
+def _region(exp, results_dir: Path, tsize) -> dict | None:
+    """The specimen region's precision/recall by area against the rig's material labels
+    (:func:`espi3d.shape.segment_eval.evaluate_region`), and the coverage over the true specimen
+    and over the region; None where the results are not on the shape stage's mesh. Without the
+    labels (``truth/scene.ply``: another simulator) the specimen is what lies on ``truth/shape.ply``."""
+    mesh = results_dir / "shape" / "mesh.ply"
+    truth = Path(exp.truth_dir) if exp.truth_dir is not None else None
+    if truth is None or not mesh.is_file() or not any((truth / n).is_file() for n in ("scene.ply", "shape.ply")):
+        return None
+    from .io import read_ply
+    from .shape.segment_eval import evaluate_region
+
+    if len(read_ply(mesh)["vertices"]) != len(tsize):  # matched against another mesh (--shape-from truth)
+        return None
+    return evaluate_region(exp, results_dir, tuple_size=tsize)
+
+
 def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5,
              progress=None) -> dict:
     """Compare ``results/displacement.h5`` with the truth of a simulated experiment.
@@ -407,6 +424,9 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
 
     res = _summary(path, truth, states, pooled, median_sigma, tsize, areas, near, beyond, area_weighted, n_s,
                    consistency)
+    region = _region(exp, results_dir, tsize)
+    if region is not None:
+        res["region"] = region
     if (results_dir / "strain.h5").is_file():
         try:
             res["strain"] = evaluate_strain(exp, results_dir, max_dist_mm=max_dist_mm, edge_tol=edge_tol)

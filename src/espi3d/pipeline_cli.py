@@ -45,8 +45,29 @@ class _Sub:
 def _print_outcomes(res: dict, quiet: bool) -> None:
     if not quiet:
         print(f"results: {res['results']}")
+        line = shell_coverage_line(Path(res["results"]) / "displacement.h5")
+        if line:
+            print(line)
     for path, label in _final_paths(res):
         print(f"{label}: {path}")
+
+
+def shell_coverage_line(path: Path) -> str | None:
+    """"coverage: X% of the shell ..." from displacement.h5's coverage_json (None without the file)."""
+    import h5py
+
+    if not path.is_file():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            cov = json.loads(f.attrs["coverage_json"])
+    except (OSError, KeyError, ValueError):
+        return None
+    a, sh = cov["area"], cov.get("shell")
+    if not sh:
+        return f"coverage: {a['coverage_pct']:.1f}% of the surface with a tuple"
+    return (f"coverage: {sh['coverage_pct']:.1f}% of the shell with a tuple ({sh['coverage_4_pct']:.1f}% 4-tuples; "
+            f"the shell is {sh['shell_area_pct']:.1f}% of the mesh; whole mesh {a['coverage_pct']:.1f}%)")
 
 
 def _final_paths(res: dict) -> list[tuple[Path, str]]:
@@ -127,6 +148,10 @@ def _demo_cli(args) -> int:
     for k in _EVAL_KEYS:
         if k in ev:
             print(f"  {k:<26} {ev[k]:.3f}")
+    reg = ev.get("region") or {}
+    for k in ("precision_pct", "recall_pct", "coverage_specimen_pct"):
+        if reg.get(k) is not None:
+            print(f"  {'shell_' + k:<26} {reg[k]:.3f}")
     _print_outcomes(res, False)
     return 0
 

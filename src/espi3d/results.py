@@ -562,6 +562,14 @@ class Results:
         return self._read("tuple_size", np.uint8)
 
     @functools.cached_property
+    def shell(self) -> np.ndarray:
+        """(N,) bool: the specimen's vertices, not its mount (``displacement.h5`` ``shell``, from
+        the shape stage's region and ``[shell]`` of experiment.toml; all True in older files)."""
+        if "shell" in self._disp:
+            return self._read("shell", np.uint8) > 0
+        return np.ones(self.n_vertices, bool)
+
+    @functools.cached_property
     def condition(self) -> np.ndarray:
         """(N,) float32: condition number of the sensitivity matrix (NaN if the file has none)."""
         if "condition" in self._disp:
@@ -748,7 +756,7 @@ class Results:
         Parameters
         ----------
         mask : (N,) bool ndarray, optional
-            A region of vertices to average over (default all).
+            A region of vertices to average over (default :attr:`shell`, the specimen).
 
         Returns
         -------
@@ -761,7 +769,7 @@ class Results:
         """
         n = self.n_vertices
         if mask is None:
-            region = np.ones(n, bool)
+            region = self.shell
         else:
             region = np.asarray(mask, dtype=bool)
             if region.shape != (n,):

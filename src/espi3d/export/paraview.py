@@ -21,7 +21,7 @@ references are relative paths, so the results folder can be moved or shared as a
 Reading: ParaView's "XDMF Reader" (``vtkXdmfReader``, in the ``vtk`` wheel; the tests use it).
 The file is plain XDMF 2 (HyperSlab and HDF DataItems only), which the Xdmf3 readers and VisIt
 also read, but only the XDMF Reader is tested. Point data per state: ``displacement_nm`` (vector), ``sigma_nm`` (vector), ``abs_nm``,
-``normal_nm``, ``inplane_nm``, ``tuple_size``, ``condition`` and with strain ``E11``, ``E22``,
+``normal_nm``, ``inplane_nm``, ``tuple_size``, ``condition``, ``shell`` (1 = specimen, 0 = mount) and with strain ``E11``, ``E22``,
 ``E12``, ``E_max``, ``E_min``, ``E_max_sigma``, ``E_min_sigma``, ``direction_max``,
 ``direction_min``, ``area_change``, ``equivalent``, ``max_shear``; field data per state:
 ``time_s``, ``iop_mmhg``, ``state``; the time of each step is ``time_s``.
@@ -189,7 +189,7 @@ def xdmf_tree(results, xdmf_path: Path, derived_path: Path) -> ET.ElementTree:
         arrays.update(STRAIN_POINT_ARRAYS)
     pts_ref, pts_shape, pts_dtype = source("points_mm")
     faces_ref, faces_shape, faces_dtype = source("faces")
-    per_vertex = [(name, *source(name)) for name in ("tuple_size", "condition") if _has(results, name)]
+    per_vertex = [(name, *source(name)) for name in ("tuple_size", "condition", "shell") if _has(results, name)]
 
     root = ET.Element("Xdmf", Version="2.0")
     domain = ET.SubElement(root, "Domain")

@@ -207,7 +207,7 @@
     const curvesDiv = document.getElementById("curves");
     const first = Plotly.newPlot(curvesDiv, ct, {
       margin: { l: 60, r: 10, t: 30, b: 50 }, height: 360, hovermode: "closest", shapes: markers(),
-      title: { text: "whole surface (band: spread, 1 SD; bars: mean sigma)", font: { size: 13 } },
+      title: { text: "whole shell (band: spread, 1 SD; bars: mean sigma)", font: { size: 13 } },
       xaxis: { domain: [0, 0.47], title: { text: "time (s)" } }, xaxis2: { domain: [0.53, 1], title: { text: "IOP (mmHg)" }, anchor: "y" },
       yaxis: { title: { text: "displacement (nm)" } }, legend: { orientation: "h", y: -0.25 },
     }, { responsive: true, displaylogo: false }).then(() => bindStates(curvesDiv));

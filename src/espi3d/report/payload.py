@@ -160,7 +160,7 @@ def collect(results, regions: dict, *, display_vertices: int = 20000, progress=N
             arrays["strain_max"][i], arrays["strain_min"][i] = p[:, 0], p[:, 1]
             arrays["area_change"][i] = mesh.sample(st.strain["area_change"]) * 1e6
 
-    masks = {"whole surface": np.ones(results.n_vertices, bool), **regions}
+    masks = {"whole surface": results.shell, **regions}  # the whole specimen (its mount left out)
     curves, strain_curves = region_curves_one_pass(results, masks, on_state=on_state, progress=progress)
     arrays["tuple_size"] = mesh.sample(results.tuple_size).astype(np.float32)
     u = np.stack([arrays["u_x"], arrays["u_y"], arrays["u_z"]], -1)

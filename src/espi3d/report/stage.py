@@ -88,7 +88,7 @@ def report_regions(results, config: ReportConfig) -> dict:
     from ..figures._common import map_axis
     from ..regions import polygon_image, polygon_world, standard_regions
 
-    covered = results.tuple_size >= 3
+    covered = (results.tuple_size >= 3) & results.shell  # the specimen, not its mount
     out = standard_regions(results.points_mm, results.faces, results.normals, covered,
                            apex_radius_mm=config.apex_radius_mm, limbus_width_mm=config.limbus_width_mm,
                            band_edges_mm=config.band_edges_mm, band_origin_mm=config.band_origin_mm or None)
