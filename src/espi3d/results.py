@@ -558,7 +558,7 @@ class Results:
 
     @functools.cached_property
     def tuple_size(self) -> np.ndarray:
-        """(N,) uint8: cameras whose phase the vertex's displacement uses (3 or 4; fewer: no displacement)."""
+        """(N,) uint8: cameras whose phase the vertex's displacement uses (0 to K, the number of cameras; 3 or more give a displacement)."""
         return self._read("tuple_size", np.uint8)
 
     @functools.cached_property

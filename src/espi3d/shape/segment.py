@@ -290,7 +290,7 @@ def parse_user_region(table: dict) -> UserRegion:
 
 def user_region(exp) -> UserRegion | None:
     """The user's ``[shell]`` statement of an experiment (None when the table is absent)."""
-    table = exp.toml.get("shell")
+    table = (getattr(exp, "toml", None) or {}).get("shell")  # a bare experiment-like object has none
     if table is None:
         return None
     return parse_user_region(table)
