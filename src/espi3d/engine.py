@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from . import records
-from .errors import Espi3dError, StageError
+from .errors import Espi3dError
 
 log = logging.getLogger(__name__)
 
@@ -133,18 +133,11 @@ def _guarded(stage: str, fn: Callable, *args):
 def _shared_lock(results: Path):
     """Hold the results folder's lock shared: the camera tasks of one experiment run together,
     another writer (holding it exclusively) is refused as by :func:`espi3d.faults.results_lock`."""
-    from .faults import _owner, fcntl
+    from .faults import open_lock
     from .io import ensure_results_dir
 
-    results = ensure_results_dir(results)
-    fd = os.open(results / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    fd = open_lock(ensure_results_dir(results), shared=True)
     try:
-        if fcntl is not None:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except BlockingIOError:
-                raise StageError(f"the results folder is being written by {_owner(results / '.lock')}; wait for "
-                                 "it to finish, or give another --out", results) from None
         yield
     finally:
         os.close(fd)

@@ -35,7 +35,7 @@ from pathlib import Path
 from .errors import StageError
 from .io import ensure_results_dir
 
-__all__ = ["Terminated", "results_lock", "remove_stale_temporaries", "require_space", "disk_full_message"]
+__all__ = ["Terminated", "results_lock", "open_lock", "remove_stale_temporaries", "require_space", "disk_full_message"]
 
 try:  # POSIX
     import fcntl
@@ -62,6 +62,27 @@ def _owner(lock_path: Path) -> str:
     return text or "another process"
 
 
+def open_lock(results_dir: Path, *, shared: bool = False) -> int:
+    """The open ``results_dir/.lock``, flocked: exclusively (a writer) or shared (the camera tasks of
+    one experiment on a cluster, :mod:`espi3d.engine`); closing the descriptor releases it.
+
+    Raises
+    ------
+    StageError
+        Another process holds it against this request (the line names the writer).
+    """
+    lock_path = results_dir / ".lock"
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    if fcntl is not None:
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise StageError(f"the results folder is being written by {_owner(lock_path)}; wait for it to "
+                             "finish, or give another --out", results_dir) from None
+    return fd
+
+
 @contextlib.contextmanager
 def results_lock(results_dir: str | Path, what: str = "espi3d"):
     """Hold the results folder for writing; refuse at once when another process holds it.
@@ -81,15 +102,8 @@ def results_lock(results_dir: str | Path, what: str = "espi3d"):
         finally:
             entry[1] -= 1
         return
-    lock_path = results_dir / ".lock"
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = open_lock(results_dir)
     try:
-        if fcntl is not None:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                raise StageError(f"the results folder is being written by {_owner(lock_path)}; wait for it to "
-                                 "finish, or give another --out", results_dir) from None
         os.ftruncate(fd, 0)
         os.write(fd, f"pid {os.getpid()} ({what}, since {time.strftime('%Y-%m-%d %H:%M:%S')})\n".encode())
         remove_stale_temporaries(results_dir)
