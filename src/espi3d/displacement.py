@@ -1017,7 +1017,7 @@ def run_displacement(
     out_path = out_dir / "displacement.h5"
     report = progress or (lambda frac, msg: None)
     mpath = ensure_matching(exp, out_dir, cameras_json, mesh_ply, phase_dir)
-    _, _, phase_dir = shape_files(out_dir, cameras_json, mesh_ply, phase_dir)
+    _, mesh_path, phase_dir = shape_files(out_dir, cameras_json, mesh_ply, phase_dir)
     if out_path.exists() and not overwrite and _is_done(out_path, config):
         log.info("%s exists with these options; skipping (overwrite=True recomputes)", out_path)
         return out_path
@@ -1026,7 +1026,7 @@ def run_displacement(
     timings = {"read_matching": time.perf_counter() - t_start}
     from .shape.segment import shell_coverage
 
-    shell = _shell(exp, out_dir, mm, shape_files(out_dir, cameras_json, mesh_ply, None)[1])
+    shell = _shell(exp, out_dir, mm, mesh_path)
     shell_cov = shell_coverage(mm.matching.tuple_size, mm.areas, shell)
     cameras, names = mm.cameras, mm.matching.camera_names
     if names != list(exp.camera_names):

@@ -346,16 +346,17 @@ def _region(exp, results_dir: Path, tsize) -> dict | None:
     (:func:`espi3d.shape.segment_eval.evaluate_region`), and the coverage over the true specimen
     and over the region; None where the results are not on the shape stage's mesh. Without the
     labels (``truth/scene.ply``: another simulator) the specimen is what lies on ``truth/shape.ply``."""
-    mesh = results_dir / "shape" / "mesh.ply"
+    mesh_ply = results_dir / "shape" / "mesh.ply"
     truth = Path(exp.truth_dir) if exp.truth_dir is not None else None
-    if truth is None or not mesh.is_file() or not any((truth / n).is_file() for n in ("scene.ply", "shape.ply")):
+    if truth is None or not mesh_ply.is_file() or not any((truth / n).is_file() for n in ("scene.ply", "shape.ply")):
         return None
     from .io import read_ply
     from .shape.segment_eval import evaluate_region
 
-    if len(read_ply(mesh)["vertices"]) != len(tsize):  # matched against another mesh (--shape-from truth)
+    mesh = read_ply(mesh_ply)  # read once, for the check and the scores
+    if len(mesh["vertices"]) != len(tsize):  # matched against another mesh (--shape-from truth)
         return None
-    return evaluate_region(exp, results_dir, tuple_size=tsize)
+    return evaluate_region(exp, results_dir, tuple_size=tsize, mesh=mesh)
 
 
 def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5,

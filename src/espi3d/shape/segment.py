@@ -347,7 +347,7 @@ def apply_user_region(vertices, detected, user: UserRegion | None, plate_point_m
     return mask
 
 
-def shell_mask(exp, results_dir=None, vertices=None, *, mesh_ply=None) -> np.ndarray:
+def shell_mask(exp, results_dir=None, vertices=None, *, mesh_ply=None, mesh=None) -> np.ndarray:
     """(N,) bool: the shell vertices of the shape stage's mesh, with the user's statement applied.
 
     The one reader of the specimen region for every stage: ``mesh.ply``'s vertex property
@@ -365,12 +365,14 @@ def shell_mask(exp, results_dir=None, vertices=None, *, mesh_ply=None) -> np.nda
         count) get the user's statement over an all-shell start.
     mesh_ply : Path, optional
         Default ``results_dir/shape/mesh.ply``.
+    mesh : dict, optional
+        That file as :func:`espi3d.io.read_ply` returns it, when the caller has read it already.
     """
     from ..io import read_ply
 
     results_dir = Path(exp.results_dir if results_dir is None else results_dir)
     mesh_ply = Path(mesh_ply) if mesh_ply else results_dir / "shape" / "mesh.ply"
-    mesh = read_ply(mesh_ply)
+    mesh = read_ply(mesh_ply) if mesh is None else mesh
     V = mesh["vertices"] if vertices is None else np.asarray(vertices, float)
     if "shell" in mesh and len(mesh["shell"]) == len(V):
         det = np.asarray(mesh["shell"]) > 0

@@ -62,7 +62,7 @@ def region_scores(region, truth, areas) -> dict:
     }
 
 
-def evaluate_region(exp, results_dir=None, *, tuple_size=None) -> dict:
+def evaluate_region(exp, results_dir=None, *, tuple_size=None, mesh=None) -> dict:
     """The shell region's precision/recall (and coverage, given tuple sizes) on the shape stage's mesh.
 
     Parameters
@@ -73,6 +73,8 @@ def evaluate_region(exp, results_dir=None, *, tuple_size=None) -> dict:
         Default ``exp.results_dir``.
     tuple_size : (N,) int ndarray, optional
         Cameras per vertex (``displacement.h5``'s ``tuple_size``, same vertices as ``mesh.ply``).
+    mesh : dict, optional
+        ``results/shape/mesh.ply`` as :func:`espi3d.io.read_ply` returns it, when already read.
 
     Returns
     -------
@@ -87,10 +89,11 @@ def evaluate_region(exp, results_dir=None, *, tuple_size=None) -> dict:
     if exp.truth_dir is None:
         raise StageError("no truth/: the region's precision and recall need a simulated experiment", exp.root)
     results_dir = Path(exp.results_dir if results_dir is None else results_dir)
-    mesh = read_ply(results_dir / "shape" / "mesh.ply")
+    if mesh is None:
+        mesh = read_ply(results_dir / "shape" / "mesh.ply")
     V, F = mesh["vertices"], mesh["faces"]
     areas = vertex_areas(V, F)
-    region = shell_mask(exp, results_dir)
+    region = shell_mask(exp, results_dir, mesh=mesh)
     truth, source = true_specimen(exp.truth_dir, V)
     out = region_scores(region, truth, areas)
     out["labels"] = source
