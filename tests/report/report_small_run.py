@@ -16,8 +16,10 @@ _CACHE: dict[Path, object] = {}
 def _report_config():
     from espi3d.report import ReportConfig
 
-    # a square in world x, y and one on cam1's image (320 x 256 px) add the user-polygon regions
-    return ReportConfig(figure_dpi=60, display_vertices=12000, polygon_world_mm=(-3, -3, 3, -3, 3, 3, -3, 3),
+    # a square in world x, y and one on cam1's image (320 x 256 px) add the user-polygon regions; 8 of
+    # the 12 states on the slider, as a long test's page carries a spread of its states
+    return ReportConfig(figure_dpi=60, display_vertices=12000, display_states=8,
+                        polygon_world_mm=(-3, -3, 3, -3, 3, 3, -3, 3),
                         polygon_image_px=(130, 100, 190, 100, 190, 150, 130, 150))
 
 

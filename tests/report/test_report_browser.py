@@ -83,12 +83,14 @@ def test_the_3d_model_is_drawn_and_the_slider_changes_it(page):
     assert last.std() > 0.08
     assert (np.abs(last - last.mean((0, 1))).sum(-1) > 0.3).mean() > 0.05
     # move the slider as a user does (an input event on the range element)
-    page.locator("#state").fill("1")
+    shown = page.evaluate("window.espi3dReport.shownStates")
+    assert shown[0] == 0 and shown[-1] == page.evaluate("window.espi3dReport.nStates") - 1
+    page.locator("#state").fill("1")  # the slider steps through the displayed states
     _settle(page)
-    assert page.evaluate("window.espi3dReport.get().state") == 1
+    assert page.evaluate("window.espi3dReport.get().state") == shown[1]
     first = _shot(page)
     assert np.abs(first - last).mean() > 0.01, "the picture did not change with the state"
-    assert "state 1:" in page.locator("#state-label").text_content()
+    assert f"state {shown[1]}:" in page.locator("#state-label").text_content()
 
 
 def test_the_field_selector_changes_the_colour_bar(page):
@@ -128,5 +130,7 @@ def test_clicking_a_curve_point_moves_the_slider(page):
         const n = gd.data.findIndex(t => t.meta === 'mean_abs_nm:loading' && t.xaxis === 'x2');
         gd.emit('plotly_click', {points: [{curveNumber: n, pointNumber: 3, customdata: gd.data[n].customdata[3]}]}); }""")
     _settle(page)
-    assert page.evaluate("window.espi3dReport.get().state") == 3
-    assert page.locator("#state").input_value() == "3"
+    shown = np.asarray(page.evaluate("window.espi3dReport.shownStates"))
+    want = int(shown[np.argmin(np.abs(shown - 3))])  # the nearest state the page carries fields of
+    assert page.evaluate("window.espi3dReport.get().state") == want
+    assert page.locator("#state").input_value() == str(int(np.flatnonzero(shown == want)[0]))

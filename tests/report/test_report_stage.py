@@ -52,8 +52,10 @@ def test_page_data_are_the_results(small_report, small_run):
         mesh = decimate(r.points_mm, r.faces, r.normals, 12000)  # the simplification is deterministic
         np.testing.assert_array_equal(pts, mesh.points_mm.astype("<f4"))
         idx = mesh.index  # each display vertex samples its nearest vertex of the full mesh
+        shown = d["states"]["display"]  # the fixture's 8 of 12 states, the first, last and peak among them
+        assert 7 <= len(shown) <= 8 and shown[0] == 0 and shown[-1] == S - 1 and int(np.argmax(r.iop_mmhg)) in shown
         state = S - 1
-        u = dequantise(d["arrays"]["u_z"], (S, n))[state]
+        u = dequantise(d["arrays"]["u_z"], (len(shown), n))[shown.index(state)]
         want = r.state(state).u_nm[idx, 2]
         step = d["arrays"]["u_z"]["scale"]
         np.testing.assert_array_equal(np.isnan(u), np.isnan(want))
@@ -96,11 +98,22 @@ def _parser():
     return parser
 
 
+def test_display_states_spread_over_a_long_test():
+    from espi3d.report.payload import display_state_indices
+
+    np.testing.assert_array_equal(display_state_indices(60, 120), np.arange(60))  # a short test: every state
+    s = display_state_indices(2250, 120, keep=(1337,))
+    assert len(s) <= 120 and s[0] == 0 and s[-1] == 2249 and 1337 in s
+    assert np.all(np.diff(s) > 0) and np.diff(s).max() <= 2 * 2249 / 118  # evenly spread, ascending
+    assert list(display_state_indices(10, 3, keep=(-1,))) == [0, 9]  # keep counts from the end as indices do
+
+
 def test_report_cli_keeps_a_current_report(small_report, small_run, capsys):
     from espi3d.report.stage import ReportConfig, _is_current
 
     # the fixture's options, given as flags: the page is current and kept
     args = _parser().parse_args(["report", str(small_run.root), "--figure-dpi", "60", "--display-vertices", "12000",
+                                 "--display-states", "8",
                                  "--polygon-world-mm=-3,-3,3,-3,3,3,-3,3",  # '=' as the list starts with '-' 
                                  "--polygon-image-px", "130,100,190,100,190,150,130,150", "--json"])
     before = small_report.stat().st_mtime_ns

@@ -17,6 +17,14 @@
 
   const M = D.mesh;
   const N = M.n_vertices, NF = M.n_faces, S = D.states.time_s.length;
+  // the states that carry fields (a long test's page carries a spread of them; the curves keep all)
+  const SHOWN = D.states.display || Array.from({ length: S }, (_, i) => i);
+  const ROW = new Map(SHOWN.map((s, r) => [s, r]));
+  function nearestShown(s) {
+    let lo = 0, hi = SHOWN.length - 1;
+    while (hi - lo > 1) { const mid = (lo + hi) >> 1; if (SHOWN[mid] <= s) lo = mid; else hi = mid; }
+    return Math.abs(SHOWN[hi] - s) < Math.abs(s - SHOWN[lo]) ? SHOWN[hi] : SHOWN[lo];
+  }
   const P = new Float32Array(bytes(M.points));
   const NRM = new Float32Array(bytes(M.normals));
   const FACES = new Int32Array(bytes(M.faces));
@@ -38,7 +46,7 @@
   function raw(name, s) {
     const a = decoded(name);
     const out = new Float32Array(N);
-    const base = a.perState ? s * N : 0;
+    const base = a.perState ? ROW.get(s) * N : 0;
     for (let v = 0; v < N; v++) {
       const c = a.codes[base + v];
       out[v] = c === NO_VALUE ? NaN : a.offset + a.scale * c;
@@ -84,7 +92,7 @@
     return { fld: fld, tex: tex, nf: nf };
   }
 
-  const cur = { state: D.initial.state, field: D.initial.field };
+  const cur = { state: nearestShown(D.initial.state), field: D.initial.field };
   const gd3 = document.getElementById("model3d");
   const title = (s) => "state " + s + ": t = " + D.states.time_s[s].toFixed(1) + " s, IOP = " +
     D.states.iop_mmhg[s].toFixed(1) + " mmHg";
@@ -125,8 +133,8 @@
   const slider = document.getElementById("state");
   const stateLabel = document.getElementById("state-label");
   const select = document.getElementById("field");
-  slider.max = S - 1;
-  slider.value = cur.state;
+  slider.max = SHOWN.length - 1;
+  slider.value = ROW.get(cur.state);
   for (const key of D.field_order) {
     const o = document.createElement("option");
     o.value = key; o.textContent = D.fields[key].label + (D.fields[key].unit ? " (" + D.fields[key].unit + ")" : "");
@@ -145,10 +153,10 @@
     return Plotly.react(gd3, traces3d(), layout3d(), { responsive: true, displaylogo: false });
   }
   function setState(s) {
-    s = Math.max(0, Math.min(S - 1, Math.round(Number(s))));
+    s = nearestShown(Math.max(0, Math.min(S - 1, Math.round(Number(s)))));
     if (s === cur.state && gd3.data) return Promise.resolve();
     cur.state = s;
-    slider.value = s;
+    slider.value = ROW.get(s);
     const curves = document.getElementById("curves");
     if (curves.data) Plotly.relayout(curves, { shapes: markers() });
     return redraw3d();
@@ -159,7 +167,7 @@
     select.value = key;
     return redraw3d();
   }
-  slider.addEventListener("input", () => setState(slider.value));
+  slider.addEventListener("input", () => setState(SHOWN[Number(slider.value)]));
   select.addEventListener("change", () => setField(select.value));
 
   // --- Fig. 9 curves ---------------------------------------------------------------------------
@@ -242,7 +250,7 @@
   window.espi3dReport = {
     setState: setState, setField: setField, get: () => ({ state: cur.state, field: cur.field }),
     colorbarTitle: () => (gd3.data && gd3.data[1].colorbar.title.text) || "",
-    fields: D.field_order.slice(), nStates: S,
+    fields: D.field_order.slice(), nStates: S, shownStates: SHOWN.slice(),
   };
   redraw3d().then(() => {
     T.model = performance.now();

@@ -100,7 +100,9 @@ def page_data(data, *, initial_state: int, initial_field: str, grey=None, eye=(1
         "mesh": {"n_vertices": len(m.points_mm), "n_faces": len(m.faces), "points": _b64(m.points_mm, "<f4"),
                  "normals": _b64(m.normals, "<f4"), "faces": _b64(m.faces, "<i4"),
                  "grey": None if grey is None else _b64(np.clip(np.round(255 * m.sample(grey)), 0, 255), "u1")},
-        "states": {"time_s": data.time_s, "iop_mmhg": data.iop_mmhg},
+        "states": {"time_s": data.time_s, "iop_mmhg": data.iop_mmhg,
+                   "display": [int(s) for s in (np.arange(len(data.time_s)) if data.display_states is None
+                                                else data.display_states)]},
         "arrays": arrays, "fields": fields, "field_order": order,
         "initial": {"state": int(initial_state), "field": initial_field,
                     "eye": {"x": eye[0], "y": eye[1], "z": eye[2]}},

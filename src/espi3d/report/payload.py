@@ -17,7 +17,7 @@ import numpy as np
 from ..figures import decimate
 from ..figures.fields import component_values
 
-__all__ = ["ReportData", "collect", "quantise", "region_curves_one_pass", "NO_VALUE"]
+__all__ = ["ReportData", "collect", "display_state_indices", "quantise", "region_curves_one_pass", "NO_VALUE"]
 
 NO_VALUE = 65535
 """The uint16 code of a vertex without a value."""
@@ -73,13 +73,35 @@ class ReportData:
     time_s: np.ndarray
     iop_mmhg: np.ndarray
     arrays: dict = field(default_factory=dict)
-    """name -> (S, n) or (n,) float arrays on the display vertices (u_x, u_y, u_z, sigma, strain...)."""
+    """name -> (K, n) or (n,) float arrays on the display vertices (u_x, u_y, u_z, sigma, strain...), one row
+    per state of ``display_states``."""
     limits: dict = field(default_factory=dict)
-    """field key -> (cmin, cmax) over all states (fixed colour scale across the slider)."""
+    """field key -> (cmin, cmax) over the displayed states (fixed colour scale across the slider)."""
     curves: dict = field(default_factory=dict)
     """region name -> curve dict (``whole surface`` first), as ``Results.mean_curve(mask)``."""
     strain_curves: dict = field(default_factory=dict)
     """region name -> strain curve dict (empty without strain)."""
+    display_states: np.ndarray | None = None
+    """(K,) int: the states whose fields the page carries, ascending (None: every state)."""
+
+
+def display_state_indices(n_states: int, max_states: int, keep=()) -> np.ndarray:
+    """The states the page's slider steps through: at most ``max_states`` evenly spread over the test.
+
+    The first and the last state and those in ``keep`` (the state shown first) are always among
+    them, so a 2,250-state test gives a page (and a report's memory) the size of a short one's;
+    the curves keep every state.
+
+    Returns
+    -------
+    (K,) int ndarray, ascending, K <= max(max_states, 2 + len(keep)).
+    """
+    if n_states <= max_states:
+        return np.arange(n_states)
+    keep = [int(k) % n_states for k in keep]
+    n_even = max(2, max_states - len(keep))
+    picks = np.round(np.linspace(0, n_states - 1, n_even)).astype(np.int64)
+    return np.unique(np.concatenate([picks, np.asarray(keep, np.int64)]))
 
 
 def region_curves_one_pass(results, masks: dict, *, on_state=None, progress=None) -> tuple[dict, dict]:
@@ -134,7 +156,8 @@ def _limits(values, signed: bool, percentile: float = 99.5):
     return (-m, m) if signed else (0.0, m)
 
 
-def collect(results, regions: dict, *, display_vertices: int = 20000, progress=None) -> ReportData:
+def collect(results, regions: dict, *, display_vertices: int = 20000, display_states: int | None = None, keep_states=(),
+            progress=None) -> ReportData:
     """Read the results once: the display mesh, its per-state fields, the colour limits and curves.
 
     Parameters
@@ -144,13 +167,22 @@ def collect(results, regions: dict, *, display_vertices: int = 20000, progress=N
         Named vertex masks (``whole surface`` is added first).
     display_vertices : int
         Vertex count of the simplified display mesh (fast-simplification).
+    display_states : int, optional
+        At most this many states carry display fields (:func:`display_state_indices`); None: all.
+    keep_states : sequence of int
+        States always among the displayed ones.
     """
     mesh = decimate(results.points_mm, results.faces, results.normals, display_vertices)
     S, n = results.n_states, len(mesh.points_mm)
+    shown = display_state_indices(S, S if display_states is None else display_states, keep_states)
+    row_of = {int(s): r for r, s in enumerate(shown)}
     names = ["u_x", "u_y", "u_z", "sigma"] + (["strain_max", "strain_min", "area_change"] if results.has_strain else [])
-    arrays = {k: np.full((S, n), np.nan, np.float32) for k in names}
+    arrays = {k: np.full((len(shown), n), np.nan, np.float32) for k in names}
 
-    def on_state(i, st):
+    def on_state(s, st):
+        i = row_of.get(s)
+        if i is None:
+            return
         u = mesh.sample(st.u_nm)
         for c, k in enumerate(("u_x", "u_y", "u_z")):
             arrays[k][i] = u[:, c]
@@ -166,11 +198,11 @@ def collect(results, regions: dict, *, display_vertices: int = 20000, progress=N
     u = np.stack([arrays["u_x"], arrays["u_y"], arrays["u_z"]], -1)
     limits = {}
     for key in ("abs", "normal", "inplane", "x", "y", "z"):
-        vals = np.stack([component_values(u[i], mesh.normals, key) for i in range(S)])
+        vals = np.stack([component_values(u[i], mesh.normals, key) for i in range(len(shown))])
         limits[key] = _limits(vals, FIELDS[key][2])
     for key in names[3:]:
         # strain peaks at geometric steps (the optic-nerve head) would wash out the shell
         limits[key] = _limits(arrays[key], FIELDS[key][2], 98.0 if key != "sigma" else 99.5)
     limits["tuple_size"] = (0.0, 4.0)
     return ReportData(mesh, np.asarray(results.time_s, float), np.asarray(results.iop_mmhg, float),
-                      arrays, limits, curves, strain_curves)
+                      arrays, limits, curves, strain_curves, shown)

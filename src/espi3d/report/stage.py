@@ -31,6 +31,9 @@ class ReportConfig:
 
     display_vertices: int = 20000
     """Vertices of the simplified mesh the page shows (the data files keep every vertex)."""
+    display_states: int = 120
+    """States the page's slider steps through, evenly spread with the first, the last and the shown one
+    (the curves keep every state): a long test's page and memory stay those of a short one."""
     field: str = "abs"
     """Field shown first: abs, normal, inplane, x, y, z, sigma, tuple_size, strain_max, ... or texture."""
     state: int | None = None
@@ -63,6 +66,8 @@ class ReportConfig:
     def __post_init__(self):
         if self.display_vertices < 100:
             raise ValueError(f"display_vertices must be >= 100, got {self.display_vertices}")
+        if self.display_states < 2:
+            raise ValueError(f"display_states must be >= 2, got {self.display_states}")
         from .payload import FIELDS
 
         if self.field not in FIELDS:
@@ -295,7 +300,8 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
         say(0.02, "regions")
         regions = report_regions(r, config)
         say(0.05, "reading the states")
-        data = collect(r, regions, display_vertices=config.display_vertices,
+        data = collect(r, regions, display_vertices=config.display_vertices, display_states=config.display_states,
+                       keep_states=(state,),
                        progress=lambda f, m="": say(0.05 + 0.55 * f, m))
         truth = exp.truth_dir
         if evaluation is None and config.evaluate and truth is not None and (Path(truth) / "displacement.h5").is_file():
