@@ -144,6 +144,61 @@ def _paint_many(points, feature_mm, seed, low, high, contrast):
 
 # --- from specimens.py ---
 @numba.njit(cache=True, inline="always")
+def _cone_hit(ox, oy, oz, dx, dy, dz, p, eps):
+    """Nearest front-facing hit of a ray on a truncated cone, inf if none.
+
+    ``p``: top centre T (3), unit axis a (3, out of the top), top radius r, flank slope k (the
+    radius grows by k per mm down the axis), length L: the side ``|X_perp| = r + k s`` for
+    ``s = (T - X) . a`` in [0, L]. With w = O - T and the ray X = O + t D, the side is the
+    quadratic ``|w_perp + t D_perp|^2 = (c0 - c1 t)^2`` with ``c0 = r - k w.a``, ``c1 = k D.a``.
+    """
+    wx, wy, wz = ox - p[0], oy - p[1], oz - p[2]
+    ax, ay, az = p[3], p[4], p[5]
+    wa = wx * ax + wy * ay + wz * az
+    da = dx * ax + dy * ay + dz * az
+    wpx, wpy, wpz = wx - wa * ax, wy - wa * ay, wz - wa * az
+    dpx, dpy, dpz = dx - da * ax, dy - da * ay, dz - da * az
+    c0 = p[6] - p[7] * wa
+    c1 = p[7] * da
+    A = dpx * dpx + dpy * dpy + dpz * dpz - c1 * c1
+    B = wpx * dpx + wpy * dpy + wpz * dpz + c0 * c1
+    C = wpx * wpx + wpy * wpy + wpz * wpz - c0 * c0
+    roots = (np.inf, np.inf)
+    if abs(A) > 1e-15:
+        disc = B * B - A * C
+        if disc >= 0.0:
+            q = np.sqrt(disc)
+            r1 = (-B - q) / A
+            r2 = (-B + q) / A
+            roots = (min(r1, r2), max(r1, r2))
+    elif abs(B) > 1e-15:
+        roots = (-C / (2.0 * B), np.inf)
+    for tt in roots:
+        if not (tt > eps and tt < np.inf):
+            continue
+        s = -(wa + tt * da)
+        rad = c0 - c1 * tt
+        if s < -eps or s > p[8] + eps or rad <= 0.0:
+            continue
+        # front-facing: the ray enters the cone here (D . n < 0, n ~ radial + k a)
+        px, py, pz = wpx + tt * dpx, wpy + tt * dpy, wpz + tt * dpz
+        if (dx * px + dy * py + dz * pz) / rad + p[7] * da < 0.0:
+            return tt
+    return np.inf
+
+
+@numba.njit(cache=True, inline="always")
+def _cone_normal(p, x, y, z):
+    wx, wy, wz = x - p[0], y - p[1], z - p[2]
+    wa = wx * p[3] + wy * p[4] + wz * p[5]
+    px, py, pz = wx - wa * p[3], wy - wa * p[4], wz - wa * p[5]
+    rr = max(np.sqrt(px * px + py * py + pz * pz), 1e-12)
+    nx, ny, nz = px / rr + p[7] * p[3], py / rr + p[7] * p[4], pz / rr + p[7] * p[5]
+    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+    return nx / nn, ny / nn, nz / nn
+
+
+@numba.njit(cache=True, inline="always")
 def cast1(ox, oy, oz, dx, dy, dz, kinds, params):
     """Nearest outer-side hit of one ray: (t, primitive index), (inf, -1) if none."""
     best = np.inf
@@ -184,12 +239,23 @@ def cast1(ox, oy, oz, dx, dy, dz, kinds, params):
                 r_in = max(p[3] - eps, 0.0)
                 if tt > eps and rr <= (p[4] + eps) * (p[4] + eps) and rr >= r_in * r_in:
                     t = tt
-        else:  # rectangle facing up, centred on the Z axis
+        elif kind == 3:  # rectangle facing up, centred on the Z axis
             if dz < 0.0:
                 tt = (p[0] - oz) / dz
                 x = ox + tt * dx
                 y = oy + tt * dy
                 if tt > eps and abs(x) <= p[1] and abs(y) <= p[2]:
+                    t = tt
+        elif kind == 4:  # truncated cone about any axis (a tilted stump): the front-facing root
+            t = _cone_hit(ox, oy, oz, dx, dy, dz, p, eps)
+        else:  # disk facing along any axis (the tilted stump's top)
+            dn = dx * p[3] + dy * p[4] + dz * p[5]
+            if dn < 0.0:
+                tt = ((p[0] - ox) * p[3] + (p[1] - oy) * p[4] + (p[2] - oz) * p[5]) / dn
+                x = ox + tt * dx - p[0]
+                y = oy + tt * dy - p[1]
+                z = oz + tt * dz - p[2]
+                if tt > eps and x * x + y * y + z * z <= (p[6] + eps) * (p[6] + eps):
                     t = tt
         if t < best:
             best = t
@@ -204,6 +270,10 @@ def normal1(kind, p, x, y, z):
         return (x - p[0]) / p[3], (y - p[1]) / p[3], (z - p[2]) / p[3]
     if kind == 1:
         return (x - p[0]) / p[2], (y - p[1]) / p[2], 0.0
+    if kind == 4:
+        return _cone_normal(p, x, y, z)
+    if kind == 5:
+        return p[3], p[4], p[5]
     return 0.0, 0.0, 1.0
 
 

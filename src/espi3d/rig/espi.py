@@ -179,7 +179,7 @@ def true_phase(rig, camera: str, states) -> np.ndarray:
     from .specimens import build_specimen
 
     cfg = _as_config(rig)
-    spec = build_specimen(cfg.specimen)
+    spec = build_specimen(cfg)
     cams = {c.name: c for c in make_cameras(cfg, spec)}
     if camera not in cams:
         raise ValueError(f"camera must be one of {sorted(cams)}, got {camera!r}")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import RigConfig, _full_rate_ticks
-from .specimens import Specimen, build_specimen, sample_surface
+from .specimens import _GEOMETRY_FIELDS, Specimen, build_specimen, geometry_key, sample_surface
 
 __all__ = ["schedule", "load_factor", "unit_field", "displacement", "true_displacement", "amplitude_nm"]
 
@@ -111,15 +111,24 @@ def unit_field(specimen: Specimen, points_mm: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def _amplitude(specimen_name: str, peak_nm: float) -> float:
-    spec = build_specimen(specimen_name)
+def _amplitude(geometry: tuple, peak_nm: float) -> float:
+    spec = build_specimen(_GeometryView(geometry))
     pts, _ = sample_surface(spec, 0.1)
     return peak_nm / float(np.max(np.linalg.norm(unit_field(spec, pts), axis=1)))
 
 
+class _GeometryView:
+    """The specimen name and geometry fields of a :func:`geometry_key`, as build_specimen reads a config."""
+
+    def __init__(self, key: tuple):
+        self.specimen = key[0]
+        for name, value in zip(_GEOMETRY_FIELDS, key[1:]):
+            setattr(self, name, value)
+
+
 def amplitude_nm(cfg: RigConfig) -> float:
     """``A``: scale of the unit field so that the largest ``|u|`` at the peak is the configured one."""
-    return _amplitude(cfg.specimen, float(cfg.peak_displacement_nm))
+    return _amplitude(geometry_key(cfg), float(cfg.peak_displacement_nm))
 
 
 def displacement(cfg: RigConfig, points_mm: np.ndarray, iop_mmhg, *, specimen: Specimen | None = None,
@@ -139,7 +148,7 @@ def displacement(cfg: RigConfig, points_mm: np.ndarray, iop_mmhg, *, specimen: S
     -------
     (N, 3) ndarray for a scalar pressure, (S, N, 3) for an array.
     """
-    spec = specimen or build_specimen(cfg.specimen)
+    spec = specimen or build_specimen(cfg)
     U = unit_field(spec, points_mm) if unit is None else unit
     g = load_factor(cfg, iop_mmhg)
     A = amplitude_nm(cfg)
@@ -175,7 +184,7 @@ def true_field(rig, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     :func:`true_displacement` bit for bit.
     """
     cfg = _as_config(rig)
-    spec = build_specimen(cfg.specimen)
+    spec = build_specimen(cfg)
     base = amplitude_nm(cfg) * unit_field(spec, points_mm) + cfg.rigid_body_nm * _RIGID_DIRECTION
     return load_factor(cfg, schedule(cfg)[1]), base
 

@@ -18,7 +18,8 @@ from .config import RigConfig
 from ._kernels import _MARKER_BLACK, _MARKER_RED, _MARKER_WHITE, _albedo_many, _render_kernel, _undistort_opencv
 from .specimens import Specimen, scene_arrays
 
-__all__ = ["make_cameras", "rz", "table_angles_deg", "position_camera", "pixel_rays", "render_view",
+__all__ = ["make_cameras", "principal_offsets_px", "markers_out_of_view", "rz", "table_angles_deg", "position_camera",
+           "pixel_rays", "render_view",
            "shade", "surface_albedo", "marker_arrays", "marker_ids", "ARUCO_DICTIONARY"]
 
 ARUCO_DICTIONARY = "DICT_4X4_50"  # the coded markers of marker_design = "aruco"
@@ -94,9 +95,24 @@ def auto_distance_mm(cfg: RigConfig, specimen: Specimen, margin: float = 0.03) -
                     or np.any(xy[:, 1] - r < lo_y) or np.any(xy[:, 1] + r > cam.height - lo_y)):
                 ok = False
                 break
-        if ok:
+        # and what the writer checks (a coded square's corners, small frames): a distance that
+        # met the first test and passes this one is the one it always was
+        if ok and markers_out_of_view(cams, specimen, cfg) is None:
             return float(dist)
     raise ValueError("no camera distance up to 600 mm frames all markers")
+
+
+def markers_out_of_view(cams, specimen: Specimen, cfg: RigConfig) -> str | None:
+    """The first camera that does not see every marker whole at the measuring position, else None."""
+    # A coded square's corners lie sqrt(2) disk radii from its centre.
+    extent_mm = specimen.marker_radius_mm * (math.sqrt(2.0) if cfg.marker_design == "aruco" else 1.0)
+    markers = np.stack(list(specimen.markers_mm.values()))
+    for cam in cams:
+        xy, z = cam.project(markers)
+        r_px = extent_mm * cam.intrinsics["fx"] / np.median(z)
+        if not np.all(cam.in_image(xy, margin_px=r_px + 2)):
+            return cam.name
+    return None
 
 
 def _make_cameras(cfg: RigConfig, specimen: Specimen, distance_mm: float) -> list[Camera]:
@@ -109,11 +125,29 @@ def _make_cameras(cfg: RigConfig, specimen: Specimen, distance_mm: float) -> lis
         centre = aim + distance_mm * np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
         R, t = look_at(centre, aim)
         f = (cfg.focal_length_mm + cfg.focal_spread_mm[k % len(cfg.focal_spread_mm)]) / px_mm
-        ox, oy = cfg.principal_offsets_um[k % len(cfg.principal_offsets_um)]
         k1, k2, p1, p2 = cfg.distortion[k % len(cfg.distortion)]
-        params = (f, f, cfg.width_px / 2 + ox / cfg.pixel_size_um, cfg.height_px / 2 + oy / cfg.pixel_size_um, k1, k2, p1, p2)
+        if cfg.principal_offset_max_px is None:
+            ox, oy = cfg.principal_offsets_um[k % len(cfg.principal_offsets_um)]
+            cx, cy = cfg.width_px / 2 + ox / cfg.pixel_size_um, cfg.height_px / 2 + oy / cfg.pixel_size_um
+        else:
+            dx, dy = principal_offsets_px(cfg)[k]
+            cx, cy = cfg.width_px / 2 + dx, cfg.height_px / 2 + dy
+        params = (f, f, cx, cy, k1, k2, p1, p2)
         cams.append(Camera(f"cam{k + 1}", "OPENCV", cfg.width_px, cfg.height_px, params, R, t))
     return cams
+
+
+def principal_offsets_px(cfg: RigConfig) -> np.ndarray:
+    """(n_cameras, 2) principal-point offsets from the image centre, px.
+
+    Drawn by the seed, uniform in ``[-principal_offset_max_px, +principal_offset_max_px]`` along
+    each axis per camera, when that is set; else the ``principal_offsets_um`` table (over the pitch).
+    """
+    if cfg.principal_offset_max_px is None:
+        um = np.array([cfg.principal_offsets_um[k % len(cfg.principal_offsets_um)] for k in range(cfg.n_cameras)])
+        return um / cfg.pixel_size_um
+    rng = np.random.default_rng([cfg.seed, 7])
+    return rng.uniform(-1.0, 1.0, (cfg.n_cameras, 2)) * cfg.principal_offset_max_px
 
 
 def position_camera(cam: Camera, angle_deg: float) -> Camera:

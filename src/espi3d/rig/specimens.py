@@ -32,7 +32,7 @@ MATERIAL_PAINT = 0  # specimen surface, TiO2 paint
 MATERIAL_MOUNT = 1  # chamber and clamp ring
 MATERIAL_PLATE = 2  # target plate with its printed pattern and the markers
 
-_KINDS = ("sphere", "cylinder", "disk", "rect")
+_KINDS = ("sphere", "cylinder", "disk", "rect", "cone", "tdisk")
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,10 @@ class Primitive:
     kind ``cylinder``: params (ax, ay, r, z0, z1), a vertical cylinder's side.
     kind ``disk``: params (ax, ay, z, r_in, r_out), a horizontal annulus facing up.
     kind ``rect``: params (z, hx, hy), a horizontal rectangle centred on the Z axis facing up.
+    kind ``cone``: params (tx, ty, tz, ax, ay, az, r, k, L), a truncated cone's side about any
+    axis: top centre T, unit axis a (out of the top), radius ``r + k s`` at ``s`` in [0, L] mm
+    down the axis from T (k = tan of the flank's angle to the axis; 0: a cylinder).
+    kind ``tdisk``: params (tx, ty, tz, ax, ay, az, r), a disk of radius r centred on T facing a.
     """
 
     kind: str
@@ -78,8 +82,15 @@ def _cap_z(R: float, cz: float, angle_deg: float) -> float:
     return cz + R * math.cos(math.radians(angle_deg))
 
 
-def build_specimen(name: str) -> Specimen:
-    """The scene of specimen ``name`` (one of ``sclera``, ``cornea``, ``ball``, ``pyramid``)."""
+def build_specimen(name) -> Specimen:
+    """The scene of specimen ``name`` (one of ``sclera``, ``cornea``, ``ball``, ``pyramid``).
+
+    ``name`` may also be a :class:`~espi3d.rig.config.RigConfig`: its specimen with the
+    geometry options of the rig family (``rim_angle_deg``, ``field_base_angle_deg`` and the
+    ``stump_*`` fields); a plain name gives the default geometry.
+    """
+    geo = _geometry(name)
+    name = geo["specimen"]
     marker_xy = 13.0
     plate_half = 18.0
     prims: list[Primitive] = []
@@ -87,47 +98,46 @@ def build_specimen(name: str) -> Specimen:
     if name == "sclera":
         # The conical washer clamps the shell 60 deg from the posterior pole: what lies
         # below is inside the chamber and seen by no camera.
-        R, cz, half = 12.0, -12.0, 60.0
+        R, cz, half = 12.0, -12.0, _or(geo["rim_angle_deg"], 60.0)
         zb = _cap_z(R, cz, half)
         rb = R * math.sin(math.radians(half))
         prims.append(Primitive("sphere", (0.0, 0.0, cz, R, zb, cz + R + 1.0), MATERIAL_PAINT, True))
-        # ONH stump: a cut nerve, slightly off the apex (nasal), its axis vertical.
-        ox, oy, orad, oh = 1.3, 0.4, 1.5, 1.2
-        zs = cz + math.sqrt(R * R - (math.hypot(ox, oy) + orad) ** 2)  # lowest sphere point under it
-        ztop = cz + math.sqrt(R * R - ox * ox - oy * oy) + oh
-        prims.append(Primitive("cylinder", (ox, oy, orad, zs - 0.05, ztop), MATERIAL_PAINT, True))
-        prims.append(Primitive("disk", (ox, oy, ztop, 0.0, orad), MATERIAL_PAINT, True))
-        features["onh"] = {"center_xy_mm": [ox, oy], "radius_mm": orad, "top_z_mm": ztop}
+        # ONH stump: a cut nerve, slightly off the apex (nasal), its axis vertical by default.
+        _stump(prims, features, geo, (0.0, 0.0, cz, R), 1.2)
         plate_z = zb - 4.5
         _mount(prims, rb, zb, plate_z)
-        shell = ((0.0, 0.0, cz), R, math.radians(half))
+        shell = ((0.0, 0.0, cz), R, math.radians(_or(geo["field_base_angle_deg"], half)))
     elif name == "cornea":
         Rc, Rs, rl = 7.8, 12.0, 5.75
         czc = -Rc
         zl = czc + math.sqrt(Rc * Rc - rl * rl)
         czs = zl - math.sqrt(Rs * Rs - rl * rl)
-        band = 60.0
+        band = _or(geo["rim_angle_deg"], 60.0)
         zb = _cap_z(Rs, czs, band)
         rb = Rs * math.sin(math.radians(band))
         prims.append(Primitive("sphere", (0.0, 0.0, czc, Rc, zl, 1.0), MATERIAL_PAINT, True))
         prims.append(Primitive("sphere", (0.0, 0.0, czs, Rs, zb, zl), MATERIAL_PAINT, True))
         features["limbus"] = {"radius_mm": rl, "z_mm": zl, "muscle_azimuth_deg": 200.0}
+        _stump(prims, features, geo, (0.0, 0.0, czc, Rc), 0.0)
         plate_z = zb - 6.0
         _mount(prims, rb, zb, plate_z)
-        shell = ((0.0, 0.0, czs), Rs, math.radians(band))
+        shell = ((0.0, 0.0, czs), Rs, math.radians(_or(geo["field_base_angle_deg"], band)))
     elif name == "ball":
         R = 23.90 / 2
         cz = -R
-        below = 110.0  # polar angle of the cup's rim
+        below = _or(geo["rim_angle_deg"], 110.0)  # polar angle of the cup's rim
         zb = _cap_z(R, cz, below)
         rb = R * math.sin(math.radians(below))
         prims.append(Primitive("sphere", (0.0, 0.0, cz, R, zb, 1.0), MATERIAL_PAINT, True))
+        _stump(prims, features, geo, (0.0, 0.0, cz, R), 0.0)
         plate_z = zb - 3.0
         prims.append(Primitive("cylinder", (0.0, 0.0, rb, plate_z, zb), MATERIAL_MOUNT, False))
-        shell = ((0.0, 0.0, cz), R, math.radians(below))
+        shell = ((0.0, 0.0, cz), R, math.radians(_or(geo["field_base_angle_deg"], below)))
         # Farther out: the ball (19 mm above the plate) would hide part of the far marker.
         marker_xy, plate_half = 15.5, 20.5
     elif name == "pyramid":
+        if any(geo[k] is not None for k in ("rim_angle_deg", "field_base_angle_deg")) or geo["stump_height_mm"]:
+            raise ValueError("the pyramid has no shell rim or stump options")
         radii, step = (12.0, 9.0, 6.0, 3.0), 2.5
         plate_z = -step * len(radii)
         for i, r in enumerate(radii):
@@ -142,11 +152,13 @@ def build_specimen(name: str) -> Specimen:
         raise ValueError(f"unknown specimen {name!r}; allowed: sclera, cornea, ball, pyramid")
     prims.append(Primitive("rect", (plate_z, plate_half, plate_half), MATERIAL_PLATE, False))
     # Near the plate's corners but not 90 deg apart: a square layout would leave the GCP
-    # assignment (Eq. 4) four-fold ambiguous, as four identical markers are.
+    # assignment (Eq. 4) four-fold ambiguous, as four identical markers are (unless coded, or
+    # the experiment names the marker nearest the first camera).
     r_marker = math.sqrt(2.0) * marker_xy
+    layout = (225.0, 315.0, 45.0, 135.0) if geo["marker_layout"] == "square" else (225.0, 308.0, 45.0, 143.0)
     markers = {
         f"M{i + 1}": np.array([r_marker * math.cos(math.radians(a)), r_marker * math.sin(math.radians(a)), plate_z])
-        for i, a in enumerate((225.0, 308.0, 45.0, 143.0))
+        for i, a in enumerate(layout)
     }
     return Specimen(
         name=name,
@@ -163,6 +175,85 @@ def build_specimen(name: str) -> Specimen:
     )
 
 
+_GEOMETRY_FIELDS = ("rim_angle_deg", "field_base_angle_deg", "stump_height_mm", "stump_radius_mm", "stump_tilt_deg",
+                    "stump_tilt_azimuth_deg", "stump_flank_deg", "marker_layout")
+
+
+def _geometry(spec) -> dict:
+    """The specimen's name and its geometry options (None: the specimen's default) of a name or a config."""
+    if isinstance(spec, str):
+        return {"specimen": spec, **{k: None for k in _GEOMETRY_FIELDS}}
+    return {"specimen": spec.specimen, **{k: getattr(spec, k) for k in _GEOMETRY_FIELDS}}
+
+
+def geometry_key(spec) -> tuple:
+    """Hashable key of a specimen's geometry (name or config): equal keys build equal scenes."""
+    g = _geometry(spec)
+    return (g["specimen"],) + tuple(g[k] for k in _GEOMETRY_FIELDS)
+
+
+def _or(value, default):
+    return default if value is None else value
+
+
+def _stump(prims: list, features: dict, geo: dict, sphere: tuple, default_height_mm: float) -> None:
+    """The optic-nerve-head stump on the sphere ``(cx, cy, cz, R)``, 1.3 mm off the apex (nasal).
+
+    A vertical cylinder with a flat top (the default sclera) or, tilted or with sloping flanks,
+    a truncated cone about its axis with a disk on top. ``stump_radius_mm`` is the radius where
+    the axis meets the sphere; ``stump_flank_deg`` the flank's angle to the axis (the radius
+    shrinks towards the top); the cone continues into the sphere until its bottom circle is
+    buried (the part inside is hidden).
+    """
+    h = _or(geo["stump_height_mm"], default_height_mm)
+    if h <= 0:
+        return
+    cx, cy, cz, R = sphere
+    ox, oy, orad = 1.3, 0.4, _or(geo["stump_radius_mm"], 1.5)
+    tilt, flank = _or(geo["stump_tilt_deg"], 0.0), _or(geo["stump_flank_deg"], 0.0)
+    if tilt == 0.0 and flank == 0.0:
+        zs = cz + math.sqrt(R * R - (math.hypot(ox, oy) + orad) ** 2)  # lowest sphere point under it
+        ztop = cz + math.sqrt(R * R - ox * ox - oy * oy) + h
+        prims.append(Primitive("cylinder", (ox, oy, orad, zs - 0.05, ztop), MATERIAL_PAINT, True))
+        prims.append(Primitive("disk", (ox, oy, ztop, 0.0, orad), MATERIAL_PAINT, True))
+        features["onh"] = {"center_xy_mm": [ox, oy], "radius_mm": orad, "top_z_mm": ztop}
+        return
+    if not 0.0 <= flank < 60.0 or abs(tilt) >= 60.0:
+        raise ValueError(f"stump_flank_deg must be in [0, 60) and |stump_tilt_deg| < 60, got {flank}, {tilt}")
+    az = math.radians(_or(geo["stump_tilt_azimuth_deg"], 0.0))
+    a = np.array([math.sin(math.radians(tilt)) * math.cos(az), math.sin(math.radians(tilt)) * math.sin(az),
+                  math.cos(math.radians(tilt))])
+    base = np.array([ox, oy, cz + math.sqrt(R * R - (ox - cx) ** 2 - (oy - cy) ** 2)])
+    k = math.tan(math.radians(flank))
+    top = base + h * a
+    r_top = orad - k * h
+    if r_top < 0.2:
+        raise ValueError(f"the stump's top radius {r_top:.2f} mm is < 0.2 mm: lower stump_flank_deg or the height")
+    e1, e2 = _perp_basis(a)
+    ring = np.linspace(0.0, 2 * math.pi, 72, endpoint=False)
+    L = h + 0.2
+    while True:  # deep enough that the cone's bottom circle lies inside the sphere
+        r_b = r_top + k * L
+        circle = top - L * a + r_b * (np.cos(ring)[:, None] * e1 + np.sin(ring)[:, None] * e2)
+        if np.all(np.linalg.norm(circle - [cx, cy, cz], axis=1) < R - 0.02) or L > 10 * h + 5:
+            break
+        L += 0.1
+    params = tuple(float(x) for x in (*top, *a))
+    prims.append(Primitive("cone", params + (float(r_top), float(k), float(L)), MATERIAL_PAINT, True))
+    prims.append(Primitive("tdisk", params + (float(r_top),), MATERIAL_PAINT, True))
+    features["onh"] = {"center_xy_mm": [ox, oy], "radius_mm": orad, "top_z_mm": float(top[2]),
+                       "top_mm": top.tolist(), "axis": a.tolist(), "height_mm": h, "top_radius_mm": r_top,
+                       "tilt_deg": tilt, "flank_deg": flank}
+
+
+def _perp_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing the unit vector ``a`` to a right-handed orthonormal basis."""
+    ref = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(a, ref)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(a, e1)
+
+
 def _mount(prims: list, rb: float, zb: float, plate_z: float) -> None:
     """Clamp ring (annulus) at the shell's base and the chamber (cylinder) down to the plate."""
     rc = rb + 1.0
@@ -177,7 +268,7 @@ _KIND_CODE = {k: i for i, k in enumerate(_KINDS)}
 def scene_arrays(specimen: Specimen) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The primitives as arrays for the compiled ray caster: kinds (K,), params (K, 6), materials (K,)."""
     kinds = np.array([_KIND_CODE[p.kind] for p in specimen.primitives], dtype=np.int64)
-    params = np.zeros((len(kinds), 6))
+    params = np.zeros((len(kinds), max(6, max(len(p.params) for p in specimen.primitives))))
     for i, p in enumerate(specimen.primitives):
         params[i, : len(p.params)] = p.params
     mats = np.array([p.material for p in specimen.primitives], dtype=np.int64)
@@ -229,13 +320,51 @@ def _hidden(specimen: Specimen, k: int, pts: np.ndarray) -> np.ndarray:
         return hidden
     prim = specimen.primitives[k]
     ox, oy = onh["center_xy_mm"]
-    if prim.kind == "sphere":
+    cone = next((p for p in specimen.primitives if p.kind == "cone"), None)
+    if prim.kind == "sphere" and cone is not None:
+        hidden |= _inside_cone(cone.params, pts)
+    elif prim.kind == "sphere":
         hidden |= (pts[:, 0] - ox) ** 2 + (pts[:, 1] - oy) ** 2 < onh["radius_mm"] ** 2
-    elif prim.kind == "cylinder" and prim.specimen:
+    elif prim.kind in ("cylinder", "cone") and prim.specimen:
         sph = next(p for p in specimen.primitives if p.kind == "sphere")
         cx, cy, cz, R = sph.params[:4]
         hidden |= np.sum((pts - [cx, cy, cz]) ** 2, axis=1) < R * R
     return hidden
+
+
+def _inside_cone(p, pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points lie inside the truncated cone of params ``p`` (kind ``cone``)."""
+    top, a, r, k, L = np.asarray(p[:3]), np.asarray(p[3:6]), p[6], p[7], p[8]
+    w = pts - top
+    s = -(w @ a)
+    perp = np.linalg.norm(w + s[:, None] * a, axis=1)
+    return (s >= 0) & (s <= L) & (perp < r + k * s)
+
+
+def _cone_surface(p, h: float, stations=None):
+    """Vertices (N,3) and outward normals (N,3) of a cone's side on rings, and the ring counts."""
+    top, a, r, k, L = np.asarray(p[:3]), np.asarray(p[3:6]), p[6], p[7], p[8]
+    e1, e2 = _perp_basis(a)
+    s = np.linspace(0.0, L, max(2, int(math.ceil(L / h)) + 1)) if stations is None else stations
+    nph = max(8, int(math.ceil(2 * math.pi * (r + k * L) / h)))
+    ph = np.linspace(0, 2 * math.pi, nph, endpoint=False)
+    S, P = np.meshgrid(s, ph, indexing="ij")
+    radial = np.cos(P)[..., None] * e1 + np.sin(P)[..., None] * e2
+    v = top - S[..., None] * a + (r + k * S)[..., None] * radial
+    n = (radial + k * a) / math.sqrt(1.0 + k * k)
+    return v.reshape(-1, 3), n.reshape(-1, 3), len(s), nph
+
+
+def _tdisk_rings(p, h: float):
+    """Rings of a tilted disk: [(points (m,3), normals (m,3)), ...] from the centre outwards."""
+    top, a, r = np.asarray(p[:3]), np.asarray(p[3:6]), p[6]
+    e1, e2 = _perp_basis(a)
+    out = []
+    for rr in np.linspace(0.0, r, max(2, int(math.ceil(r / h)) + 1)):
+        m = max(1, int(math.ceil(2 * math.pi * rr / h)))
+        ph = np.arange(m) * 2 * math.pi / m
+        out.append((top + rr * (np.cos(ph)[:, None] * e1 + np.sin(ph)[:, None] * e2), np.tile(a, (m, 1))))
+    return out
 
 
 def _grid_surface(prim: Primitive, h: float):
@@ -290,6 +419,24 @@ def _grid_surface(prim: Primitive, h: float):
             fan = np.stack([np.zeros(nph, dtype=np.int64), 1 + j, 1 + (j + 1) % nph], axis=1)
             faces = np.concatenate([fan, faces + 1])
         n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    elif prim.kind == "cone":
+        v, n, ns, nph = _cone_surface(p, h)
+        faces = _wrap_faces(ns, nph)
+    elif prim.kind == "tdisk":
+        top, a, r = np.asarray(p[:3]), np.asarray(p[3:6]), p[6]
+        e1, e2 = _perp_basis(a)
+        nr = max(2, int(math.ceil(r / h)) + 1)
+        nph = max(8, int(math.ceil(2 * math.pi * r / h)))
+        rr = np.linspace(0.0, r, nr)[1:]
+        ph = np.linspace(0, 2 * math.pi, nph, endpoint=False)
+        Rr, P = np.meshgrid(rr, ph, indexing="ij")
+        v = top + Rr[..., None] * (np.cos(P)[..., None] * e1 + np.sin(P)[..., None] * e2)
+        v = np.concatenate([top[None], v.reshape(-1, 3)])
+        faces = _wrap_faces(len(rr), nph)
+        j = np.arange(nph)
+        fan = np.stack([np.zeros(nph, dtype=np.int64), 1 + j, 1 + (j + 1) % nph], axis=1)
+        faces = np.concatenate([fan, faces + 1])
+        n = np.tile(a, (len(v), 1))
     elif prim.kind == "rect":
         z, hx, hy = p[:3]
         x = np.linspace(-hx, hx, max(2, int(math.ceil(2 * hx / h)) + 1))
@@ -415,6 +562,17 @@ def sample_surface(specimen: Specimen, spacing_mm: float = 0.09):
                 ph = np.arange(m) * 2 * math.pi / m
                 pts.append(np.stack([ax + r * np.cos(ph), ay + r * np.sin(ph), np.full(m, z)], 1))
                 nrm.append(np.tile([0.0, 0.0, 1.0], (m, 1)))
+        elif prim.kind == "cone":
+            L = p[8]
+            for st in np.linspace(0.0, L, max(2, int(math.ceil(L / h)) + 1)):
+                v, n, _, _ = _cone_surface(p, h, np.array([st]))
+                pts.append(v)
+                nrm.append(n)
+                _drop_hidden(specimen, k, pts, nrm)
+        elif prim.kind == "tdisk":
+            for v, n in _tdisk_rings(p, h):
+                pts.append(v)
+                nrm.append(n)
     pts, nrm = np.concatenate(pts), np.concatenate(nrm)
     # Edges shared by two surfaces (the limbus, the stump's rim) were sampled twice.
     _, first = np.unique(np.round(pts, 7), axis=0, return_index=True)

@@ -71,7 +71,28 @@ def true_surface(specimen, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarra
             n = np.tile([0.0, 0.0, 1.0], (len(P), 1))
             s = np.concatenate([P[:, :2], np.full((len(P), 1), z)], axis=1)
             d = np.abs(P[:, 2] - z) + np.maximum(r_in - rh, 0) + np.maximum(rh - r_out, 0)
-        else:  # pragma: no cover - specimens are made of the three kinds above
+        elif prim.kind == "cone":
+            top, ax, r, k, L = np.asarray(p[:3]), np.asarray(p[3:6]), p[6], p[7], p[8]
+            w = P - top
+            sd = np.clip(-(w @ ax), 0.0, L)
+            perp = w - (w @ ax)[:, None] * ax
+            rh = np.maximum(np.linalg.norm(perp, axis=1), 1e-12)
+            radial = perp / rh[:, None]
+            n = (radial + k * ax) / np.sqrt(1.0 + k * k)
+            s = top - sd[:, None] * ax + (r + k * sd)[:, None] * radial
+            # the tangent plane holds the cone's generator through s: P's foot on it is on the cone
+            off = np.sum((P - s) * n, axis=1)
+            s = P - off[:, None] * n
+            d = np.abs(off)
+        elif prim.kind == "tdisk":
+            top, ax, r = np.asarray(p[:3]), np.asarray(p[3:6]), p[6]
+            h = np.sum((P - top) * ax, axis=1)
+            inplane = P - h[:, None] * ax - top
+            rh = np.linalg.norm(inplane, axis=1)
+            n = np.tile(ax, (len(P), 1))
+            s = top + inplane * np.minimum(1.0, r / np.maximum(rh, 1e-12))[:, None]
+            d = np.abs(h) + np.maximum(rh - r, 0)
+        else:  # pragma: no cover - specimens are made of the kinds above
             continue
         take = d < best
         best[take], surf[take], nrm[take] = d[take], s[take], n[take]
@@ -91,7 +112,7 @@ def true_gradient(rig, points_mm: np.ndarray, *, step_mm: float = 1e-4):
         The true-surface points and their normals.
     """
     cfg = _as_config(rig)
-    spec = build_specimen(cfg.specimen)
+    spec = build_specimen(cfg)
     surf, nrm, _ = true_surface(spec, points_mm)
     basis = tangent_basis(nrm)
     A = amplitude_nm(cfg)

@@ -19,7 +19,8 @@ from ..io import atomic_path, atomic_write_text, write_ply
 from .config import RigConfig
 from .espi import EspiCamera
 from .loading import amplitude_nm, displacement, load_factor, schedule, unit_field
-from .render import ARUCO_DICTIONARY, make_cameras, marker_ids, pixel_rays, position_camera, render_view, table_angles_deg
+from .render import (ARUCO_DICTIONARY, make_cameras, marker_ids, markers_out_of_view, pixel_rays, position_camera,
+                     render_view, table_angles_deg)
 from .specimens import MATERIAL_PAINT, build_specimen, sample_surface, scene_mesh, specimen_mesh
 
 __all__ = ["simulate", "experiment_spec"]
@@ -31,7 +32,8 @@ def experiment_spec(cfg: RigConfig, specimen, cameras) -> dict:
     """The ``experiment.toml`` structure (and pressure table) of a simulated experiment."""
     t, p = schedule(cfg)
     return {
-        "name": f"{cfg.specimen}-sim-seed{cfg.seed}",
+        "name": f"{cfg.specimen}-sim-seed{cfg.seed}" if cfg.family is None
+        else f"{cfg.family}-{cfg.specimen}-sim-seed{cfg.seed}",
         "specimen": cfg.specimen,
         "espi": {
             "wavelength_nm": float(cfg.wavelength_nm),
@@ -59,7 +61,13 @@ def _gcp_spec(cfg: RigConfig, specimen) -> dict:
     else:
         design = {"design": "disk_cross", "cross": "brighter" if cfg.marker_design == "dark_disk_bright_cross" else "darker",
                   "disk_diameter_mm": 2.0 * specimen.marker_radius_mm, "cross_width_mm": 2.0 * specimen.cross_half_width_mm}
-    return {"markers_mm": {names[k]: [float(x) for x in v] for k, v in specimen.markers_mm.items()}, "marker": design}
+    gcp = {"markers_mm": {names[k]: [float(x) for x in v] for k, v in specimen.markers_mm.items()}, "marker": design}
+    if cfg.marker_layout == "square" and cfg.marker_design != "aruco":
+        # four identical markers on a square: the experiment names the one nearest the first camera
+        cam1 = make_cameras(cfg, specimen)[0].center_mm
+        nearest = min(specimen.markers_mm, key=lambda k: np.linalg.norm(specimen.markers_mm[k] - cam1))
+        gcp = {"nearest_first_camera": names[nearest], **gcp}
+    return gcp
 
 
 def _check_out_dir(out: Path, force: bool) -> None:
@@ -101,7 +109,7 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
         if (out / sub).is_dir():
             shutil.rmtree(out / sub)
     t0 = time.perf_counter()
-    spec = build_specimen(cfg.specimen)
+    spec = build_specimen(cfg)
     cams = make_cameras(cfg, spec)
     angles = table_angles_deg(cfg)
     time_s, iop = schedule(cfg)
@@ -125,14 +133,9 @@ def simulate(out_dir: str | Path, config: RigConfig = RigConfig(), *, force: boo
 
 def _check_markers_in_view(cams, spec, cfg: RigConfig) -> None:
     """Every marker must be in every camera's view at the measuring position (GCP detection)."""
-    # A coded square's corners lie sqrt(2) disk radii from its centre.
-    extent_mm = spec.marker_radius_mm * (math.sqrt(2.0) if cfg.marker_design == "aruco" else 1.0)
-    for cam in cams:
-        xy, z = cam.project(np.stack(list(spec.markers_mm.values())))
-        r_px = extent_mm * cam.intrinsics["fx"] / np.median(z)
-        if not np.all(cam.in_image(xy, margin_px=r_px + 2)):
-            raise Espi3dError(f"{cam.name}: a marker falls outside the image at the measuring position; "
-                              "increase distance_mm")
+    name = markers_out_of_view(cams, spec, cfg)
+    if name is not None:
+        raise Espi3dError(f"{name}: a marker falls outside the image at the measuring position; increase distance_mm")
 
 
 def _write_multiview(out: Path, cfg: RigConfig, spec, cams, angles, tick) -> None:
