@@ -26,8 +26,11 @@ Consistency: a 4-tuple has one more equation than unknowns; its residual ``r = d
 normalised by the noise gives ``chi2 = sum_k r_k^2 / sigma_d,k^2`` with ``m - 3`` degrees of
 freedom (``W`` is proportional to the inverse noise covariance). A swapped camera, a
 sensitivity vector with the wrong illumination sign or a wrongly projected camera make the
-equations contradict each other and push the robust RMS of the normalised residual far above 1.
-A *global* sign or scale error (``phase_sign``, ``phase_step_rad`` sign, ``wavelength_nm``) scales
+equations contradict each other: the residual grows far above the noise and varies smoothly over
+the surface. :mod:`espi3d.consistency` tests both per state, with limits from the noise measured
+on the state's own residuals and a tolerance for the few nm of coherent residual a correct run
+has (mesh and filter errors), at a stated false-alarm probability per run
+(``false_alarm_per_run``). A *global* sign or scale error (``phase_sign``, ``phase_step_rad`` sign, ``wavelength_nm``) scales
 ``d`` for all cameras alike and is invisible to residuals (``E (c u) = c d``): those are checked
 against the phase files' attributes and, for an inflation test, against the sign of the normal
 displacement as the pressure rises.
@@ -103,12 +106,16 @@ class DisplacementConfig:
     local_noise_cell_mm: float = 2.0
     """"auto" also inflates sigma in cells of this size whose 4-tuples disagree more (0: off)."""
     coherence_cell_mm: float = 2.0
-    """Cell size of the residual coherence test (several noise correlation lengths)."""
-    coherence_max: float = 0.65
-    """Flag states whose 4-tuple residuals are spatially coherent beyond this (a systematic
-    inconsistency between the cameras, not noise; docs/measurements.md)."""
-    residual_ratio_max: float = 3.0
-    """Flag states whose robust RMS normalised 4-tuple residual exceeds this."""
+    """Cell size of the residual tests (many noise correlation lengths; the noise correlation is
+    measured up to half of it)."""
+    false_alarm_per_run: float = 1e-3
+    """Probability that a correct run raises a residual flag (split over states and the two residual
+    tests; :mod:`espi3d.consistency`)."""
+    systematic_tolerance_nm: float = 3.0
+    """A coherent 4-tuple residual (RMS over the cells) up to max(this, systematic_tolerance_pct of
+    the state's mean |u|) is no fault: mesh and filter errors of a correct run, within its accuracy."""
+    systematic_tolerance_pct: float = 2.0
+    """See systematic_tolerance_nm (percent of the state's mean |u|)."""
     expect_inflation: bool = True
     """Flag a normal displacement that falls as the pressure rises (sign error)."""
     strict: bool = False
@@ -123,6 +130,8 @@ class DisplacementConfig:
             raise ValueError(f"interp_noise must be 'correlated' or 'white', got {self.interp_noise!r}")
         if self.noise_source not in ("auto", "phase"):
             raise ValueError(f"noise_source must be 'auto' or 'phase', got {self.noise_source!r}")
+        if not 0.0 < self.false_alarm_per_run < 1.0:
+            raise ValueError(f"false_alarm_per_run must be in (0, 1), got {self.false_alarm_per_run!r}")
 
 
 # --- core -------------------------------------------------------------------------------------
@@ -508,16 +517,18 @@ def cell_grid(points_mm: np.ndarray, cell_mm: float) -> tuple[np.ndarray, np.nda
 
 def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.ndarray, *,
                        cell_mm: float = 2.0, min_per_cell: int = 5,
-                       grid: tuple[np.ndarray, np.ndarray] | None = None) -> float:
-    """Spatial coherence of the 4-tuple residuals: ~0 for noise, ~1 for a systematic error.
+                       grid: tuple[np.ndarray, np.ndarray] | None = None, signed: np.ndarray | None = None) -> float:
+    """Spatial coherence of the 4-tuple residuals: ~0 for noise, ~1 for a systematic error (reported, not a flag).
 
     The phase noise left after filtering is correlated over a filter window (a fraction of a
     millimetre); a swapped camera, a wrong pose or a wrong sensitivity vector leaves residuals
     that vary smoothly over the surface. The signed residual of each over-determined vertex
     (its normalised residual vector projected on the dominant residual direction) is averaged
     in cubic cells of ``cell_mm``; the result is the correlation of the means of face-adjacent
-    cells. It does not depend on the noise level, so it works when the phase stage's noise
-    estimate is off.
+    cells. It does not depend on the noise level, and for that reason it is no fault test: a
+    coherent residual of a few nm (a reconstructed mesh's errors) gives a correlation as high as a
+    fault's. The flag is :func:`espi3d.consistency.systematic_residual_test`, which measures the
+    coherent residual's amplitude against the noise.
 
     Parameters
     ----------
@@ -530,19 +541,27 @@ def residual_coherence(points_mm: np.ndarray, residuals: np.ndarray, dof: np.nda
     min_per_cell : int, optional
     grid : tuple, optional
         ``cell_grid(points_mm, cell_mm)``, to reuse over states.
+    signed : (N,) ndarray, optional
+        The signed residual already computed (:func:`espi3d.consistency.signed_residual_nm`;
+        NaN where not redundant); the correlation does not depend on its unit.
 
     Returns
     -------
     float
         Correlation in [-1, 1]; NaN with fewer than 20 pairs of cells.
     """
-    sel = _redundant_rows(np.ascontiguousarray(residuals), np.ascontiguousarray(dof))
+    if signed is not None:
+        sel = np.isfinite(signed)
+        z = signed[sel]
+    else:
+        sel = _redundant_rows(np.ascontiguousarray(residuals), np.ascontiguousarray(dof))
     if sel.sum() < 40:
         return float("nan")
-    r = residuals[sel]
-    rh = r / np.linalg.norm(r, axis=1, keepdims=True)
-    _, v = np.linalg.eigh(rh.T @ rh)
-    z = r @ v[:, -1]
+    if signed is None:
+        r = residuals[sel]
+        rh = r / np.linalg.norm(r, axis=1, keepdims=True)
+        _, v = np.linalg.eigh(rh.T @ rh)
+        z = r @ v[:, -1]
     cell_of, pairs = grid if grid is not None else cell_grid(points_mm, cell_mm)
     n_cells = int(cell_of.max()) + 1
     c = cell_of[sel]
@@ -726,24 +745,63 @@ def sample_read_maps(maps, match: Matching, to_nm: float, jump_rad: float, out: 
 
 @dataclass
 class StateChecks:
-    """Per-state figures of the consistency checks and the noise calibration, each (S,)."""
+    """Per-state figures of the consistency checks and the noise calibration, each (S,).
+
+    ``systematic_*`` and ``ratio_*`` are those of :mod:`espi3d.consistency`'s two residual tests
+    (NaN for state 0 and states without enough 4-tuples); ``geometry`` holds the vertex pairs that
+    measure the noise correlation, made at the first state and reused.
+    """
 
     ratios: np.ndarray
     coherence: np.ndarray
     noise_scale: np.ndarray
     rejected: np.ndarray
+    systematic_nm: np.ndarray | None = None
+    systematic_limit_nm: np.ndarray | None = None
+    systematic_p: np.ndarray | None = None
+    tolerance_nm: np.ndarray | None = None
+    ratio_limit: np.ndarray | None = None
+    ratio_p: np.ndarray | None = None
+    noise_nm: np.ndarray | None = None
+    n_correlated: np.ndarray | None = None
+    geometry: object = None
+
+    def __post_init__(self):
+        n = len(self.ratios)
+        for name in ("systematic_nm", "systematic_limit_nm", "systematic_p", "tolerance_nm", "ratio_limit",
+                     "ratio_p", "noise_nm", "n_correlated"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.full(n, np.nan))
 
     @classmethod
     def empty(cls, n_states: int) -> "StateChecks":
         return cls(np.full(n_states, np.nan), np.full(n_states, np.nan), np.ones(n_states),
                    np.zeros(n_states, dtype=np.int64))
 
+    @property
+    def alpha(self) -> float:
+        """Per-test false-alarm probability set by :func:`calibrate_state` (NaN before)."""
+        return getattr(self, "_alpha", float("nan"))
+
 
 def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_cells, config: DisplacementConfig,
-                    checks: StateChecks) -> None:
-    """Residual checks of one state; noise calibration and outlier rejection, in place on u, su, chi2."""
+                    checks: StateChecks, *, sigma_d_nm: np.ndarray | None = None) -> None:
+    """Residual checks of one state; noise calibration and outlier rejection, in place on u, su, chi2.
+
+    ``sigma_d_nm`` (K,): the phase stage's per-camera noise of this state in nm (``rn * sigma_d_nm``
+    is the residual in nm); without it the residual tests of :mod:`espi3d.consistency` are skipped.
+    """
+    from . import consistency as cons
+
     checks.ratios[s] = residual_ratio(chi2, dof)
-    checks.coherence[s] = residual_coherence(verts, rn, dof, grid=coh_grid)
+    sel = _redundant_rows(np.ascontiguousarray(rn), np.ascontiguousarray(dof))
+    z = None
+    if sigma_d_nm is not None and sel.sum() >= 40:
+        sd = np.asarray(sigma_d_nm, dtype=np.float64)
+        z = cons.signed_residual_nm(rn * np.where(np.isfinite(sd) & (sd > 0), sd, 0.0)[None, :], sel)
+    checks.coherence[s] = residual_coherence(verts, rn, dof, grid=coh_grid, signed=z)
+    if z is not None and s > 0:
+        _residual_tests(s, u, z, sel, sigma_d_nm, verts, coh_grid, config, checks)
     n_red = int(np.sum((dof > 0) & np.isfinite(chi2)))
     if config.noise_source == "auto" and n_red >= config.min_redundant:
         # the redundancy of the 4-tuples measures the phase noise actually present
@@ -765,28 +823,72 @@ def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_ce
         checks.rejected[s] = int(bad.sum())
 
 
+def _residual_tests(s, u, z, sel, sigma_d_nm, verts, coh_grid, config: DisplacementConfig, checks: StateChecks) -> None:
+    """The systematic-residual and ratio tests of :mod:`espi3d.consistency` for state ``s``, into ``checks``."""
+    from . import consistency as cons
+
+    if checks.geometry is None:
+        cell_of = coh_grid[0] if coh_grid is not None else cell_grid(verts, config.coherence_cell_mm)[0]
+        checks.geometry = cons.check_geometry(verts, cell_of, radius_mm=config.coherence_cell_mm / 2)
+    # state 0 is the reference (no test); two tests per state share the run's false-alarm probability
+    alpha = cons.alpha_per_test(config.false_alarm_per_run, 2 * max(len(checks.ratios) - 1, 1))
+    checks._alpha = alpha
+    with np.errstate(invalid="ignore"):
+        mean_u = float(np.nanmean(np.linalg.norm(u, axis=1))) if np.isfinite(u).any() else float("nan")
+    tol = cons.tolerance_nm(mean_u, pct=config.systematic_tolerance_pct, floor_nm=config.systematic_tolerance_nm)
+    t = cons.systematic_residual_test(z, checks.geometry, tolerance_nm=tol, alpha=alpha)
+    checks.systematic_nm[s], checks.systematic_limit_nm[s], checks.systematic_p[s] = t.systematic_nm, t.limit_nm, t.p_value
+    checks.tolerance_nm[s], checks.noise_nm[s], checks.n_correlated[s] = tol, t.noise_nm, t.n_correlated
+    sd = np.asarray(sigma_d_nm, dtype=np.float64)
+    sd_mean = float(np.mean(sd[np.isfinite(sd) & (sd > 0)])) if np.any(np.isfinite(sd) & (sd > 0)) else float("nan")
+    if np.isfinite(checks.ratios[s]) and np.isfinite(t.n_correlated) and np.isfinite(sd_mean):
+        r = cons.residual_ratio_test(checks.ratios[s], int(sel.sum()), t.n_correlated,
+                                     tolerance_over_noise=tol / sd_mean, alpha=alpha)
+        checks.ratio_limit[s], checks.ratio_p[s] = r.limit, r.p_value
+
+
+def _list(a) -> list:
+    return [None if not np.isfinite(x) else float(x) for x in np.asarray(a, dtype=np.float64)]
+
+
 def consistency_flags(checks: StateChecks, mean_un: np.ndarray, iop_mmhg: np.ndarray,
                       config: DisplacementConfig) -> tuple[list[str], dict]:
-    """Flags of the residual and sign checks over all states, and the consistency summary."""
+    """Flags of the residual and sign checks over all states, and the consistency summary.
+
+    A residual test flags a state whose p-value is below the run's false-alarm probability over
+    the number of tests (:mod:`espi3d.consistency`); the summary has each state's statistic, limit
+    and p-value.
+    """
     flags = []
     n_s = len(checks.ratios)
     ratios, coherence = checks.ratios, checks.coherence
-    bad = np.flatnonzero(ratios > config.residual_ratio_max)
+    alpha = checks.alpha
+    with np.errstate(invalid="ignore"):
+        bad = np.flatnonzero(checks.ratio_p < alpha)
+        incoherent = np.flatnonzero(checks.systematic_p < alpha)
     if len(bad):
-        flags.append(f"residuals: {len(bad)} of {n_s} states have 4-tuple residuals {np.nanmax(ratios):.1f}x the phase "
-                     f"noise (limit {config.residual_ratio_max}); swapped cameras, wrong illumination direction, wrong "
-                     "camera poses or underestimated noise")
-    incoherent = np.flatnonzero(coherence > config.coherence_max)
+        w = bad[np.argmax(ratios[bad] - checks.ratio_limit[bad])]
+        flags.append(f"residuals: {len(bad)} of {n_s} states have 4-tuple residuals above the phase noise (state {w}: "
+                     f"{ratios[w]:.2f}x noise_rad, limit {checks.ratio_limit[w]:.2f} at false-alarm probability "
+                     f"{config.false_alarm_per_run:g} per run, p = {checks.ratio_p[w]:.2g}); swapped cameras, wrong "
+                     "illumination direction, wrong camera poses or underestimated noise")
     if len(incoherent):
-        flags.append(f"residuals: {len(incoherent)} of {n_s} states have spatially coherent 4-tuple residuals "
-                     f"(correlation {np.nanmax(coherence):.2f} between {config.coherence_cell_mm:g} mm cells, limit "
-                     f"{config.coherence_max}): a systematic inconsistency between the cameras (swapped cameras, "
-                     "wrong poses or sensitivity vectors), not noise")
+        w = incoherent[np.argmax(checks.systematic_nm[incoherent] - checks.systematic_limit_nm[incoherent])]
+        flags.append(f"residuals: {len(incoherent)} of {n_s} states have spatially coherent 4-tuple residuals (state "
+                     f"{w}: {checks.systematic_nm[w]:.1f} nm RMS between {config.coherence_cell_mm:g} mm cells, limit "
+                     f"{checks.systematic_limit_nm[w]:.1f} nm for a tolerance of {checks.tolerance_nm[w]:.1f} nm at "
+                     f"false-alarm probability {config.false_alarm_per_run:g} per run, p = {checks.systematic_p[w]:.2g}): "
+                     "a systematic inconsistency between the cameras (swapped cameras, wrong poses or sensitivity "
+                     "vectors), not noise")
     inflation = _check_inflation_means(mean_un, np.asarray(iop_mmhg)) if config.expect_inflation else None
     if inflation is not None and inflation[0] < 0 and inflation[1] < -0.5:
         flags.append("sign: the mean normal displacement falls as the pressure rises (slope "
                      f"{inflation[0]:.3g} nm/mmHg): phase_sign or the sign of phase_step_rad looks inverted")
     finite = np.isfinite(ratios).any()
+
+    def nanmax(a):
+        return float(np.nanmax(a)) if np.isfinite(a).any() else None
+
     summary = {
         "residual_ratio_max": float(np.nanmax(ratios)) if finite else None,
         "residual_ratio_median": float(np.nanmedian(ratios)) if finite else None,
@@ -794,6 +896,20 @@ def consistency_flags(checks: StateChecks, mean_un: np.ndarray, iop_mmhg: np.nda
         "noise_scale": [float(x) for x in checks.noise_scale],
         "normal_slope_nm_per_mmhg": None if inflation is None else inflation[0],
         "normal_pressure_corr": None if inflation is None else inflation[1],
+        "false_alarm_per_run": float(config.false_alarm_per_run),
+        "alpha_per_test": None if not np.isfinite(alpha) else float(alpha),
+        "residual_ratio": _list(ratios),
+        "residual_ratio_limit": _list(checks.ratio_limit),
+        "residual_ratio_p": _list(checks.ratio_p),
+        "residual_ratio_p_min": None if not np.isfinite(checks.ratio_p).any() else float(np.nanmin(checks.ratio_p)),
+        "systematic_nm": _list(checks.systematic_nm),
+        "systematic_limit_nm": _list(checks.systematic_limit_nm),
+        "systematic_tolerance_nm": _list(checks.tolerance_nm),
+        "systematic_p": _list(checks.systematic_p),
+        "systematic_nm_max": nanmax(checks.systematic_nm),
+        "systematic_p_min": None if not np.isfinite(checks.systematic_p).any() else float(np.nanmin(checks.systematic_p)),
+        "residual_noise_nm": _list(checks.noise_nm),
+        "noise_correlated_vertices": _list(checks.n_correlated),
     }
     return flags, summary
 
@@ -892,7 +1008,7 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
             clock.lap("solve")
             for b in range(s1 - s0):
                 calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
-                                config, checks)
+                                config, checks, sigma_d_nm=np.abs(to_nm) * noise[:, s0 + b])
             del rn
             mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
                            if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
