@@ -148,6 +148,18 @@ def test_tilted_stump_in_truth(family, name):
     assert np.allclose(r, onh["top_radius_mm"] + math.tan(math.radians(cfg.stump_flank_deg)) * s, atol=1e-5)
     # only what stands out of the shell is kept (the buried part is hidden)
     assert np.all(np.linalg.norm(v[on_flank] - [0.0, 0.0, -12.0], axis=1) >= 12.0 - 1e-5)
+    # the strain truth's nearest-surface projection knows the cone and the tilted top
+    from espi3d.rig.strain_truth import true_surface
+
+    mesh_n = np.asarray(read_ply(root / "truth" / "shape.ply")["normals"], float)
+    off_crease = np.abs(np.linalg.norm(v - [0.0, 0.0, -12.0], axis=1) - 12.0) > 0.1  # the shell is nearer there
+    w = v - top
+    inside_top = np.linalg.norm(w - np.outer(w @ a, a), axis=1) < onh["top_radius_mm"] - 1e-3  # not the edge
+    for sel in (on_flank & off_crease, on_top & inside_top):
+        lifted = v[sel] + 0.05 * mesh_n[sel]  # 50 um off the surface, along its normal
+        surf, nrm, dist = true_surface(build_specimen(cfg), lifted)
+        assert np.allclose(surf, v[sel], atol=1e-5) and np.allclose(nrm, mesh_n[sel], atol=1e-5)
+        assert np.allclose(dist, 0.05, atol=1e-5)
     # scene.ply holds the same stump, labelled as specimen
     scene = read_ply(root / "truth" / "scene.ply")
     sv, mat = np.asarray(scene["vertices"], float), np.asarray(scene["material"])

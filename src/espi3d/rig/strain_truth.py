@@ -84,6 +84,11 @@ def true_surface(specimen, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarra
             off = np.sum((P - s) * n, axis=1)
             s = P - off[:, None] * n
             d = np.abs(off)
+            # a foot beyond the cone's ends: the nearest point is on its end circle
+            s_foot = -((s - top) @ ax)
+            for lo, end in ((s_foot < 0.0, 0.0), (s_foot > L, L)):
+                s[lo] = top - end * ax + (r + k * end) * radial[lo]
+                d[lo] = np.linalg.norm(P[lo] - s[lo], axis=1)
         elif prim.kind == "tdisk":
             top, ax, r = np.asarray(p[:3]), np.asarray(p[3:6]), p[6]
             h = np.sum((P - top) * ax, axis=1)
