@@ -209,21 +209,37 @@ def test_blocks_of_vertices_give_identical_files(tmp_path, chunk_mb):
 
 
 def test_stored_strain_within_the_stated_rounding_of_the_unrounded_fit(results):
+    import dataclasses
+    import math
+
     from espi3d.results import rounding_bound
-    from espi3d.strain.core import build_gauge_operator, gauge_strain
+    from espi3d.strain.core import (add_smoothing_bias, build_gauge_operator, correlation_factor, gauge_strain,
+                                    gauge_support, half_gauge_support)
 
     d, v, eps, cfg, path = results
     with h5py.File(d / "displacement.h5", "r") as f:
         pts, normals = f["points_mm"][...], f["normals"][...].astype(float)
         u, sg = f["u_nm"][...].astype(float), f["sigma_nm"][...].astype(float)
     measured = np.isfinite(u).all(axis=2)
-    op = build_gauge_operator(pts, normals, cfg.gauge_mm, support_mask=measured.all(axis=0),
-                              centre_mask=measured.any(axis=0), target_points=cfg.target_points,
-                              min_points=cfg.min_points, max_normal_angle_deg=cfg.max_normal_angle_deg,
-                              min_isotropy=cfg.min_isotropy, height_term=cfg.height_term)
+    masks = dict(support_mask=measured.all(axis=0), centre_mask=measured.any(axis=0))
+    plan = gauge_support(pts, cfg.gauge_mm, target_points=cfg.target_points, **masks)
+    opts = dict(target_points=cfg.target_points, min_points=cfg.min_points,
+                max_normal_angle_deg=cfg.max_normal_angle_deg, min_isotropy=cfg.min_isotropy,
+                height_term=cfg.height_term, **masks)
+    with h5py.File(path, "r") as f:
+        ell = float(f.attrs["noise_correlation_mm"])
+        assert int(f.attrs["bias_checked"]) == int(cfg.bias_check)
+    # the stored sigma: correlated errors and the half-gauge's smoothing check (the stage's path)
+    op = build_gauge_operator(pts, normals, cfg.gauge_mm, plan=plan, **opts)
+    op = dataclasses.replace(op, variance_factor=correlation_factor(op, pts, ell))
+    op_half = build_gauge_operator(pts, normals, cfg.gauge_mm / math.sqrt(2.0), plan=half_gauge_support(plan), **opts)
+    op_half = dataclasses.replace(op_half, variance_factor=correlation_factor(op_half, pts, ell))
     with h5py.File(path, "r") as f:
         for s in range(N_STATES):
             ref = gauge_strain(op, u[s], sg[s])
+            if cfg.bias_check:
+                ref = add_smoothing_bias(ref, gauge_strain(op_half, u[s], sg[s]), op.basis, op_half.basis,
+                                         z=cfg.bias_z)
             for name in ("E", "E_sigma", "principal", "principal_sigma"):
                 want = ref[name].astype(np.float32)
                 got = f[name][s]

@@ -58,6 +58,11 @@ __all__ = [
     "gauge_gradient",
     "gauge_strain",
     "select_gauge",
+    "correlation_factor",
+    "residual_correlation_length",
+    "smoothing_bias_variance",
+    "add_smoothing_bias",
+    "half_gauge_support",
     "remove_rigid_body",
     "strain_from_components",
     "tensor_from_basis",
@@ -321,6 +326,9 @@ class GaugeOperator:
     """Vertices whose gauge held more support points than the query kept (their gauge is the nearest ones)."""
     radius_mm: np.ndarray | None = None
     """(N,) float: each vertex's gauge radius, mm (NaN without a fit)."""
+    variance_factor: np.ndarray | None = None
+    """(N,) float >= 0: factor on the propagated strain variance for spatially correlated
+    displacement errors (:func:`correlation_factor`); None: errors taken as independent."""
 
 
 def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -679,9 +687,9 @@ def gauge_strain(op: GaugeOperator, u_nm: np.ndarray, sigma_nm: np.ndarray | Non
     u_nm : (N, 3) or (S, N, 3) ndarray
         Displacement, nm.
     sigma_nm : same shape as ``u_nm``, optional
-        Standard uncertainty of each displacement component, nm, taken as independent between
-        points and components (the phase filter correlates neighbouring vertices, so the
-        propagated sigma is a lower bound where the support is denser than the filter window).
+        Standard uncertainty of each displacement component, nm, propagated as independent
+        between points and components, then multiplied by ``op.variance_factor`` where set (the
+        phase filter correlates neighbouring vertices: :func:`correlation_factor`).
 
     Returns
     -------
@@ -701,6 +709,8 @@ def gauge_strain(op: GaugeOperator, u_nm: np.ndarray, sigma_nm: np.ndarray | Non
         sg = np.asarray(sigma_nm, dtype=np.float64)
         sg = sg[None] if single else sg
         cov = _strain_covariance(op, sg)
+        if op.variance_factor is not None:
+            cov *= op.variance_factor[:, None, None]
         out.update(_principal_sigma(out["E"], cov))
         out["E_cov"] = cov
         out["E_sigma"] = np.sqrt(np.maximum(np.stack([cov[..., 0, 0], cov[..., 1, 1], cov[..., 2, 2]], -1), 0.0))
@@ -789,6 +799,228 @@ def _ici_radii(points_mm, normals, u_nm, sigma_nm, radii, threshold, centre, opt
         alive &= ~(fin & ~ok) & ~(started & ~fin)
         started |= ok
     return chosen
+
+
+def correlation_factor(op: GaugeOperator, points_mm: np.ndarray, correlation_mm: float) -> np.ndarray:
+    """Factor on each gauge's propagated strain variance for spatially correlated displacement errors.
+
+    The phase filter averages the speckle noise over a window of pixels, so the displacement
+    errors of support points closer than a few filter windows on the surface are correlated;
+    the gauge's least squares, which weighs them as independent, then claims too small a
+    variance. With a Gaussian correlation ``rho(d) = exp(-d^2 / (2 l^2))`` of the errors the
+    variance of the derivative rows ``L_k`` is ``sum_jk L_kj L_kl rho_jl sigma^2`` instead of
+    ``sum_j L_kj^2 sigma^2``; their ratio (both rows together, sigma taken constant over the
+    gauge) is the factor returned. It is 1 where the support points are far apart against
+    ``l`` and grows as ``l^2`` times their density once they are closer; the derivative rows
+    change sign across the gauge, so a correlation length approaching the gauge radius makes it
+    fall again (correlated errors then look like a rigid shift, which has no gradient).
+
+    Parameters
+    ----------
+    op : GaugeOperator
+        Its columns index ``op.support`` into ``points_mm``.
+    points_mm : (N, 3) ndarray
+        Vertex positions, mm.
+    correlation_mm : float
+        ``l``, mm (:func:`residual_correlation_length`); 0 gives 1 everywhere.
+
+    Returns
+    -------
+    (rows,) ndarray
+        The factor (NaN where the vertex has no fit).
+    """
+    n = op.L1.shape[0]
+    out = np.full(n, np.nan)
+    if not correlation_mm > 0:
+        out[op.valid] = 1.0
+        return out
+    L1, L2 = op.L1.tocsr(), op.L2.tocsr()
+    xyz = np.ascontiguousarray(np.asarray(points_mm, dtype=np.float64)[op.support])
+    f = _correlated_quadratic(L1.indptr.astype(np.int64), L1.indices.astype(np.int64), L1.data.astype(np.float64),
+                              L2.data.astype(np.float64), xyz, 0.5 / float(correlation_mm) ** 2)
+    out[op.valid] = f[op.valid]
+    return out
+
+
+def _correlated_quadratic_py(indptr, cols, l1, l2, xyz, inv2l2):  # pragma: no cover - numba
+    """(rows,) ``sum_jk (L1j L1k + L2j L2k) rho_jk / sum_j (L1j^2 + L2j^2)`` per CSR row."""
+    n = len(indptr) - 1
+    out = np.ones(n)
+    for i in prange(n):
+        a, b = indptr[i], indptr[i + 1]
+        num = 0.0
+        den = 0.0
+        for p in range(a, b):
+            j = cols[p]
+            sq = l1[p] * l1[p] + l2[p] * l2[p]
+            den += sq
+            num += sq
+            for q in range(p + 1, b):
+                k = cols[q]
+                dx = xyz[j, 0] - xyz[k, 0]
+                dy = xyz[j, 1] - xyz[k, 1]
+                dz = xyz[j, 2] - xyz[k, 2]
+                t = (dx * dx + dy * dy + dz * dz) * inv2l2
+                if t < 18.0:  # rho < 1.5e-8 beyond
+                    num += 2.0 * math.exp(-t) * (l1[p] * l1[q] + l2[p] * l2[q])
+        if den > 0:
+            out[i] = max(num, 0.0) / den
+    return out
+
+
+try:
+    from numba import njit, prange
+
+    _correlated_quadratic = njit(cache=True, nogil=True, parallel=True)(_correlated_quadratic_py)
+except ImportError:  # pragma: no cover - numba is a dependency; kept importable without it
+    prange = range
+    _correlated_quadratic = _correlated_quadratic_py
+
+
+def residual_correlation_length(points_mm: np.ndarray, chi2: np.ndarray, *, max_lag_mm: float,
+                                n_centres: int = 4000, max_pairs: int = 200, seed: int = 0) -> float | None:
+    """Correlation length of the displacement errors, measured from the 4-tuples' residual field.
+
+    A vertex seen by four cameras has one redundant phase: its least-squares residual is phase
+    noise only (the displacement cancels), filtered as every phase is, so its spatial
+    correlation is that of the displacement errors. Only ``chi2 = r^2 / sigma^2`` is stored;
+    for Gaussian residuals ``corr(chi2_i, chi2_j) = rho_ij^2``. The correlation of ``chi2``
+    between vertex pairs is measured in distance bins, and ``l`` of ``rho = exp(-d^2 / 2 l^2)``
+    fitted to the bins where ``0.6 < rho < 0.95``: at larger lags the noise level's own
+    variation across the surface, not the filter, correlates ``chi2`` (on the ``--small`` cornea
+    rig ``chi2`` gives rho 0.59 at 0.4 mm where the true errors give 0.49, and the same as they
+    within 0.02 below 0.3 mm).
+
+    Parameters
+    ----------
+    points_mm : (N, 3) ndarray
+        Vertex positions, mm.
+    chi2 : (N,) or (S, N) ndarray
+        Normalised squared residual of the vertices with one redundant camera (NaN elsewhere),
+        of one or more states (pairs pooled over them).
+    max_lag_mm : float
+        Largest distance considered (the gauge radius: a longer correlation does not matter to
+        the gauge, :func:`correlation_factor`).
+    n_centres, max_pairs, seed : int, optional
+        Sampled vertices, neighbours per vertex, random seed.
+
+    Returns
+    -------
+    float or None
+        ``l``, mm; None when fewer than two bins fall in the fitted range.
+    """
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points_mm, dtype=np.float64)
+    c2 = np.atleast_2d(np.asarray(chi2, dtype=np.float64))
+    ok = np.isfinite(c2).all(axis=0)
+    if ok.any():
+        # a few outlying 4-tuples (grazing views, the stump's wall) would dominate a correlation
+        # of squares: clipped at the 99th percentile of each state, which leaves a Gaussian's
+        # rho^2 within a few per cent
+        c2 = np.minimum(c2, np.percentile(c2[:, ok], 99.0, axis=1)[:, None])
+    idx = np.flatnonzero(ok)
+    if len(idx) < 100:
+        return None
+    rng = np.random.default_rng(seed)
+    centres = rng.choice(idx, min(n_centres, len(idx)), replace=False)
+    tree = cKDTree(P[idx])
+    spacing = float(np.median(tree.query(P[centres], k=2)[0][:, 1]))
+    edges = np.geomspace(max(spacing, 1e-3 * max_lag_mm), max_lag_mm, 16)
+    a, b = [], []
+    for i, nb in zip(centres, tree.query_ball_point(P[centres], max_lag_mm)):
+        nb = idx[np.asarray(nb, dtype=np.int64)]
+        nb = nb[nb != i]
+        if len(nb) > max_pairs:
+            nb = rng.choice(nb, max_pairs, replace=False)
+        a.append(np.full(len(nb), i))
+        b.append(nb)
+    a, b = np.concatenate(a), np.concatenate(b)
+    d = np.linalg.norm(P[a] - P[b], axis=1)
+    lags, rhos = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (d >= lo) & (d < hi)
+        if m.sum() < 200:
+            continue
+        x, y = c2[:, a[m]].ravel(), c2[:, b[m]].ravel()
+        c = np.corrcoef(x, y)[0, 1]
+        if np.isfinite(c) and 0.6**2 < c < 0.95**2:
+            lags.append(float(np.sqrt(np.mean(d[m] ** 2))))
+            rhos.append(math.sqrt(c))
+    if len(lags) < 2:
+        return None
+    lags, rhos = np.asarray(lags), np.asarray(rhos)
+    # -2 ln rho = d^2 / l^2: least squares through the origin in d^2
+    y = -2.0 * np.log(rhos)
+    return float(math.sqrt(np.sum(lags**4) / np.sum(lags**2 * y)))
+
+
+def half_gauge_support(plan: GaugeSupport) -> GaugeSupport:
+    """The support of a single-radius plan for the gauge of radius ``r / sqrt 2`` (same points).
+
+    The check of :func:`smoothing_bias_variance` fits the same support points over the smaller
+    disc (about half as many), so one read of the support serves both fits.
+    """
+    if len(plan.levels) != 1:
+        raise ValueError("the half-gauge check needs one gauge radius")
+    return GaugeSupport(levels=plan.levels / math.sqrt(2.0), supports=plan.supports, spacings=plan.spacings,
+                        support=plan.support)
+
+
+def smoothing_bias_variance(E: np.ndarray, var: np.ndarray, E_half: np.ndarray, var_half: np.ndarray,
+                            *, z: float = 2.0) -> np.ndarray:
+    """Squared smoothing bias of a gauge's strain, estimated from the fit over half its area.
+
+    A gauge averages the strain over its disc; where the strain changes within it (the cornea's
+    limbal ring, 0.3 mm wide, under a 1 mm gauge), the fit is biased. For a smooth field the
+    bias grows as ``r^2``, so the fit over radius ``r / sqrt 2`` carries half of it and their
+    difference ``d = E - E_half`` estimates half the bias: ``b = 2 d``. ``d`` also holds noise
+    (variance ``var_half - var``: the larger gauge's estimate is nearly a smoothing of the
+    smaller's), so the bias is counted only where ``|d|`` exceeds ``z`` of its sigma (as in
+    Katkovnik's intersection of confidence intervals), and then as ``4 (d^2 - var_d)``.
+
+    Parameters
+    ----------
+    E, var : (..., 3) ndarray
+        Strain components and their (noise) variance over the gauge.
+    E_half, var_half : (..., 3) ndarray
+        The same over the half-area gauge, in the same basis.
+    z : float, optional
+        Threshold in sigmas of ``d``.
+
+    Returns
+    -------
+    (..., 3) ndarray
+        The bias variance to add to ``var`` (0 where not significant or not finite).
+    """
+    d = np.asarray(E, np.float64) - np.asarray(E_half, np.float64)
+    var_d = np.maximum(np.asarray(var_half, np.float64) - np.asarray(var, np.float64), 0.0)
+    with np.errstate(invalid="ignore"):
+        sig = (d * d > z * z * var_d) & np.isfinite(d)
+    return np.where(sig, 4.0 * np.maximum(d * d - var_d, 0.0), 0.0)
+
+
+def add_smoothing_bias(res: dict, res_half: dict, basis: np.ndarray, basis_half: np.ndarray, *,
+                       z: float = 2.0) -> dict:
+    """:func:`gauge_strain`'s result with the smoothing bias added to its uncertainty.
+
+    ``res_half`` is :func:`gauge_strain` over the half-area gauge (radius ``r / sqrt 2``, each
+    gauge in its own fitted tangent basis ``basis_half``); its strain is moved into ``basis``
+    and :func:`smoothing_bias_variance` is added to the diagonal of ``E_cov``; ``E_sigma``,
+    ``principal_sigma`` and ``direction_sigma_rad`` follow. The strain itself is unchanged
+    (the larger gauge's, whose noise is lower). Adds ``bias_sigma`` (..., 3).
+    """
+    E_half = tensor_to_basis(tensor_from_basis(res_half["E"], basis_half), basis)
+    var = np.stack([res["E_cov"][..., k, k] for k in range(3)], -1)
+    var_half = np.stack([res_half["E_cov"][..., k, k] for k in range(3)], -1)
+    b2 = smoothing_bias_variance(res["E"], var, E_half, var_half, z=z)
+    out = dict(res)
+    cov = res["E_cov"] + b2[..., :, None] * np.eye(3)
+    out["E_cov"] = cov
+    out["E_sigma"] = np.sqrt(np.maximum(np.stack([cov[..., k, k] for k in range(3)], -1), 0.0))
+    out.update(_principal_sigma(res["E"], cov))
+    out["bias_sigma"] = np.sqrt(b2)
+    return out
 
 
 def _strain_covariance(op: GaugeOperator, sigma_nm: np.ndarray) -> np.ndarray:

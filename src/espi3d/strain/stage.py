@@ -14,6 +14,12 @@ Stored: ``E``, ``E_sigma``, ``principal``, ``principal_sigma`` (rounded, shuffle
 equivalent strain and maximum shear are functions of ``E`` and ``basis`` that the results API
 derives on reading (:func:`espi3d.results.derive_strain`).
 
+The strain sigma is the displacement sigma propagated through the fit, with the variance
+multiplied by each gauge's factor for the errors' spatial correlation (the phase filter's
+footprint; its length measured from the last state's 4-tuple residuals, attribute
+``noise_correlation_mm``) and, with ``bias_check``, the smoothing bias added where the fit over
+half the gauge's area disagrees (:func:`espi3d.strain.core.add_smoothing_bias`).
+
 The default gauge radius is chosen by measurement on the virtual rig (error against the true
 strain against the gauge, docs/strain.md): the noise part of the error falls with the radius and
 the smoothing part grows, and 1.0 mm is the smallest radius that keeps the max principal strain
@@ -38,7 +44,8 @@ from ..errors import StageError
 from ..io import atomic_path
 from ..records import recorded
 from ..results import GZIP_LEVEL, STORED_STRAIN_FIELDS, create_compact, round_for_storage
-from .core import build_gauge_operator, gauge_strain, gauge_support, remove_rigid_body, select_gauge
+from .core import (add_smoothing_bias, build_gauge_operator, correlation_factor, gauge_strain, gauge_support,
+                   half_gauge_support, remove_rigid_body, residual_correlation_length, select_gauge)
 
 __all__ = ["StrainConfig", "run_strain", "strain_inputs", "strain_outputs", "STRAIN_UNITS"]
 
@@ -84,6 +91,20 @@ class StrainConfig:
     largest deformation (0: one gauge, ``gauge_mm``, everywhere)."""
     ici_threshold: float = 2.0
     """Adaptive gauge: half-width of the confidence intervals, in sigmas of the strain."""
+    noise_correlation_mm: float | None = None
+    """Correlation length of the displacement errors (Gaussian), mm, for the strain sigma
+    (:func:`~espi3d.strain.core.correlation_factor`): None measures it from the 4-tuples'
+    residual field of the last state (:func:`~espi3d.strain.core.residual_correlation_length`;
+    the phase filter's window on the surface); 0 takes the errors as independent, which makes
+    the sigma too small wherever support points are closer than the filter's footprint."""
+    bias_check: bool = True
+    """Add the gauge's smoothing bias to the strain sigma where the fit over half the gauge's
+    area (radius / sqrt 2, the same support points) differs from it by more than ``bias_z`` of
+    the difference's sigma (:func:`~espi3d.strain.core.smoothing_bias_variance`): the strain is
+    not changed, its sigma says where the gauge smooths a feature. One gauge radius only (the
+    adaptive gauge chooses its radii by the same comparison); costs a second fit."""
+    bias_z: float = 2.0
+    """Threshold of that comparison, in sigmas of the difference."""
     remove_rigid_body: bool = False
     """Remove each state's least-squares rigid-body motion before the fit (strain is invariant)."""
     chunk_mb: float = 256.0
@@ -105,8 +126,12 @@ class StrainConfig:
             raise ValueError(f"target_points must be >= min_points, got {self.target_points}")
         if not 0.0 <= self.min_gauge_mm <= self.gauge_mm:
             raise ValueError(f"min_gauge_mm must be in [0, gauge_mm], got {self.min_gauge_mm}")
+        if not self.bias_z > 0:
+            raise ValueError(f"bias_z must be > 0, got {self.bias_z}")
         if not self.ici_threshold > 0:
             raise ValueError(f"ici_threshold must be > 0, got {self.ici_threshold}")
+        if self.noise_correlation_mm is not None and not self.noise_correlation_mm >= 0:
+            raise ValueError(f"noise_correlation_mm must be >= 0 or None, got {self.noise_correlation_mm}")
         if self.block_vertices < 1:
             raise ValueError(f"block_vertices must be >= 1, got {self.block_vertices}")
 
@@ -221,11 +246,13 @@ def run_strain(
         report(0.05, "strain: gauge support")
         plan = gauge_support(pts, radius, support_mask=finite_all, centre_mask=finite_any,
                              target_points=config.target_points, workers=config.workers)
+        correlation = _noise_correlation(fin, pts, config, float(np.max(radius)))
         areas = fin["vertex_area_mm2"][...] if "vertex_area_mm2" in fin else None
         weights = None if areas is None else np.where(finite_all, areas, 0)
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
-                _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config, cs, report)
+                _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config, cs, report,
+                              correlation)
                 if adaptive:
                     out.attrs["gauge_selection_state"] = int(peak)
                 out.attrs["source"] = str(src)
@@ -250,6 +277,25 @@ def _open_displacement(src: Path, h5py):
         fin.close()
         raise StageError("displacement.h5 is incomplete (attribute complete != 1); rerun the displacement stage", src)
     return fin
+
+
+def _noise_correlation(fin, pts, config: StrainConfig, gauge_mm: float) -> float:
+    """The displacement errors' correlation length, mm: the configured one, or measured from the
+    last state's 4-tuple residuals (0, errors independent, where there are too few)."""
+    if config.noise_correlation_mm is not None:
+        return float(config.noise_correlation_mm)
+    if "residual_chi2" not in fin or "residual_dof" not in fin:
+        log.warning("strain: no residual_chi2 in displacement.h5; displacement errors taken as independent")
+        return 0.0
+    chi2 = fin["residual_chi2"][-1].astype(np.float64)
+    chi2[fin["residual_dof"][-1] != 1] = np.nan
+    length = residual_correlation_length(pts, chi2, max_lag_mm=gauge_mm)
+    if length is None:
+        log.warning("strain: too few 4-tuples to measure the noise correlation; displacement errors taken as "
+                    "independent (the strain sigma is then too small)")
+        return 0.0
+    log.info("strain: displacement errors correlated over %.3g mm (4-tuple residuals)", length)
+    return length
 
 
 def _measured_vertices(du, tsize, cs: int, *, peak_state: bool = False) -> tuple[np.ndarray, np.ndarray, int | None]:
@@ -322,7 +368,7 @@ def _support_states(du, dsg, support, pts, weights, config: StrainConfig, cs: in
 
 
 def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config: StrainConfig,
-                  cs: int, report) -> None:
+                  cs: int, report, correlation_mm: float = 0.0) -> None:
     """Every state's gauge strain into the open ``strain.h5``, by blocks of vertices.
 
     The gauge operator is built for one block of ``config.block_vertices`` rows at a time and
@@ -353,10 +399,19 @@ def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, 
     if n_s * len(support) * 48 <= config.chunk_mb * 1e6:
         cached = _support_states(du, dsg, support, pts, weights, config, cs, 0, n_s, rigid)
     opts = _operator_options(finite_all, finite_any, config)
+    # the smoothing-bias check: the same support fitted over half the gauge's area
+    half = half_gauge_support(plan) if config.bias_check and np.ndim(radius) == 0 else None
     n_valid = n_gauge_sum = truncated = 0
     for r0 in range(0, n_p, block):
         rows = slice(r0, min(r0 + block, n_p))
         op = build_gauge_operator(pts, normals, radius, rows=rows, plan=plan, **opts)
+        op = dataclasses.replace(op, variance_factor=correlation_factor(op, pts, correlation_mm))
+        local_half = None
+        if half is not None:
+            op_half = build_gauge_operator(pts, normals, float(radius) / math.sqrt(2.0), rows=rows, plan=half, **opts)
+            local_half = dataclasses.replace(op_half, support=cols,
+                                             variance_factor=correlation_factor(op_half, pts, correlation_mm))
+            del op_half
         basis_ds[rows] = op.basis.astype(np.float32)
         n_gauge_ds[rows] = op.n_gauge.astype(np.int32)
         radius_ds[rows] = op.radius_mm.astype(np.float32)
@@ -374,9 +429,12 @@ def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, 
                                                 rigid if r0 == 0 else None)
             for b in range(s1 - s0):
                 res = gauge_strain(local, u_sup[b], sg_sup[b])
+                if local_half is not None:
+                    res = add_smoothing_bias(res, gauge_strain(local_half, u_sup[b], sg_sup[b]), local.basis,
+                                             local_half.basis, z=config.bias_z)
                 for name, ds in dsets.items():
                     ds[s0 + b, rows] = round_for_storage(res[name], name)
-        del op, local
+        del op, local, local_half
         report(0.1 + 0.9 * rows.stop / n_p, f"strain: {rows.stop}/{n_p} vertices, {n_s} states")
     if truncated:
         log.info("%d gauges held more than the queried support points (their nearest ones were used)", truncated)
@@ -388,6 +446,8 @@ def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, 
         out.attrs["rigid_body_json"] = json.dumps(sorted(rigid, key=lambda r: r["state"]))
     out.attrs["units_json"] = json.dumps(STRAIN_UNITS)
     out.attrs["config_json"] = json.dumps(_result_config(config))
+    out.attrs["noise_correlation_mm"] = float(correlation_mm)
+    out.attrs["bias_checked"] = int(half is not None)
     out.attrs["support_spacing_mm"] = float(min(plan.spacings))
     out.attrs["n_support"] = int(len(support))
     out.attrs["derived_on_reading"] = json.dumps(["direction_max", "area_change", "equivalent", "max_shear"])
