@@ -34,11 +34,14 @@ tuned on one specimen:
   when the noise estimate is right). Its null value with the tolerated systematic residual is
   ``sqrt(1 + (tolerance / sigma_d)^2)``; the spread of a sample 0.9 quantile is
   ``0.884 / sqrt(n_eff)`` of it, ``n_eff`` the number of redundant vertices divided by the
-  measured number of vertices per noise correlation area. It catches residuals far above the
-  noise that are not smooth (phase maps of another experiment).
+  measured number of vertices per noise correlation area. It says whether ``noise_rad`` can be
+  trusted; the displacement stage flags it only where sigma rests on ``noise_rad``
+  (``noise_source="phase"``): by default the stage measures the noise on the residuals and
+  scales sigma by it, and the phase stage's estimate is off by 0.5-1.3x on correct runs.
 
-``alpha`` is the run's false-alarm probability divided by the number of tests (Bonferroni over
-states and the two tests), so a correct run raises no flag with probability ``>= 1 - 1e-3``.
+``alpha`` is the run's false-alarm probability divided by the number of tests that flag
+(Bonferroni over states and tests), so a correct run raises no flag with probability
+``>= 1 - 1e-3``.
 
 A wrong wavelength cannot be seen by either test, nor by anything in the phase data: it scales
 every ``d_k`` by the same factor ``c``, so ``u`` scales by ``c`` (``P (c d) = c u``), the residual by

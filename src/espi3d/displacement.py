@@ -830,8 +830,8 @@ def _residual_tests(s, u, z, sel, sigma_d_nm, verts, coh_grid, config: Displacem
     if checks.geometry is None:
         cell_of = coh_grid[0] if coh_grid is not None else cell_grid(verts, config.coherence_cell_mm)[0]
         checks.geometry = cons.check_geometry(verts, cell_of, radius_mm=config.coherence_cell_mm / 2)
-    # state 0 is the reference (no test); two tests per state share the run's false-alarm probability
-    alpha = cons.alpha_per_test(config.false_alarm_per_run, 2 * max(len(checks.ratios) - 1, 1))
+    # state 0 is the reference (no test); the tests that flag share the run's false-alarm probability
+    alpha = cons.alpha_per_test(config.false_alarm_per_run, _n_flagging_tests(config) * max(len(checks.ratios) - 1, 1))
     checks._alpha = alpha
     with np.errstate(invalid="ignore"):
         mean_u = float(np.nanmean(np.linalg.norm(u, axis=1))) if np.isfinite(u).any() else float("nan")
@@ -847,6 +847,17 @@ def _residual_tests(s, u, z, sel, sigma_d_nm, verts, coh_grid, config: Displacem
         checks.ratio_limit[s], checks.ratio_p[s] = r.limit, r.p_value
 
 
+def _n_flagging_tests(config: DisplacementConfig) -> int:
+    """Residual tests that raise flags per state: the ratio test only where sigma rests on noise_rad.
+
+    With ``noise_source="auto"`` the stage measures the noise on the 4-tuples and scales sigma by it
+    (``noise_scale``: 0.49-1.29 x ``noise_rad`` on the four default rigs), so a ratio off 1 says
+    the phase stage misjudged its noise, not that the results are wrong; the ratio and its limit
+    are reported, and faults are flagged by the coherent-residual test.
+    """
+    return 2 if config.noise_source == "phase" else 1
+
+
 def _list(a) -> list:
     return [None if not np.isfinite(x) else float(x) for x in np.asarray(a, dtype=np.float64)]
 
@@ -856,15 +867,17 @@ def consistency_flags(checks: StateChecks, mean_un: np.ndarray, iop_mmhg: np.nda
     """Flags of the residual and sign checks over all states, and the consistency summary.
 
     A residual test flags a state whose p-value is below the run's false-alarm probability over
-    the number of tests (:mod:`espi3d.consistency`); the summary has each state's statistic, limit
-    and p-value.
+    the number of tests (:mod:`espi3d.consistency`; the ratio test flags only with
+    ``noise_source="phase"``, see :func:`_n_flagging_tests`); the summary has each state's
+    statistic, limit and p-value.
     """
     flags = []
     n_s = len(checks.ratios)
     ratios, coherence = checks.ratios, checks.coherence
     alpha = checks.alpha
+    ratio_flags = _n_flagging_tests(config) == 2
     with np.errstate(invalid="ignore"):
-        bad = np.flatnonzero(checks.ratio_p < alpha)
+        bad = np.flatnonzero(checks.ratio_p < alpha) if ratio_flags else np.zeros(0, dtype=np.int64)
         incoherent = np.flatnonzero(checks.systematic_p < alpha)
     if len(bad):
         w = bad[np.argmax(ratios[bad] - checks.ratio_limit[bad])]
@@ -898,6 +911,7 @@ def consistency_flags(checks: StateChecks, mean_un: np.ndarray, iop_mmhg: np.nda
         "normal_pressure_corr": None if inflation is None else inflation[1],
         "false_alarm_per_run": float(config.false_alarm_per_run),
         "alpha_per_test": None if not np.isfinite(alpha) else float(alpha),
+        "residual_ratio_flags": ratio_flags,
         "residual_ratio": _list(ratios),
         "residual_ratio_limit": _list(checks.ratio_limit),
         "residual_ratio_p": _list(checks.ratio_p),
@@ -1056,6 +1070,12 @@ def _log_checks(checks: StateChecks, config: DisplacementConfig) -> None:
     if config.noise_source == "auto" and np.any(checks.noise_scale[1:] != 1.0):
         log.info("4-tuple residuals put the phase noise at %.2f-%.2f x the phase stage's noise_rad",
                  np.min(checks.noise_scale[1:]), np.max(checks.noise_scale[1:]))
+    margin = checks.systematic_nm - checks.systematic_limit_nm
+    if np.isfinite(margin).any():
+        w = int(np.nanargmax(margin))
+        log.info("coherent 4-tuple residual: at most %.2f nm RMS against a limit of %.2f nm (state %d; tolerance "
+                 "%.2f nm, false-alarm probability %g per run)", checks.systematic_nm[w], checks.systematic_limit_nm[w],
+                 w, checks.tolerance_nm[w], config.false_alarm_per_run)
 
 
 def _write_attrs(out, exp, names, mm: MeshMatching, flags, consistency, config, sources, shell_cov) -> None:

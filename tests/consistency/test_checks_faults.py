@@ -8,12 +8,12 @@ import pytest
 from matching_scene import write_stage_inputs
 
 from espi3d.camera import Camera, save_cameras
-from espi3d.displacement import run_displacement
+from espi3d.displacement import DisplacementConfig, run_displacement
 from espi3d.io import write_ply
 
 
-def _consistency(exp):
-    path = run_displacement(exp, exp.results_dir, overwrite=True)
+def _consistency(exp, config=DisplacementConfig()):
+    path = run_displacement(exp, exp.results_dir, config, overwrite=True)
     with h5py.File(path, "r") as f:
         return json.loads(f.attrs["consistency_json"]), int(f.attrs["consistency_ok"])
 
@@ -34,7 +34,8 @@ def test_correct_run_is_not_flagged_and_reports_limits(correct):
     n_s = len(cons["noise_scale"])
     for key in ("systematic_nm", "systematic_limit_nm", "systematic_p", "residual_ratio_limit", "residual_ratio_p"):
         assert len(cons[key]) == n_s and cons[key][0] is None  # state 0 is the reference: no test
-    assert cons["alpha_per_test"] == pytest.approx(1e-3 / (2 * (n_s - 1)))
+    # by default only the coherent-residual test flags: 1e-3 shared by the states after the reference
+    assert cons["alpha_per_test"] == pytest.approx(1e-3 / (n_s - 1)) and not cons["residual_ratio_flags"]
     lim = np.array(cons["systematic_limit_nm"][1:])
     assert np.all(lim >= np.array(cons["systematic_tolerance_nm"][1:]))  # the limit is the tolerance plus the spread
     # the noise of the scene (0.05 rad = 4.2 nm per camera) leaves a coherent part well below the 3 nm floor
@@ -66,6 +67,19 @@ def test_swap_is_flagged_when_the_noise_is_overstated(cap_scene, tmp_path):
     assert ok == 0 and "systematic" in _kinds(cons), cons["flags"]
 
 
+@pytest.mark.slow
+def test_underestimated_noise_is_flagged_only_where_sigma_rests_on_it(cap_scene, tmp_path):
+    # noise_rad 3x too small: with noise_source="phase" sigma would be 3x optimistic (flag); by
+    # default the stage measures the noise on the 4-tuples and scales sigma (no flag)
+    exp = write_stage_inputs(cap_scene, tmp_path, noise_factor=1 / 3)
+    cons, ok = _consistency(exp, DisplacementConfig(noise_source="phase"))
+    assert ok == 0 and "systematic" not in _kinds(cons) and cons["residual_ratio_flags"], cons["flags"]
+    assert min(cons["residual_ratio_p"][1:]) < cons["alpha_per_test"]
+    cons, ok = _consistency(exp)
+    assert ok == 1, cons["flags"]
+    assert max(cons["residual_ratio"][1:]) > 2.5  # still reported
+
+
 def test_camera_pose_off_by_half_a_degree_is_flagged(cap_scene, tmp_path):
     exp = write_stage_inputs(cap_scene, tmp_path)
     cams = list(cap_scene.cameras)
@@ -84,6 +98,7 @@ def test_wrong_phase_sign_is_flagged(cap_scene, tmp_path):
     assert ok == 0 and "sign" in _kinds(cons), cons["flags"]
 
 
+@pytest.mark.slow
 def test_wrong_wavelength_is_invisible_to_the_residuals(cap_scene, tmp_path, correct):
     # experiment.toml and the phase files agree on a wavelength 7 % off: d, u, the residual and the
     # noise sigma_d all scale by 1.07, so every normalised figure is that of the correct run
