@@ -187,5 +187,30 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
     if "face" in ply:
         fd = ply["face"].data
         key = "vertex_indices" if "vertex_indices" in fd.dtype.names else fd.dtype.names[0]
-        out["faces"] = np.stack([np.asarray(f, dtype=np.int64) for f in fd[key]]) if len(fd) else np.zeros((0, 3), np.int64)
+        col = fd[key]
+        if len(fd) and getattr(col, "ndim", 1) == 2:  # read as triangles (known_list_len): one (M, 3) array
+            out["faces"] = np.asarray(col, dtype=np.int64)
+        else:
+            out["faces"] = np.stack([np.asarray(f, dtype=np.int64) for f in col]) if len(fd) else np.zeros((0, 3), np.int64)
     return out
+
+
+def read_ply_vertex_property(path: str | Path, name: str) -> np.ndarray | None:
+    """One vertex property of a binary PLY (a copy), or None when the file has no such property.
+
+    The file is memory-mapped and only that column is copied, so the grey level of a
+    million-vertex mesh costs its own bytes, not a parse of the whole mesh.
+    """
+    from plyfile import PlyData
+
+    from .errors import Espi3dError
+
+    path = Path(path)
+    try:
+        ply = PlyData.read(str(path), mmap="r", known_list_len={"face": {"vertex_indices": 3}})
+        vert = ply["vertex"].data
+    except FileNotFoundError:
+        raise Espi3dError("file not found (expected a PLY mesh or cloud)", path) from None
+    except Exception as exc:  # plyfile raises several types on malformed files
+        raise Espi3dError(f"not a readable PLY file: {exc}", path) from None
+    return np.array(vert[name]) if name in vert.dtype.names else None

@@ -591,10 +591,9 @@ class Results:
         """(N,) uint8 grey level of the shape mesh's vertices, or None (no mesh.ply, or other vertices)."""
         if "mesh" not in self.paths:
             return None
-        from .io import read_ply
+        from .io import read_ply_vertex_property
 
-        mesh = read_ply(self.paths["mesh"])
-        g = mesh.get("grey")
+        g = read_ply_vertex_property(self.paths["mesh"], "red")  # write_ply stores grey as red = green = blue
         if g is None or len(g) != self.n_vertices:
             return None
         return np.asarray(g, dtype=np.uint8)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from espi3d.errors import Espi3dError
-from espi3d.io import atomic_path, atomic_write_text, read_ply, write_ply
+from espi3d.io import atomic_path, atomic_write_text, read_ply, read_ply_vertex_property, write_ply
 
 
 def test_atomic_path_keeps_old_file_on_failure(tmp_path):
@@ -32,6 +32,20 @@ def test_ply_mesh_roundtrip(tmp_path):
     np.testing.assert_allclose(d["normals"], n, atol=1e-6)  # stored as float32
     np.testing.assert_array_equal(d["grey"], g)
     np.testing.assert_array_equal(d["quality"], np.arange(50))
+    assert d["faces"].dtype == np.int64
+    # one column without parsing the mesh (the report's texture)
+    np.testing.assert_array_equal(read_ply_vertex_property(tmp_path / "m.ply", "red"), g)
+    np.testing.assert_array_equal(read_ply_vertex_property(tmp_path / "m.ply", "quality"), np.arange(50))
+    assert read_ply_vertex_property(tmp_path / "m.ply", "shell") is None
+
+
+def test_read_ply_polygons_and_ascii(tmp_path):
+    # an ASCII file: the face lists as written, whichever way plyfile hands them over
+    (tmp_path / "q.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 2\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n1 1 0\n"
+        "3 0 1 2\n3 1 3 2\n")
+    np.testing.assert_array_equal(read_ply(tmp_path / "q.ply")["faces"], [[0, 1, 2], [1, 3, 2]])
 
 
 def test_read_ply_errors(tmp_path):
@@ -40,3 +54,5 @@ def test_read_ply_errors(tmp_path):
     (tmp_path / "bad.ply").write_text("garbage")
     with pytest.raises(Espi3dError, match="not a readable PLY"):
         read_ply(tmp_path / "bad.ply")
+    with pytest.raises(Espi3dError, match="not a readable PLY"):
+        read_ply_vertex_property(tmp_path / "bad.ply", "red")
