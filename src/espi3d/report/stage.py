@@ -297,20 +297,21 @@ def run_report(experiment, results_dir=None, config: ReportConfig = ReportConfig
         camera = config.camera or r.camera_names[0]
         if camera not in r.camera_names:
             raise StageError(f"no camera {camera!r} (cameras: {', '.join(r.camera_names)})", r.paths["displacement"])
+        truth = exp.truth_dir
+        if evaluation is None and config.evaluate and truth is not None and (Path(truth) / "displacement.h5").is_file():
+            # before the page's data are read, so that its memory and the evaluation's do not add up
+            say(0.0, "evaluating against the truth")
+            from ..evaluate import evaluate
+
+            evaluation = evaluate(exp, results_dir)
+            # kept beside the page: espi3d demo prints these figures without evaluating again
+            atomic_write_text(out.parent / "evaluation.json", json.dumps(evaluation, indent=1, default=str))
         say(0.02, "regions")
         regions = report_regions(r, config)
         say(0.05, "reading the states")
         data = collect(r, regions, display_vertices=config.display_vertices, display_states=config.display_states,
                        keep_states=(state,),
                        progress=lambda f, m="": say(0.05 + 0.55 * f, m))
-        truth = exp.truth_dir
-        if evaluation is None and config.evaluate and truth is not None and (Path(truth) / "displacement.h5").is_file():
-            say(0.6, "evaluating against the truth")
-            from ..evaluate import evaluate
-
-            evaluation = evaluate(exp, results_dir)
-            # kept beside the page: espi3d demo prints these figures without evaluating again
-            atomic_write_text(out.parent / "evaluation.json", json.dumps(evaluation, indent=1, default=str))
         say(0.7, "figures")
         figs = make_figures(r, data, state=state, camera=camera, view=config.view_deg, truth_dir=truth)
         from ..figures import save_figure
