@@ -878,7 +878,7 @@ except ImportError:  # pragma: no cover - numba is a dependency; kept importable
 
 
 def residual_correlation_length(points_mm: np.ndarray, chi2: np.ndarray, *, max_lag_mm: float,
-                                n_centres: int = 4000, max_pairs: int = 200, seed: int = 0) -> float | None:
+                                n_centres: int = 4000, max_pairs: int = 48, seed: int = 0) -> float | None:
     """Correlation length of the displacement errors, measured from the 4-tuples' residual field.
 
     A vertex seen by four cameras has one redundant phase: its least-squares residual is phase
@@ -902,7 +902,7 @@ def residual_correlation_length(points_mm: np.ndarray, chi2: np.ndarray, *, max_
         Largest distance considered (the gauge radius: a longer correlation does not matter to
         the gauge, :func:`correlation_factor`).
     n_centres, max_pairs, seed : int, optional
-        Sampled vertices, neighbours per vertex, random seed.
+        Sampled vertices, nearest neighbours per vertex and scale, random seed.
 
     Returns
     -------
@@ -924,17 +924,26 @@ def residual_correlation_length(points_mm: np.ndarray, chi2: np.ndarray, *, max_
         return None
     rng = np.random.default_rng(seed)
     centres = rng.choice(idx, min(n_centres, len(idx)), replace=False)
-    tree = cKDTree(P[idx])
-    spacing = float(np.median(tree.query(P[centres], k=2)[0][:, 1]))
-    edges = np.geomspace(max(spacing, 1e-3 * max_lag_mm), max_lag_mm, 16)
+    spacing = max(float(np.median(cKDTree(P[idx]).query(P[centres], k=2)[0][:, 1])), 1e-3 * max_lag_mm)
+    edges = np.geomspace(spacing, max_lag_mm, 16)
+    # pairs at every scale without listing whole balls (a 1 mm ball of a full-size mesh holds
+    # ~8000 vertices): the nearest neighbours among the vertices thinned to one per voxel of
+    # 0, 4, 16, ... mesh spacings
     a, b = [], []
-    for i, nb in zip(centres, tree.query_ball_point(P[centres], max_lag_mm)):
-        nb = idx[np.asarray(nb, dtype=np.int64)]
-        nb = nb[nb != i]
-        if len(nb) > max_pairs:
-            nb = rng.choice(nb, max_pairs, replace=False)
-        a.append(np.full(len(nb), i))
-        b.append(nb)
+    voxel = 0.0
+    while True:
+        level = _subsample(P, idx, voxel)
+        k = int(min(max_pairs, len(level)))
+        dist, nb = cKDTree(P[level]).query(P[centres], k=k, distance_upper_bound=max_lag_mm)
+        dist, nb = dist.reshape(len(centres), k), nb.reshape(len(centres), k)
+        keep = np.isfinite(dist)
+        other = level[np.where(keep, nb, 0)]
+        keep &= other != centres[:, None]
+        a.append(np.broadcast_to(centres[:, None], keep.shape)[keep])
+        b.append(other[keep])
+        if voxel * 4.0 > max_lag_mm:
+            break
+        voxel = 4.0 * spacing if voxel == 0.0 else 4.0 * voxel
     a, b = np.concatenate(a), np.concatenate(b)
     d = np.linalg.norm(P[a] - P[b], axis=1)
     lags, rhos = [], []
