@@ -107,3 +107,19 @@ def test_bands_from_a_chosen_point(cap):
     regs = R.standard_regions(pts, faces, nrm, np.ones(len(pts), bool), band_edges_mm=(0.0, 2.0), band_origin_mm=origin)
     near = regs["band 0-2 mm"]
     assert near.any() and np.all(np.linalg.norm(pts[near] - origin, axis=1) < 2.0)
+
+
+def test_display_mesh_of_a_child_process_is_the_same(cap, caplog):
+    # a large mesh is simplified by a child process (fast-simplification never frees its arrays):
+    # the same call on the same arrays, so the same display mesh as in this process
+    from espi3d.figures import decimate
+
+    pts, faces, nrm, _ = cap
+    here = decimate(pts, faces, nrm, 1500)
+    with caplog.at_level("INFO", logger="espi3d.figures._common"):
+        child = decimate(pts, faces, nrm, 1500, in_process_faces=0)
+    assert "in this process" not in caplog.text  # the child did it (no fallback)
+    assert abs(len(here.points_mm) - 1500) < 300
+    np.testing.assert_array_equal(child.points_mm, here.points_mm)
+    np.testing.assert_array_equal(child.faces, here.faces)
+    np.testing.assert_array_equal(child.index, here.index)

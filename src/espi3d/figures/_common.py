@@ -16,7 +16,7 @@ from ..regions import plane_basis, shell_axis
 
 __all__ = [
     "COLUMN_IN", "PAGE_IN", "style", "new_figure", "signed_norm", "magnitude_norm", "view_basis",
-    "decimate", "DisplayMesh", "draw_surface", "projected_map", "map_axis", "shell_axis", "save_figure",
+    "decimate", "simplify", "DisplayMesh", "draw_surface", "projected_map", "map_axis", "shell_axis", "save_figure",
     "SIGNED_CMAP", "MAGNITUDE_CMAP",
 ]
 
@@ -108,10 +108,57 @@ class DisplayMesh:
         return np.asarray(values)[self.index]
 
 
-def decimate(points_mm, faces, normals, n_vertices: int = 30000) -> DisplayMesh:
+IN_PROCESS_FACES = 500_000
+"""Meshes with more faces are simplified in a child process (:func:`simplify`)."""
+
+_CHILD = """
+import sys
+import numpy as np
+import fast_simplification
+d = sys.argv[1]
+p, f = fast_simplification.simplify(np.load(d + "/p.npy"), np.load(d + "/f.npy"), target_count=int(sys.argv[2]))
+np.save(d + "/p_out.npy", p)
+np.save(d + "/f_out.npy", f)
+"""
+
+
+def simplify(points: np.ndarray, faces: np.ndarray, target_faces: int, *,
+             in_process_faces: int = IN_PROCESS_FACES) -> tuple[np.ndarray, np.ndarray]:
+    """``fast_simplification.simplify``: (K, 3) float32 points and (L, 3) faces of about ``target_faces``.
+
+    fast-simplification keeps its working arrays (about 300 bytes a face) in C++ globals that
+    are cleared but never freed, so a 2.5 M-face shell would hold some 0.75 GB in this process
+    until it exits. A mesh larger than ``in_process_faces`` is therefore simplified by a child
+    Python process (the same call on the same arrays, so the same result), which gives that
+    memory back; should the child fail (no temporary space, no interpreter), it is done here.
+    """
+    import fast_simplification
+
+    points = np.ascontiguousarray(points, np.float32)
+    faces = np.ascontiguousarray(faces, np.int64)
+    if len(faces) > in_process_faces:
+        import logging
+        import subprocess
+        import sys
+        import tempfile
+
+        try:
+            with tempfile.TemporaryDirectory(prefix="espi3d-decimate-") as d:
+                np.save(f"{d}/p.npy", points)
+                np.save(f"{d}/f.npy", faces)
+                subprocess.run([sys.executable, "-c", _CHILD, d, str(int(target_faces))], check=True,
+                               capture_output=True, timeout=3600)
+                return np.load(f"{d}/p_out.npy"), np.load(f"{d}/f_out.npy")
+        except (OSError, subprocess.SubprocessError) as exc:
+            logging.getLogger(__name__).info("display mesh simplified in this process (%s)", exc)
+    return fast_simplification.simplify(points, faces, target_count=int(target_faces))
+
+
+def decimate(points_mm, faces, normals, n_vertices: int = 30000, *,
+             in_process_faces: int = IN_PROCESS_FACES) -> DisplayMesh:
     """Simplify a mesh to about ``n_vertices`` for display (quadric decimation, fast-simplification).
 
-    Only for drawing: exported data are never decimated.
+    Only for drawing: exported data are never decimated. ``in_process_faces``: see :func:`simplify`.
     """
     from scipy.spatial import cKDTree
 
@@ -119,11 +166,8 @@ def decimate(points_mm, faces, normals, n_vertices: int = 30000) -> DisplayMesh:
     faces = np.asarray(faces)
     if len(points_mm) <= n_vertices:
         return DisplayMesh(points_mm, faces, np.asarray(normals, float), np.arange(len(points_mm)))
-    import fast_simplification
-
     # A closed-ish triangle mesh has about twice as many faces as vertices.
-    p, f = fast_simplification.simplify(points_mm.astype(np.float32), faces.astype(np.int64),
-                                        target_count=int(2 * n_vertices))
+    p, f = simplify(points_mm, faces, int(2 * n_vertices), in_process_faces=in_process_faces)
     p = p.astype(np.float64)
     used = np.unique(f)
     remap = np.full(len(p), -1)
