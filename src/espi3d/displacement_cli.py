@@ -26,9 +26,11 @@ def _print_summary(path: Path) -> None:
     scale = [x for x in cons.get("noise_scale", [])[1:] if x != 1.0]
     if scale:
         print(f"noise used for sigma: {min(scale):.3g}-{max(scale):.3g} x noise_rad (measured by the 4-tuples)")
-    if cons.get("residual_coherence_max") is not None:
-        print(f"residual spatial coherence: max {cons['residual_coherence_max']:.2f} "
-              "(about 0 for noise, near 1 for a systematic camera inconsistency)")
+    if cons.get("systematic_nm_max") is not None:
+        lim = [x for x in cons.get("systematic_limit_nm", []) if x is not None]
+        if lim:
+            print(f"coherent 4-tuple residual: max {cons['systematic_nm_max']:.2f} nm RMS (flagged beyond "
+                  f"{min(lim):.2f}-{max(lim):.2f} nm at false-alarm probability {cons['false_alarm_per_run']:g} per run)")
     for msg in cons.get("flags", []):
         print(f"WARNING: consistency check failed: {msg}")
 
