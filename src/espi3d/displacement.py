@@ -965,8 +965,12 @@ def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: Displace
 
 
 def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white, ds: dict, exp,
-                      config: DisplacementConfig, report, timings: dict | None = None) -> tuple[StateChecks, np.ndarray]:
-    """Sample, solve, calibrate and write every state, by chunks; returns the checks and mean u_n.
+                      config: DisplacementConfig, report,
+                      timings: dict | None = None) -> tuple[StateChecks, np.ndarray, np.ndarray]:
+    """Sample, solve, calibrate and write every state, by chunks.
+
+    Returns the checks, the mean u_n (S,) and ``measured`` (N,) bool: the vertices with a
+    displacement in at least one deformed state (all those with a tuple when there is none).
 
     ``timings``, when given, gets the seconds spent in ``read`` (phase maps), ``sample``, ``solve``,
     ``checks``, ``write`` (on the writing thread) and ``write_wait`` (waiting for it).
@@ -985,6 +989,7 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
     checks = StateChecks.empty(n_s)
     cache = OperatorCache(*match.matched.shape[::-1])
     mean_un = []
+    measured = np.zeros(len(verts), bool)
 
     def write(s0, s1, u, su, chi2, dof):
         t0 = time.perf_counter()
@@ -1024,6 +1029,7 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
                 calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
                                 config, checks, sigma_d_nm=np.abs(to_nm) * noise[:, s0 + b])
             del rn
+            measured |= np.isfinite(u[1 if s0 == 0 else 0:]).all(axis=2).any(axis=0)  # state 0 is the reference
             mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
                            if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
             clock.lap("checks")
@@ -1038,7 +1044,9 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
         if pending is not None:
             clock.add("write", pending.result())
             clock.lap("write_wait")
-    return checks, np.concatenate(mean_un)
+    if n_s < 2:
+        measured = np.asarray(match.tuple_size) >= 3
+    return checks, np.concatenate(mean_un), measured
 
 
 class _Clock:
@@ -1078,13 +1086,17 @@ def _log_checks(checks: StateChecks, config: DisplacementConfig) -> None:
                  w, checks.tolerance_nm[w], config.false_alarm_per_run)
 
 
-def _write_attrs(out, exp, names, mm: MeshMatching, flags, consistency, config, sources, shell_cov) -> None:
+def _write_attrs(out, exp, names, mm: MeshMatching, flags, consistency, config, sources, shell_cov, measured) -> None:
     out.attrs["wavelength_nm"] = float(exp.wavelength_nm)
     out.attrs["phase_sign"] = int(exp.phase_sign)
     out.attrs["camera_names"] = json.dumps(names)
     out.attrs["units_json"] = json.dumps({"points_mm": "mm", "u_nm": "nm", "sigma_nm": "nm", "time_s": "s",
                                           "iop_mmhg": "mmHg", "frame": "world (Z up)"})
-    out.attrs["coverage_json"] = json.dumps({"area": mm.coverage, "vertex": mm.coverage_vertex, "shell": shell_cov})
+    from .matching import coverage
+
+    ts = np.where(measured, mm.matching.tuple_size, 0)
+    out.attrs["coverage_json"] = json.dumps({"area": coverage(ts, mm.areas), "vertex": coverage(ts), "shell": shell_cov,
+                                             "with_tuple": {"area": mm.coverage, "vertex": mm.coverage_vertex}})
     out.attrs["consistency_json"] = json.dumps(consistency)
     out.attrs["consistency_ok"] = int(not flags)
     out.attrs["config_json"] = json.dumps(asdict(config))
@@ -1163,7 +1175,6 @@ def run_displacement(
     from .shape.segment import shell_coverage
 
     shell = _shell(exp, out_dir, mm, mesh_path)
-    shell_cov = shell_coverage(mm.matching.tuple_size, mm.areas, shell)
     cameras, names = mm.cameras, mm.matching.camera_names
     if names != list(exp.camera_names):
         raise StageError(f"matching.h5 is for cameras {names}, the experiment has {list(exp.camera_names)}", mpath)
@@ -1178,8 +1189,13 @@ def run_displacement(
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
                 ds = _create_outputs(out, mm, solver, exp, config, shell)
-                checks, mean_un = _solve_all_states(heads, mm, solver, (noise, scale), white, ds, exp, config, report,
-                                                    timings)
+                checks, mean_un, measured = _solve_all_states(heads, mm, solver, (noise, scale), white, ds, exp,
+                                                              config, report, timings)
+                # covered: a tuple and a displacement in some state (a tuple whose phase is invalid in
+                # every state is not a measurement); the figures with a tuple alone are kept beside
+                measured_ts = np.where(measured, mm.matching.tuple_size, 0)
+                shell_cov = {**shell_coverage(measured_ts, mm.areas, shell),
+                             "with_tuple": shell_coverage(mm.matching.tuple_size, mm.areas, shell)}
                 out["residual_ratio"] = checks.ratios.astype(np.float32)
                 out["residual_coherence"] = checks.coherence.astype(np.float32)
                 out["noise_scale"] = checks.noise_scale.astype(np.float32)
@@ -1192,16 +1208,16 @@ def run_displacement(
                 if flags and config.strict:
                     raise StageError("consistency check failed: " + "; ".join(flags), out_path)
                 _write_attrs(out, exp, names, mm, flags, {"ok": not flags, "flags": flags, **summary}, config,
-                             {"matching": str(mpath), "phase_dir": str(phase_dir)}, shell_cov)
+                             {"matching": str(mpath), "phase_dir": str(phase_dir)}, shell_cov, measured)
                 # seconds per part (benchmarks/bench_run.py); the file's closing is not in them
                 out.attrs["timings_json"] = json.dumps({**timings, "total": time.perf_counter() - t_start})
     finally:
         for _, f in heads:
             f.close()
     report(1.0, "displacement done")
-    log.info("displacement: %d vertices, %.1f%% of the shell with a tuple (%.1f%% 4-tuples; shell %.0f mm2 = %.1f%% "
-             "of the mesh; whole mesh %.1f%%)", len(mm.vertices), shell_cov["coverage_pct"], shell_cov["coverage_4_pct"],
-             shell_cov["shell_area_mm2"], shell_cov["shell_area_pct"], mm.coverage["coverage_pct"])
+    log.info("displacement: %d vertices, %.1f%% of the shell measured (%.1f%% 4-tuples; %.1f%% with a tuple; shell "
+             "%.0f mm2 = %.1f%% of the mesh)", len(mm.vertices), shell_cov["coverage_pct"], shell_cov["coverage_4_pct"],
+             shell_cov["with_tuple"]["coverage_pct"], shell_cov["shell_area_mm2"], shell_cov["shell_area_pct"])
     return out_path
 
 

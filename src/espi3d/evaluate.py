@@ -16,7 +16,8 @@ where a mesh happens to be denser (a truth mesh sampled finer at the pole made a
 * ``coverage_pct`` / ``coverage_4_pct`` / ``coverage_3_pct``: *area-weighted* share of the
   reconstructed specimen surface (the mesh's vertices within ``max_dist_mm`` of the truth
   surface *and* not beyond its edge, see below; vertex areas, a third of each adjacent triangle) whose vertices have a tuple of
-  >= 3 / >= 4 / exactly 3 cameras (``*_vertex_pct``: the same as vertex shares;
+  >= 3 / >= 4 / exactly 3 cameras and a displacement in at least one state (a tuple whose phase is
+  invalid in every state is no measurement) (``*_vertex_pct``: the same as vertex shares;
   ``coverage_all_pct``: over the whole mesh, plate included; ``off_truth_area_pct``: the mesh
   area farther than ``max_dist_mm`` from the specimen);
 * "beyond the edge": a mesh may continue past the specimen's rim onto the clamp or the plate,
@@ -406,10 +407,15 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         wv = np.asarray(areas, np.float64) if area_weighted else np.ones(n_p)
         pooled = _Pooled()
         states = [{"state": 0, "reference": True}]
+        measured = np.zeros(n_p, bool) if n_s > 1 else tsize >= 3
         for s in range(1, n_s):
-            states.append(_state_figures(s, f["u_nm"][s].astype(np.float64), f["sigma_nm"][s].astype(np.float64),
+            u = f["u_nm"][s].astype(np.float64)
+            measured |= np.isfinite(u).all(axis=1)
+            states.append(_state_figures(s, u, f["sigma_nm"][s].astype(np.float64),
                                          truth.state(s), truth.normals, near, wv, pooled))
             report(0.6 * s / n_s, f"evaluate: state {s + 1}/{n_s}")
+        # covered: a tuple and a displacement in some state, as the displacement stage counts it
+        tsize = np.where(measured, tsize, 0)
 
         cache: dict = {}
 

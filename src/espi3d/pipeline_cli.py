@@ -64,9 +64,10 @@ def shell_coverage_line(path: Path) -> str | None:
     except (OSError, KeyError, ValueError):
         return None
     a, sh = cov["area"], cov.get("shell")
+    what = "measured" if "with_tuple" in cov else "with a tuple"  # older files counted every tuple
     if not sh:
-        return f"coverage: {a['coverage_pct']:.1f}% of the surface with a tuple"
-    return (f"coverage: {sh['coverage_pct']:.1f}% of the shell with a tuple ({sh['coverage_4_pct']:.1f}% 4-tuples; "
+        return f"coverage: {a['coverage_pct']:.1f}% of the surface {what}"
+    return (f"coverage: {sh['coverage_pct']:.1f}% of the shell {what} ({sh['coverage_4_pct']:.1f}% 4-tuples; "
             f"the shell is {sh['shell_area_pct']:.1f}% of the mesh; whole mesh {a['coverage_pct']:.1f}%)")
 
 

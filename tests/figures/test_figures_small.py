@@ -114,7 +114,7 @@ def test_fig7b_coverage_shows_the_stage_percentages(drawn):
     r, data, _, _ = drawn
     m = data.mesh
     pct = F.coverage_percentages(r.tuple_size, r.vertex_area_mm2)
-    cov = r.attrs["coverage_json"]["area"]
+    cov = r.attrs["coverage_json"]["with_tuple"]["area"]  # Fig. 7b: the tuples, as the matching found them
     assert pct["coverage"] == pytest.approx(cov["coverage_pct"], abs=1e-6)
     assert pct["tuple_4"] == pytest.approx(cov["coverage_4_pct"], abs=1e-6)
     fig = F.coverage_model(m.points_mm, m.faces, m.normals, m.sample(r.tuple_size), percentages=pct)

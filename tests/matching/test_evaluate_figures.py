@@ -83,7 +83,9 @@ def test_figures_match_a_direct_computation(evaluated):
     m = ok[-1]
     ut_last = np.linalg.norm(sc.u_true(sc.verts)[-1], axis=1)
     assert s_last["mean_abs_true_nm"] == pytest.approx(np.average(ut_last[m], weights=area[m]), rel=1e-3)
-    assert ev["coverage_pct"] == pytest.approx(100 * area[tsize >= 3].sum() / area.sum())
+    measured = np.isfinite(u).all(axis=2).any(axis=0)  # covered: a tuple and a displacement in some state
+    assert ev["coverage_pct"] == pytest.approx(100 * area[(tsize >= 3) & measured].sum() / area.sum())
+    assert (tsize >= 3).sum() > ((tsize >= 3) & measured).sum()  # the scene has tuples whose phase is never valid
     assert ev["coverage_pct"] == pytest.approx(ev["coverage_3_pct"] + ev["coverage_4_pct"])
     okc = np.isfinite(err) & np.isfinite(sg)
     Wc = np.broadcast_to(area[None, :, None], err.shape)

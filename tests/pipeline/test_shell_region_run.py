@@ -28,8 +28,12 @@ def test_a_stated_region_is_what_run_covers_and_averages(tiny, tmp_path):
     # the truth mesh has no labels: the region is the statement alone
     np.testing.assert_array_equal(shell, radius <= 4.0)
     assert 0.05 < shell.mean() < 0.95
-    want = 100 * area[shell & (tsize >= 3)].sum() / area[shell].sum()
+    with h5py.File(exp / "results" / "displacement.h5") as f:
+        measured = np.isfinite(f["u_nm"][1:]).all(axis=2).any(axis=0)  # a displacement in some deformed state
+    want = 100 * area[shell & (tsize >= 3) & measured].sum() / area[shell].sum()
     assert abs(cov["shell"]["coverage_pct"] - want) < 1e-9
+    with_tuple = 100 * area[shell & (tsize >= 3)].sum() / area[shell].sum()
+    assert abs(cov["shell"]["with_tuple"]["coverage_pct"] - with_tuple) < 1e-9
     assert f"coverage: {cov['shell']['coverage_pct']:.1f}% of the shell" in r.stdout, r.stdout[-1500:]
 
     from espi3d.results import load_results

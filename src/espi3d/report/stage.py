@@ -172,8 +172,12 @@ def _sections(exp, results, evaluation) -> list:
     a = results.attrs
     cov = a.get("coverage_json")
     if isinstance(cov, dict):
-        rows = [(w, c.get("coverage_pct", np.nan), c.get("coverage_4_pct", np.nan), c.get("coverage_3_pct", np.nan))
-                for w, c in cov.items() if isinstance(c, dict)]
+        # measured (a tuple and a displacement in some state), and with a tuple alone
+        entries = [(w, c) for w, c in cov.items() if isinstance(c, dict) and "coverage_pct" in c]
+        entries += [(f"{w}, with a tuple", c) for w, c in (cov.get("with_tuple") or {}).items()
+                    if isinstance(c, dict) and "coverage_pct" in c]
+        rows = [(w, c["coverage_pct"], c.get("coverage_4_pct", np.nan), c.get("coverage_3_pct", np.nan))
+                for w, c in entries]
         out.append(("Coverage", table(rows, ("weighting", "3- or 4-tuple (%)", "4-tuple (%)", "3-tuple (%)"))))
     cons = a.get("consistency_json")
     if isinstance(cons, dict):
