@@ -278,3 +278,16 @@ def test_square_layout_of_identical_markers_names_the_nearest():
     coded = RigConfig.preset("sclera", small=True, marker_layout="square", marker_design="aruco")
     spec = build_specimen(coded)
     assert "nearest_first_camera" not in experiment_spec(coded, spec, make_cameras(coded, spec))["gcp"]
+
+
+def test_shape_validation_measures_the_tilted_stump(family):
+    """validate-shape's CAD distance knows the stump's cone and disk: the true surface is at distance ~0."""
+    import json
+
+    from espi3d.shape.validate import cad_distance
+
+    root, _ = family["six_cam_steep_stump"]
+    rig = json.loads((root / "truth" / "rig.json").read_text())
+    pts = read_ply(root / "truth" / "shape.ply")["vertices"]
+    d = cad_distance(pts, rig)
+    assert np.percentile(d, 99) < 0.01  # mm; the truth mesh samples the analytic surface

@@ -68,6 +68,13 @@ def _dist_primitive(kind: str, p: list[float], X: np.ndarray) -> np.ndarray:
     if kind == "rect":
         zr, hx, hy = p
         return np.sqrt(np.maximum(np.abs(x) - hx, 0) ** 2 + np.maximum(np.abs(y) - hy, 0) ** 2 + (z - zr) ** 2)
+    if kind in ("cone", "tdisk"):  # the rig family's tilted stump: the rig's own nearest-point code
+        from types import SimpleNamespace
+
+        from ..rig.specimens import Primitive
+        from ..rig.strain_truth import true_surface
+
+        return true_surface(SimpleNamespace(specimen_primitives=(Primitive(kind, tuple(p), 0, True),)), X)[2]
     raise ValueError(f"no distance for primitive kind {kind!r}")
 
 
