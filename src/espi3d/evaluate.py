@@ -37,6 +37,11 @@ where a mesh happens to be denser (a truth mesh sampled finer at the pole made a
   ``max(2 % of mean |u_true|, 3 nm)``;
 * ``sigma_coverage_pct``: share of error components (x, y, z) within the reported 1 sigma
   (68.3 % for an honest Gaussian sigma); ``sigma2_coverage_pct`` the same for 2 sigma (95.4 %).
+* ``hard_regions`` (espi3d's own rig only): for the rim (lowest mm of the shell, grazing views),
+  the stump and the rest (:func:`espi3d.rig.true_regions`), each region's ``area_mm2`` (of the
+  vertices on the specimen), ``coverage_pct``, ``rms_vector_nm``, ``sigma_coverage_pct`` and
+  ``sigma2_coverage_pct``, so that a figure that holds on most of the shell cannot hide a region
+  where it does not.
 
 Strain (:func:`evaluate_strain`, under ``"strain"`` when ``results/strain.h5`` exists), over the
 vertices of the specimen's surface (as above) that have a strain, area-weighted, against the
@@ -406,13 +411,17 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         area_weighted = areas is not None and bool(np.all(np.isfinite(areas))) and areas.sum() > 0
         wv = np.asarray(areas, np.float64) if area_weighted else np.ones(n_p)
         pooled = _Pooled()
+        regions = _hard_regions(exp, pts, near) if truth.load is not None else {}
         states = [{"state": 0, "reference": True}]
         measured = np.zeros(n_p, bool) if n_s > 1 else tsize >= 3
         for s in range(1, n_s):
             u = f["u_nm"][s].astype(np.float64)
             measured |= np.isfinite(u).all(axis=1)
-            states.append(_state_figures(s, u, f["sigma_nm"][s].astype(np.float64),
-                                         truth.state(s), truth.normals, near, wv, pooled))
+            sg = f["sigma_nm"][s].astype(np.float64)
+            ut = truth.state(s)
+            states.append(_state_figures(s, u, sg, ut, truth.normals, near, wv, pooled))
+            for name, mask in regions.items():
+                _region_sums(name, u, sg, ut, mask, wv, pooled)
             report(0.6 * s / n_s, f"evaluate: state {s + 1}/{n_s}")
         # covered: a tuple and a displacement in some state, as the displacement stage counts it
         tsize = np.where(measured, tsize, 0)
@@ -431,6 +440,8 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
 
     res = _summary(path, truth, states, pooled, median_sigma, tsize, areas, near, beyond, area_weighted, n_s,
                    consistency)
+    if regions:
+        res["hard_regions"] = _region_figures(regions, pooled, tsize, wv)
     region = _region(exp, results_dir, tsize)
     if region is not None:
         res["region"] = region
@@ -491,6 +502,40 @@ def _summary(path, truth, states, pooled, median_sigma, tsize, areas, near, beyo
         "consistency_flags": consistency.get("flags", []),
     }
     return res
+
+
+def _hard_regions(exp, points: np.ndarray, near: np.ndarray) -> dict:
+    """The rig's rim, stump and rest masks (:func:`espi3d.rig.true_regions`) over the vertices ``near``."""
+    from .rig import true_regions
+
+    reg = true_regions(own_rig_json(exp.truth_dir), points)
+    return {k: reg[k] & near for k in ("rim", "stump", "rest") if (reg[k] & near).any()}
+
+
+def _region_sums(name: str, u, sg, ut, mask, wv, pooled: _Pooled) -> None:
+    """One state's share of a region's pooled error and sigma sums (keys ``<name>:...``)."""
+    err = u - ut
+    m = np.isfinite(err).all(axis=1) & mask
+    pooled.add(f"{name}:vector", np.linalg.norm(err[m], axis=1), wv[m])
+    okc = m[:, None] & np.isfinite(sg)
+    wc = np.broadcast_to(wv[:, None], sg.shape)[okc]
+    pooled.add(f"{name}:within1", (np.abs(err) <= sg)[okc].astype(np.float64), wc)
+    pooled.add(f"{name}:within2", (np.abs(err) <= 2 * sg)[okc].astype(np.float64), wc)
+
+
+def _region_figures(regions: dict, pooled: _Pooled, tsize, wv) -> dict:
+    """Per region: its area, the share measured, the RMS vector error and the 1- and 2-sigma shares."""
+    out = {}
+    for name, mask in regions.items():
+        area = float(wv[mask].sum())
+        out[name] = {
+            "area_mm2": area,
+            "coverage_pct": float(100 * wv[mask & (tsize >= 3)].sum() / area) if area > 0 else float("nan"),
+            "rms_vector_nm": pooled.rms(f"{name}:vector") if f"{name}:vector" in pooled.w else float("nan"),
+            "sigma_coverage_pct": pooled.share(f"{name}:within1") if f"{name}:within1" in pooled.w else float("nan"),
+            "sigma2_coverage_pct": pooled.share(f"{name}:within2") if f"{name}:within2" in pooled.w else float("nan"),
+        }
+    return out
 
 
 def _state_figures(s: int, u, sg, ut, nrm, near, wv, pooled: _Pooled) -> dict:

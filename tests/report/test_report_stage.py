@@ -98,6 +98,18 @@ def _parser():
     return parser
 
 
+def test_evaluation_by_hard_region(small_report):
+    # the accuracy table's evaluation, written beside the page: the rig's rim, stump and rest apart
+    ev = json.loads((small_report.parent / "evaluation.json").read_text())
+    reg = ev["hard_regions"]
+    assert {"rest", "stump"} <= set(reg) <= {"rim", "stump", "rest"}
+    for r in reg.values():
+        assert r["area_mm2"] > 0 and 0 <= r["coverage_pct"] <= 100
+        assert 0 < r["sigma_coverage_pct"] <= r["sigma2_coverage_pct"] <= 100
+    # the stump's steep flanks are the hardest part of the small sclera (tens of nm against a few)
+    assert reg["stump"]["rms_vector_nm"] > 2 * reg["rest"]["rms_vector_nm"]
+
+
 def test_display_states_spread_over_a_long_test():
     from espi3d.report.payload import display_state_indices
 
