@@ -338,10 +338,31 @@ def _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progre
         return StageOutcome(spec.name, "kept", reason, outputs=outs)
     cb = (lambda f, m="": progress(spec.name, f, m)) if progress else None
     t0 = time.perf_counter()
-    runner(exp, results, getattr(config, spec.name), overwrite=redo, progress=cb, **files)
+    try:
+        runner(exp, results, getattr(config, spec.name), overwrite=redo, progress=cb, **files)
+    finally:
+        release_memory()
     if progress:
         progress(spec.name, 1.0, "done")
     return StageOutcome(spec.name, "ran", reason, time.perf_counter() - t0, outs)
+
+
+def release_memory() -> None:
+    """Give the memory a finished stage freed back to the system (glibc's ``malloc_trim``).
+
+    The stages run one after another in one process; the heap keeps what a stage freed (SfM's
+    and the dense stereo's gigabyte, in pieces too small to be unmapped), so without this every
+    later stage's peak sits on top of the largest earlier one. Nothing happens where the C
+    library is not glibc.
+    """
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def demo(out: str | Path, *, specimen: str = "sclera", small: bool = False, seed: int = 0,
