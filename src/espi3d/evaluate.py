@@ -56,7 +56,8 @@ surface, projected on each vertex's stored basis):
   (``sqrt(sigma1^2 + sigma2^2)``; elsewhere the direction is not defined by the data);
   ``*_3sigma``: the same where they differ by more than 3 sigma, with ``direction_p95_3sigma_deg``
   and ``direction_within_10deg_3sigma_pct``;
-* ``principal_sigma_coverage_pct``: share of principal-strain errors within the stored 1 sigma;
+* ``principal_sigma_coverage_pct`` / ``principal_sigma2_coverage_pct``: share of principal-strain
+  errors within the stored 1 / 2 sigma;
 * ``last_state`` repeats the figures of the last state with ``pass``: max-principal error at
   most 10 % of the RMS true max principal strain and RMS direction error (3 sigma) at most 10 deg;
   ``last_state_away_from_creases``: the same without the vertices within ``crease_band_mm`` (the
@@ -643,7 +644,7 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
     wv = np.where(np.isfinite(areas) & (areas > 0), areas, 0.0)
 
     # running weighted sums over the deformed states (the pooled arrays would be S x N)
-    acc = dict.fromkeys(("emax", "emin", "tmax", "w", "ang1", "w1", "ang3", "w3", "cov"), 0.0)
+    acc = dict.fromkeys(("emax", "emin", "tmax", "w", "ang1", "w1", "ang3", "w3", "cov", "cov2"), 0.0)
     states, away = [], {}
     with h5py.File(spath, "r") as f:
         basis = f["basis"][...].astype(np.float64)
@@ -663,7 +664,7 @@ def evaluate_strain(exp, results_dir: Path | None = None, *, max_dist_mm: float 
             if s == n_s - 1:
                 away = _strain_figures(s, arrays[0] & ~creased, *arrays[1:], t, wv)[0]
             states.append(row)
-            _accumulate(acc, arrays[0], m1, m3, arrays[1], arrays[5], arrays[6], t, wv)
+            _accumulate(acc, arrays[0], m1, m3, arrays[1], arrays[5], arrays[6], t, wv, arrays[2])
 
     overall = _strain_overall(acc)
     last = dict(states[-1]) if states else {}
@@ -734,19 +735,22 @@ def _strain_figures(s, m, err, ps, dsig, diff_t, ang, within, t, wv):
         "direction_area_3sigma_pct": float(100 * wv[m3].sum() / wv[m].sum()) if m.any() else float("nan"),
         "principal_sigma_coverage_pct": (float(100 * np.average(within[m].mean(axis=1), weights=wv[m]))
                                          if m.any() else float("nan")),
+        "principal_sigma2_coverage_pct": (float(100 * np.average((np.abs(err[m]) <= 2 * ps[m]).mean(axis=1),
+                                                                 weights=wv[m])) if m.any() else float("nan")),
     }
     row["max_err_pct_of_rms_true"] = (100 * row["rms_max_err_ue"] / row["rms_true_max_ue"]
                                       if row["rms_true_max_ue"] > 0 else float("nan"))
     return row, m1, m3
 
 
-def _accumulate(acc: dict, m, m1, m3, err, ang, within, t, wv) -> None:
+def _accumulate(acc: dict, m, m1, m3, err, ang, within, t, wv, ps) -> None:
     """Running weighted sums over the deformed states (the pooled arrays would be S x N)."""
     acc["w"] += wv[m].sum()
     acc["emax"] += np.sum(wv[m] * err[m, 0] ** 2)
     acc["emin"] += np.sum(wv[m] * err[m, 1] ** 2)
     acc["tmax"] += np.sum(wv[m] * t["principal"][m, 0] ** 2)
     acc["cov"] += np.sum(wv[m] * within[m].mean(axis=1))
+    acc["cov2"] += np.sum(wv[m] * (np.abs(err[m]) <= 2 * ps[m]).mean(axis=1))
     acc["w1"] += wv[m1].sum()
     acc["ang1"] += np.sum(wv[m1] * ang[m1] ** 2)
     acc["w3"] += wv[m3].sum()
@@ -765,6 +769,7 @@ def _strain_overall(acc: dict) -> dict:
         "rms_direction_err_deg": pooled("ang1", "w1"),
         "rms_direction_err_3sigma_deg": pooled("ang3", "w3"),
         "principal_sigma_coverage_pct": float(100 * acc["cov"] / acc["w"]) if acc["w"] > 0 else float("nan"),
+        "principal_sigma2_coverage_pct": float(100 * acc["cov2"] / acc["w"]) if acc["w"] > 0 else float("nan"),
     }
     overall["max_err_pct_of_rms_true"] = (100 * overall["rms_max_err_ue"] / overall["rms_true_max_ue"]
                                           if overall["rms_true_max_ue"] > 0 else float("nan"))

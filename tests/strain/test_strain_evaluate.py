@@ -62,6 +62,8 @@ def test_evaluate_strain_scores_the_stage(experiment):
     assert last["max_err_pct_of_rms_true"] < 10.0 and last["pass"]
     assert r["overall"]["rms_max_err_ue"] < 0.1 * r["overall"]["rms_true_max_ue"]
     assert r["crease_area_pct"] == 0.0  # a ball has no crease
+    for row in (last, r["overall"]):
+        assert 0 < row["principal_sigma_coverage_pct"] <= row["principal_sigma2_coverage_pct"] <= 100
 
 
 def test_evaluate_strain_sees_a_wrong_strain(experiment, tmp_path):
