@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 from distributed.diagnostics.plugin import WorkerPlugin
@@ -46,12 +47,17 @@ def copy_experiment(src, dst):
 
 
 class KillOnce(WorkerPlugin):
-    """SIGKILL the worker ``delay_s`` after a task whose key starts with ``prefix`` begins, the first time only."""
+    """SIGKILL the worker ``delay_s`` after a task whose key starts with ``prefix`` begins, the first time only.
+
+    With ``watch`` (a glob), the kill waits (up to 60 s) until a file matching it exists, e.g. the
+    task's temporary output, so that the task is surely killed in the middle of its work however
+    fast it has become.
+    """
 
     name = "kill-once"
 
-    def __init__(self, prefix: str, marker: Path, delay_s: float):
-        self.prefix, self.marker, self.delay_s = prefix, Path(marker), delay_s
+    def __init__(self, prefix: str, marker: Path, delay_s: float, watch: str | None = None):
+        self.prefix, self.marker, self.delay_s, self.watch = prefix, Path(marker), delay_s, watch
 
     def setup(self, worker):
         self.worker = worker
@@ -67,6 +73,12 @@ class KillOnce(WorkerPlugin):
         os.close(fd)
 
         def kill():
+            if self.watch:
+                import glob
+
+                t_end = time.monotonic() + 60.0
+                while not glob.glob(self.watch) and time.monotonic() < t_end:
+                    time.sleep(0.005)
             Path(f"{self.marker}.killed").write_text(f"{os.getpid()}\n")
             os.kill(os.getpid(), signal.SIGKILL)
 

@@ -28,8 +28,8 @@ def test_local_cluster_runs_an_experiment_to_the_single_process_results_and_resu
 def test_a_worker_killed_mid_task_is_retried_to_the_same_results(small_exp, reference, client, tmp_path):
     exp = copy_experiment(small_exp, tmp_path / "exp")
     marker = tmp_path / "kill-marker"
-    # matching takes seconds here; 0.5 s in, its worker dies with its temporary files and lock.
-    client.register_plugin(KillOnce("matching-", marker, 0.5))
+    # once matching's temporary output exists, its worker dies with its temporary files and lock
+    client.register_plugin(KillOnce("matching-", marker, 0.0, watch=str(exp / "results" / ".matching*")))
     try:
         run_on_dask(exp, None, truth_config(), stages=STAGES[:3], client=client)
     finally:
