@@ -52,10 +52,8 @@ def test_shell_precision_recall_on_the_rig(rig_cut):
 
 def test_inverted_or_empty_labels_fail_the_scores(rig_cut):
     name, region, truth, areas, _ = rig_cut
-    if name == "pyramid":
-        pytest.skip("no mount: the inverted region is empty")
-    inv = region_scores(~region.vertex, truth, areas)
-    assert inv["precision_pct"] < 98.0 and inv["recall_pct"] < 98.0
+    inv = region_scores(~region.vertex, truth, areas)  # the pyramid has no mount: its inversion is empty
+    assert not inv["precision_pct"] >= 98.0 and inv["recall_pct"] < 98.0
     empty = region_scores(np.zeros_like(region.vertex), truth, areas)
     assert empty["recall_pct"] == 0.0 and not empty["precision_pct"] >= 98.0
 
