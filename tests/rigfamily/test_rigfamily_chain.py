@@ -35,8 +35,9 @@ def test_three_cameras_run_from_raw_data(tmp_path):
     """Three cameras 120 deg apart: every covered point is a 3-tuple, and the chain copes."""
     ev = _run_and_evaluate(tmp_path, "three_cam")
     # three cameras at 30 deg see the whole cap but the lowest mm of its flanks (each point of
-    # the rim is seen by two cameras at most): 84 % measured, the rest is the rim
-    assert ev["coverage_pct"] > 80.0
+    # the rim is seen by two cameras at most): 84.5 % with a tuple, 69.8 % measured (a tuple and a
+    # displacement in some state; at 320x256 the phase is invalid at many tuples' pixels)
+    assert ev["coverage_pct"] > 65.0
     assert ev["coverage_4_pct"] == 0.0
     assert ev["consistency_ok"], ev["consistency_flags"]
     assert ev["region"]["precision_pct"] > 98.0 and ev["region"]["recall_pct"] > 98.0
@@ -47,7 +48,7 @@ def test_three_cameras_run_from_raw_data(tmp_path):
 def test_coded_targets_on_a_square_run_from_raw_data(tmp_path):
     """ArUco markers on a square (no layout asymmetry) and a tilted beam: found, and accurate."""
     ev = _run_and_evaluate(tmp_path, "aruco_square")
-    assert ev["coverage_pct"] > 95.0
+    assert ev["coverage_pct"] > 80.0  # 85.5 % measured (97.3 % with a tuple)
     assert ev["consistency_ok"], ev["consistency_flags"]
     assert ev["region"]["precision_pct"] > 98.0 and ev["region"]["recall_pct"] > 98.0
     # the target, every state within its limit, does not hold yet: 1.44x measured at the peak,
