@@ -599,6 +599,12 @@ def _redundant_rows(residuals, dof):  # pragma: no cover - numba
 # --- stage ------------------------------------------------------------------------------------
 
 
+#: Deflate encoder of the (S, N) datasets (:func:`espi3d.h5chunks.available_codec`): ISA-L where
+#: installed (a sixth of zlib's CPU time for 1 % more bytes), else zlib; None: HDF5's own filters on
+#: the writing thread (the way before direct chunk writing). The values read back are the same.
+_CODEC: str | None = "auto"
+
+
 def _chunks(n_states: int, n_points: int, chunk_bytes: int) -> tuple[int, int]:
     # Reading one state costs n_points * cs values, one point's history n_states * cn: balance
     # them (cs / cn = S / N) at the chunk size asked for.
@@ -973,7 +979,7 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
     displacement in at least one deformed state (all those with a tuple when there is none).
 
     ``timings``, when given, gets the seconds spent in ``read`` (phase maps), ``sample``, ``solve``,
-    ``checks``, ``write`` (on the writing thread) and ``write_wait`` (waiting for it).
+    ``checks`` and ``write`` (on the second thread) and ``wait`` (waiting for it).
     """
     clock = _Clock(timings)
     verts, normals, match = mm.vertices, mm.normals, mm.matching
@@ -991,27 +997,45 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
     mean_un = []
     measured = np.zeros(len(verts), bool)
 
-    def write(s0, s1, u, su, chi2, dof):
+    def finish(s0, s1, u, su, chi2, dof, rn):
+        """Checks of a solved block (in place on u, su, chi2), then its writing; (measured, mean u_n, seconds)."""
         t0 = time.perf_counter()
-        ds["u"][s0:s1] = ds["round"](u, "u_nm")
-        ds["sigma"][s0:s1] = ds["round"](su, "sigma_nm")
-        ds["chi2"][s0:s1] = ds["round"](chi2, "residual_chi2")
-        ds["dof"][s0:s1] = dof.astype(np.int8)
-        return time.perf_counter() - t0
+        for b in range(s1 - s0):
+            calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
+                            config, checks, sigma_d_nm=np.abs(to_nm) * noise[:, s0 + b])
+        meas = np.isfinite(u[1 if s0 == 0 else 0:]).all(axis=2).any(axis=0)  # state 0 is the reference
+        mun = (np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
+               if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
+        t1 = time.perf_counter()
+        _write_block(ds, chunks, s0, u, su, chi2, dof)
+        return meas, mun, t1 - t0, time.perf_counter() - t1
 
-    # A chunk is written on a second thread while the next one is sampled and solved (HDF5's
-    # compression runs without the GIL); the phase maps are read while no write is in flight (one
-    # HDF5 call at a time). Every chunk's numbers are computed as on one thread.
+    def collect(result):
+        nonlocal measured
+        meas, mun, t_checks, t_write = result
+        measured |= meas
+        mean_un.append(mun)
+        clock.add("checks", t_checks)
+        clock.add("write", t_write)
+
+    # A block of states is checked and written on a second thread while the next one is sampled and
+    # solved; its chunks are rounded, shuffled and deflated on two more (:mod:`espi3d.h5chunks`: the
+    # encoders release the GIL) and stored as they are. A state's checks depend on no other state
+    # (the check geometry is made at the first and reused), so every number is the one thread's.
+    # Two sets of solver outputs: one being checked and written, one being computed.
     from concurrent.futures import ThreadPoolExecutor
+
+    from .h5chunks import ChunkWriter
 
     starts = list(range(0, n_s, cs))
     pending = None
-    # two sets of output arrays: one being written, one being computed (see solve_states' out)
     n_k, n_v = match.matched.shape
     bufs = [SolveBuffers(min(cs, n_s), n_k, n_v) for _ in range(2 if len(starts) > 1 else 1)]
     d_buf = np.empty((min(cs, n_s), n_k, n_v))
     sig_buf = np.empty((min(cs, n_s), n_k, n_v))
-    with ThreadPoolExecutor(1, thread_name_prefix="displacement-write") as writer:
+    with ThreadPoolExecutor(1, thread_name_prefix="displacement-finish") as second, \
+            ChunkWriter(threads=2, codec=_CODEC or "zlib") as encoders:
+        chunks = encoders if _CODEC else None
         clock.start()
         maps = read_phase_maps(heads, 0, min(cs, n_s))
         clock.lap("read")
@@ -1021,32 +1045,55 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
             del maps
             clock.lap("sample")
             sig = np.multiply(np.abs(to_nm) * noise[:, s0:s1].T[:, :, None], scale[None], out=sig_buf[:s1 - s0])
-            u, su, chi2, dof, rn = solve_states(solver, d, sig, white_factor=white, return_residuals=True, cache=cache,
-                                                out=bufs[i % len(bufs)])
+            block = solve_states(solver, d, sig, white_factor=white, return_residuals=True, cache=cache,
+                                 out=bufs[i % len(bufs)])
             del d, sig
             clock.lap("solve")
-            for b in range(s1 - s0):
-                calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
-                                config, checks, sigma_d_nm=np.abs(to_nm) * noise[:, s0 + b])
-            del rn
-            measured |= np.isfinite(u[1 if s0 == 0 else 0:]).all(axis=2).any(axis=0)  # state 0 is the reference
-            mean_un.append(np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
-                           if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
-            clock.lap("checks")
             if pending is not None:
-                clock.add("write", pending.result())
-                clock.lap("write_wait")
+                collect(pending.result())
+                clock.lap("wait")
+            if _concurrent_numba():
+                pending = second.submit(finish, s0, s1, *block)
+            else:
+                collect(finish(s0, s1, *block))
+                clock.lap("wait")
+            del block
             if i + 1 < len(starts):
                 maps = read_phase_maps(heads, s1, min(s1 + cs, n_s))
                 clock.lap("read")
-            pending = writer.submit(write, s0, s1, u, su, chi2, dof)
             report(0.05 + 0.9 * s1 / n_s, f"displacement: state {s1}/{n_s}")
         if pending is not None:
-            clock.add("write", pending.result())
-            clock.lap("write_wait")
+            collect(pending.result())
+            clock.lap("wait")
     if n_s < 2:
         measured = np.asarray(match.tuple_size) >= 3
     return checks, np.concatenate(mean_un), measured
+
+
+def _concurrent_numba() -> bool:
+    """Whether two threads may run Numba's parallel kernels at once (not with its workqueue layer)."""
+    import numba
+
+    try:
+        return numba.threading_layer() != "workqueue"
+    except ValueError:  # no parallel kernel has run yet
+        return False
+
+
+def _write_block(ds: dict, chunks, s0: int, u, su, chi2, dof) -> None:
+    """States ``s0 .. s0 + len(u)`` of u_nm, sigma_nm, residual_chi2, residual_dof, rounded for storage.
+
+    ``chunks``: an :class:`espi3d.h5chunks.ChunkWriter` (chunks compressed on its threads), or
+    None for HDF5's own filters on this thread; the stored values are the same.
+    """
+    rnd = ds["round"]
+    parts = ((ds["u"], u, lambda a: rnd(a, "u_nm")), (ds["sigma"], su, lambda a: rnd(a, "sigma_nm")),
+             (ds["chi2"], chi2, lambda a: rnd(a, "residual_chi2")), (ds["dof"], dof, lambda a: a.astype(np.int8)))
+    for d, values, convert in parts:
+        if chunks is None:
+            d[s0:s0 + len(values)] = convert(values)
+        else:
+            chunks.write(d, s0, values, convert)
 
 
 class _Clock:
