@@ -482,9 +482,9 @@ def shape_source(exp, shape_from: str = "results") -> dict[str, Path]:
 
 
 def matching_inputs(exp, results_dir: Path, *, cameras_json=None, mesh_ply=None, phase_dir=None) -> list[Path]:
-    """experiment.toml, the cameras, the mesh and the phase files (their modulation maps)."""
+    """experiment.toml (less [shell]), the cameras, the mesh and the phase files (their modulation maps)."""
     cams, mesh, phase = shape_files(results_dir, cameras_json, mesh_ply, phase_dir)
-    return [exp.root / "experiment.toml", cams, mesh] + [phase / f"{c}.h5" for c in exp.camera_names]
+    return [exp.toml_before_region(), cams, mesh] + [phase / f"{c}.h5" for c in exp.camera_names]
 
 
 def matching_outputs(exp, results_dir: Path, **_files) -> list[Path]:

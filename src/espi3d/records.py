@@ -10,6 +10,11 @@ writing ``results/.stages/<stage>.json`` (atomically, after its outputs):
 * ``outputs``: each output file's identity at the time it was written, so that a truncated or
   replaced output makes the stage stale instead of being trusted.
 
+An input may also be a :class:`TomlView`: ``experiment.toml`` as a stage reads it, without the
+sections it does not use, so that stating the specimen region (``[shell]``, read only from the
+displacement stage on) does not make the phase, the shape and the matching stale. An older record
+of the whole file still counts as current while the file's bytes are unchanged.
+
 A file's identity is its size and a BLAKE2 digest: of the whole file up to 64 MiB, and of 16
 evenly spread 256 KiB blocks plus the size above that (checking a 1.3 GB frame stack then reads 4
 MiB, not the whole file; any truncation or rewrite of a stack changes its size or its sampled
@@ -26,6 +31,7 @@ import hashlib
 import json
 import os
 import time
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -33,15 +39,50 @@ from typing import Any, Iterable, Mapping
 from . import __version__
 from .io import atomic_write_text
 
-__all__ = ["recorded", "describe_changes", "file_identity", "identities", "record_path", "write_record", "read_record", "check", "Check"]
+__all__ = ["TomlView", "recorded", "describe_changes", "file_identity", "identities", "record_path", "write_record", "read_record", "check", "Check"]
 
 _WHOLE_MAX = 64 << 20
 _BLOCKS = 16
 _BLOCK = 256 << 10
 
 
+class TomlView(os.PathLike):
+    """A TOML file as a stage reads it: every table but ``without``.
+
+    Parameters
+    ----------
+    path : Path
+        The file (``experiment.toml``).
+    without : tuple of str
+        Top-level tables the stage never reads (their edits leave it current).
+    """
+
+    def __init__(self, path, without: tuple[str, ...]):
+        self.path = Path(path)
+        self.without = tuple(without)
+
+    def __fspath__(self) -> str:
+        return os.fspath(self.path)
+
+    def __repr__(self) -> str:
+        return f"TomlView({str(self.path)!r}, without={self.without!r})"
+
+    def identity(self) -> list:
+        """``["toml", digest]`` of the parsed tables other than ``without`` (the file's own identity
+        when it does not parse: the experiment loader reports that)."""
+        try:
+            data = tomllib.loads(self.path.read_text())
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            return file_identity(self.path)
+        kept = {k: v for k, v in data.items() if k not in self.without}
+        text = json.dumps(kept, sort_keys=True, default=str, separators=(",", ":"))
+        return ["toml", hashlib.blake2b(text.encode(), digest_size=16).hexdigest()]
+
+
 def file_identity(path: Path) -> list:
     """``[size, digest]`` of a file (see the module docstring for the sampling of large files)."""
+    if isinstance(path, TomlView):
+        return path.identity()
     size = path.stat().st_size
     h = hashlib.blake2b(digest_size=16)
     with open(path, "rb") as f:
@@ -58,6 +99,10 @@ def file_identity(path: Path) -> list:
 def _files(paths: Iterable[Path]) -> list[Path]:
     out = []
     for p in paths:
+        if isinstance(p, TomlView):
+            if p.path.is_file():
+                out.append(p)
+            continue
         p = Path(p)
         if p.is_dir():
             out.extend(sorted(q for q in p.rglob("*") if q.is_file() and not q.name.startswith(".")))
@@ -67,7 +112,7 @@ def _files(paths: Iterable[Path]) -> list[Path]:
 
 
 def _key(path: Path, roots: Mapping[str, Path]) -> str:
-    path = path.resolve()
+    path = Path(os.fspath(path)).resolve()
     for label, root in roots.items():
         try:
             return f"{label}/{path.relative_to(Path(root).resolve()).as_posix()}"
@@ -175,9 +220,12 @@ def check(results_dir: Path, stage: str, config: Mapping[str, Any], *, inputs: I
         return Check(False, f"output {missing[0]} is missing", record=rec)
     if rec.get("outputs") != identities(outputs, roots):
         return Check(False, "an output was changed or truncated since it was written", record=rec)
+    inputs = list(inputs)
     now = identities(inputs, roots)
     before = rec.get("inputs", {})
-    changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+    raw = {_key(p, roots): p.path for p in inputs if isinstance(p, TomlView)}
+    changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k)
+                     and not (k in raw and before.get(k) == file_identity(raw[k])))
     changes = tuple(_diff(rec.get("config", {}), dict(config)))
     if changed:
         return Check(False, f"input changed: {changed[0]}" + (f" (+{len(changed) - 1} more)" if len(changed) > 1 else ""),

@@ -48,3 +48,12 @@ def test_a_stated_region_is_what_run_covers_and_averages(tiny, tmp_path):
         assert every["covered_area_mm2"][-1] > m["covered_area_mm2"][-1]
     xdmf = (exp / "results" / "exports" / "paraview" / "displacement.xdmf").read_text()
     assert 'Name="shell"' in xdmf
+
+    # Correcting the statement redoes what reads the region, not the phase or the matching before it.
+    toml.write_text(toml.read_text().replace("max_radius_mm = 4.0", "max_radius_mm = 3.0"))
+    r = espi3d("run", exp, "--shape-from", "truth", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    action = {s["stage"]: s["action"] for s in json.loads(r.stdout)["stages"]}
+    assert action["phase"] != "ran" and action["matching"] != "ran" and action["displacement"] == "ran", action
+    with h5py.File(exp / "results" / "displacement.h5") as f:
+        np.testing.assert_array_equal(f["shell"][:] > 0, radius <= 3.0)

@@ -61,3 +61,29 @@ def test_large_files_are_identified_by_sampled_blocks(tmp_path):
     with open(big, "r+b") as f:  # rewrite the start (an HDF5 header, say)
         f.write(b"\x01" * 16)
     assert records.file_identity(big) != before
+
+
+def test_a_toml_view_ignores_the_tables_the_stage_does_not_read(tmp_path):
+    root = tmp_path / "exp"
+    results = root / "results"
+    results.mkdir(parents=True)
+    toml, out = root / "experiment.toml", results / "out.txt"
+    toml.write_text('format_version = 1\n[espi]\nwavelength_nm = 532.0\n')
+    out.write_text("result")
+
+    def check(view):
+        return records.check(results, "x", {}, inputs=[view], outputs=[out], experiment_root=root)
+
+    view = records.TomlView(toml, without=("shell",))
+    # a record of the whole file's bytes (written before views existed) is current while they are unchanged
+    records.write_record(results, "x", {}, inputs=[toml], outputs=[out], experiment_root=root)
+    assert check(view)
+    records.write_record(results, "x", {}, inputs=[view], outputs=[out], experiment_root=root)
+    toml.write_text(toml.read_text() + "\n[shell]\nmax_radius_mm = 4.0\n")
+    assert check(view)  # stating the region leaves the stage current...
+    assert not records.check(results, "x", {}, inputs=[toml], outputs=[out], experiment_root=root)  # ...the whole file does not
+    toml.write_text(toml.read_text().replace("4.0", "3.5"))
+    assert check(view)  # correcting it too
+    toml.write_text(toml.read_text().replace("532.0", "633.0"))
+    changed = check(view)
+    assert not changed and changed.inputs_changed and "experiment/experiment.toml" in changed.reason

@@ -898,8 +898,8 @@ def _camera_job(args):
 
 
 def phase_inputs(exp, results_dir: Path) -> list[Path]:
-    """The raw data the phase stage reads: experiment.toml, pressure.csv and every camera's frames."""
-    paths = [exp.root / "experiment.toml", exp.root / "pressure.csv"]
+    """The raw data the phase stage reads: experiment.toml (less [shell]), pressure.csv and every camera's frames."""
+    paths = [exp.toml_before_region(), exp.root / "pressure.csv"]
     for c in exp.camera_names:
         paths += exp.espi_files(c)
     return paths

@@ -266,8 +266,8 @@ def _closed_ring(angles: np.ndarray | None) -> bool:
 
 
 def shape_inputs(exp: Experiment, results_dir: Path) -> list[Path]:
-    """The raw data the shape stage reads: experiment.toml and every multi-view image."""
-    return [exp.root / "experiment.toml"] + [p for c in exp.camera_names for p in exp.multiview_images(c)]
+    """The raw data the shape stage reads: experiment.toml (less [shell]) and every multi-view image."""
+    return [exp.toml_before_region()] + [p for c in exp.camera_names for p in exp.multiview_images(c)]
 
 
 def shape_outputs(exp: Experiment, results_dir: Path) -> list[Path]:
