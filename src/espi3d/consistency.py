@@ -176,12 +176,47 @@ def signed_residual_nm(residuals_nm: np.ndarray, sel: np.ndarray) -> np.ndarray:
     z = np.full(len(residuals_nm), np.nan)
     if not sel.any():
         return z
-    r = residuals_nm[sel]
-    norm = np.linalg.norm(r, axis=1, keepdims=True)
-    rh = r / np.where(norm > 0, norm, 1.0)
+    # r = residuals_nm[sel] and rh = r / |r| (1 for a zero row) in one pass, as NumPy computes them
+    r, rh = _gather_unit_rows(np.asarray(residuals_nm, dtype=np.float64), np.flatnonzero(sel))
     _, v = np.linalg.eigh(rh.T @ rh)
     z[sel] = r @ v[:, -1]
     return z
+
+
+@njit(cache=True, nogil=True)
+def row_norms(a):  # pragma: no cover - numba
+    """(N,) Euclidean norms of the rows of a (N, K) array: ``np.linalg.norm(a, axis=1)``, bit for bit.
+
+    NumPy's reduction adds the squares in column order, ``((a0^2 + a1^2) + a2^2) + ...``; so does
+    this loop, in one pass over the rows (tests/matching/test_fast_checks.py).
+    """
+    n, k = a.shape
+    out = np.empty(n)
+    for i in range(n):
+        acc = a[i, 0] * a[i, 0]
+        for j in range(1, k):
+            acc += a[i, j] * a[i, j]
+        out[i] = np.sqrt(acc)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _gather_unit_rows(a, idx):  # pragma: no cover - numba
+    n, k = len(idx), a.shape[1]
+    r = np.empty((n, k))
+    rh = np.empty((n, k))
+    for i in range(n):
+        acc = 0.0
+        for j in range(k):
+            x = a[idx[i], j]
+            r[i, j] = x
+            acc = x * x if j == 0 else acc + x * x
+        norm = np.sqrt(acc)
+        if not norm > 0:  # NaN too: np.where(norm > 0, norm, 1.0)
+            norm = 1.0
+        for j in range(k):
+            rh[i, j] = r[i, j] / norm
+    return r, rh
 
 
 @dataclass(frozen=True)

@@ -418,16 +418,22 @@ def residual_ratio(chi2: np.ndarray, dof: np.ndarray, quantile: float = 0.9) -> 
     per cent of outliers (unwrapping errors) do not move the 0.9 quantile. NaN when no tuple has
     ``dof > 0``.
     """
+    return _residual_ratios(chi2, dof, (quantile,))[0]
+
+
+def _residual_ratios(chi2: np.ndarray, dof: np.ndarray, quantiles: tuple[float, ...]) -> list[float]:
+    """:func:`residual_ratio` at several quantiles, from one selection and one partition of the chi2."""
     from scipy import special
 
     sel = (dof > 0) & np.isfinite(chi2)
     if not sel.any():
-        return float("nan")
+        return [float("nan")] * len(quantiles)
     x, k = chi2[sel], dof[sel]
-    z = _z_order_statistics(x, k, quantile) if k.min() == k.max() else None
-    if z is None:
+    zs = _z_order_statistics(x, k, quantiles) if k.min() == k.max() else None
+    if zs is None:
         z = _abs_z(x, k)
-    return float(np.quantile(z, quantile) / -special.ndtri((1.0 - quantile) / 2.0))
+        zs = [z] * len(quantiles)
+    return [float(np.quantile(z, q) / -special.ndtri((1.0 - q) / 2.0)) for z, q in zip(zs, quantiles)]
 
 
 def _abs_z(chi2: np.ndarray, dof: np.ndarray) -> np.ndarray:
@@ -445,28 +451,34 @@ def _abs_z(chi2: np.ndarray, dof: np.ndarray) -> np.ndarray:
 _ORDER_WINDOW = 256
 
 
-def _z_order_statistics(chi2: np.ndarray, dof: np.ndarray, quantile: float) -> np.ndarray | None:
-    """An array with the same sorted values as ``_abs_z(chi2, dof)`` around ``quantile``, or None.
+def _z_order_statistics(chi2: np.ndarray, dof: np.ndarray, quantiles: tuple[float, ...]) -> list[np.ndarray] | None:
+    """Per quantile, an array with the same sorted values as ``_abs_z(chi2, dof)`` around it, or None.
 
     With one ``dof`` for all, |z| is a non-decreasing function of chi2, so its order statistics
     are those of chi2 mapped through it: only a window of them around the quantile's position is
     mapped (the chi2 tail function is the stage's largest cost when applied to every vertex and
     state), the rest is filled with the window's end values. ``np.quantile`` reads the two order
     statistics at the quantile's position, which are then exactly those of the full mapping; the
-    window's margin covers any rounding-level non-monotonicity of the tail functions.
+    window's margin covers any rounding-level non-monotonicity of the tail functions. One
+    partition at every window's ends puts each window's order statistics (as a set) between them.
     """
     n = len(chi2)
     if n <= 4 * _ORDER_WINDOW:
         return None
-    pos = int(math.floor(quantile * (n - 1)))
-    a, b = max(pos - _ORDER_WINDOW, 0), min(pos + 1 + _ORDER_WINDOW, n - 1)
-    part = np.partition(chi2, (a, b))
-    zw = np.sort(_abs_z(part[a:b + 1], dof[: b + 1 - a]))
-    z = np.empty(n)
-    z[:a] = zw[0]
-    z[a:b + 1] = zw
-    z[b + 1:] = zw[-1]
-    return z
+    windows = []
+    for quantile in quantiles:
+        pos = int(math.floor(quantile * (n - 1)))
+        windows.append((max(pos - _ORDER_WINDOW, 0), min(pos + 1 + _ORDER_WINDOW, n - 1)))
+    part = np.partition(chi2, sorted({i for w in windows for i in w}))
+    out = []
+    for a, b in windows:
+        zw = np.sort(_abs_z(part[a:b + 1], dof[: b + 1 - a]))
+        z = np.empty(n)
+        z[:a] = zw[0]
+        z[a:b + 1] = zw
+        z[b + 1:] = zw[-1]
+        out.append(z)
+    return out
 
 
 def _local_inflation(cell_of: np.ndarray, n_cells: int, chi2: np.ndarray, dof: np.ndarray,
@@ -799,7 +811,8 @@ def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_ce
     """
     from . import consistency as cons
 
-    checks.ratios[s] = residual_ratio(chi2, dof)
+    # the 0.5 quantile calibrates the noise below; both from one partition of this state's chi2
+    checks.ratios[s], ratio_median = _residual_ratios(chi2, dof, (0.9, 0.5))
     sel = _redundant_rows(np.ascontiguousarray(rn), np.ascontiguousarray(dof))
     z = None
     if sigma_d_nm is not None and sel.sum() >= 40:
@@ -811,7 +824,7 @@ def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_ce
     n_red = int(np.sum((dof > 0) & np.isfinite(chi2)))
     if config.noise_source == "auto" and n_red >= config.min_redundant:
         # the redundancy of the 4-tuples measures the phase noise actually present
-        c = residual_ratio(chi2, dof, quantile=0.5)
+        c = ratio_median
         if np.isfinite(c) and c > 0:
             checks.noise_scale[s] = c
             su *= c
@@ -840,7 +853,7 @@ def _residual_tests(s, u, z, sel, sigma_d_nm, verts, coh_grid, config: Displacem
     alpha = cons.alpha_per_test(config.false_alarm_per_run, _n_flagging_tests(config) * max(len(checks.ratios) - 1, 1))
     checks._alpha = alpha
     with np.errstate(invalid="ignore"):
-        mean_u = float(np.nanmean(np.linalg.norm(u, axis=1))) if np.isfinite(u).any() else float("nan")
+        mean_u = float(np.nanmean(cons.row_norms(u))) if np.isfinite(u).any() else float("nan")
     tol = cons.tolerance_nm(mean_u, pct=config.systematic_tolerance_pct, floor_nm=config.systematic_tolerance_nm)
     t = cons.systematic_residual_test(z, checks.geometry, tolerance_nm=tol, alpha=alpha)
     checks.systematic_nm[s], checks.systematic_limit_nm[s], checks.systematic_p[s] = t.systematic_nm, t.limit_nm, t.p_value
@@ -942,18 +955,27 @@ def _create_outputs(out, mm: MeshMatching, solver: Solver, exp, config: Displace
 
     cs, cn = _chunks(n_s, n_pts, config.chunk_bytes)
 
-    def put(name, data):  # per-vertex arrays: lossless shuffle + deflate
-        out.create_dataset(name, data=data, shuffle=True, compression="gzip", compression_opts=GZIP_LEVEL)
+    from .h5chunks import ChunkWriter
 
-    put("points_mm", mm.vertices)
-    put("normals", mm.normals.astype(np.float32))
-    put("faces", np.asarray(mm.faces, dtype=np.int32))
-    put("tuple_size", m.tuple_size)
-    put("matched", m.matched.astype(np.uint8))
-    put("pixels_xy", np.where(m.visible[..., None], m.xy, np.nan).astype(np.float32))
-    put("condition", np.where(np.isfinite(solver.cond), solver.cond, np.nan).astype(np.float32))
-    put("vertex_area_mm2", mm.areas)
-    put("shell", np.asarray(shell, np.uint8))
+    def put(name, data):  # per-vertex arrays: lossless shuffle + deflate, in h5py's own chunks
+        data = np.asarray(data)
+        if _CODEC is None:
+            out.create_dataset(name, data=data, shuffle=True, compression="gzip", compression_opts=GZIP_LEVEL)
+            return
+        ds = out.create_dataset(name, data.shape, data.dtype, shuffle=True, compression="gzip",
+                                compression_opts=GZIP_LEVEL)
+        encoders.write(ds, 0, data)
+
+    with ChunkWriter(threads=2, codec=_CODEC or "zlib") as encoders:
+        put("points_mm", mm.vertices)
+        put("normals", mm.normals.astype(np.float32))
+        put("faces", np.asarray(mm.faces, dtype=np.int32))
+        put("tuple_size", m.tuple_size)
+        put("matched", m.matched.astype(np.uint8))
+        put("pixels_xy", np.where(m.visible[..., None], m.xy, np.nan).astype(np.float32))
+        put("condition", np.where(np.isfinite(solver.cond), solver.cond, np.nan).astype(np.float32))
+        put("vertex_area_mm2", mm.areas)
+        put("shell", np.asarray(shell, np.uint8))
     out["time_s"] = np.asarray(exp.time_s, dtype=np.float64)
     out["iop_mmhg"] = np.asarray(exp.iop_mmhg, dtype=np.float64)
     # Compressed chunks of one state (reading a state decompresses nothing of the others; a

@@ -141,8 +141,7 @@ def test_stage_output_equals_the_previous_writer(stage_files, codec):
                    (y.chunks, y.compression, y.compression_opts, y.shuffle), name
             assert _same_bits(x[...], y[...]), name
             assert dict(x.attrs).keys() == dict(y.attrs).keys(), name
-        for name in ("u_nm", "sigma_nm", "residual_chi2", "residual_dof"):
-            if codec == "zlib":
-                assert _stored_chunks(a[name]) == _stored_chunks(b[name]), name
+            if codec == "zlib" and x.chunks is not None:  # the (S, N) and the per-vertex datasets
+                assert _stored_chunks(x) == _stored_chunks(y), name
         skip = {"timings_json", "sources_json"}
         assert {k: a.attrs[k] for k in a.attrs if k not in skip} == {k: b.attrs[k] for k in b.attrs if k not in skip}
