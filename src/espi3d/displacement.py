@@ -198,9 +198,24 @@ def _operators(E: np.ndarray, w: np.ndarray, max_condition: float):
     ok = cand & (cond <= max_condition)
     if ok.any():
         Ew = E[ok] * w[ok][..., None]
-        normal = np.einsum("nki,nkj->nij", Ew, E[ok])
-        P[ok] = np.einsum("nij,nkj->nik", np.linalg.inv(normal), Ew)
+        P[ok] = np.einsum("nij,nkj->nik", np.linalg.inv(_normal_matrices(Ew, E[ok])), Ew)
     return P, cond, ok
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _normal_matrices(Ew, E):  # pragma: no cover - numba
+    # np.einsum("nki,nkj->nij", Ew, E) in one pass: per vertex, the products added camera by camera
+    # from zero, the order of einsum's loop (the same numbers: tests/matching/test_fast_checks.py)
+    n, k, _ = E.shape
+    out = np.empty((n, 3, 3))
+    for v in prange(n):
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for q in range(k):
+                    acc += Ew[v, q, i] * E[v, q, j]
+                out[v, i, j] = acc
+    return out
 
 
 def prepare_solver(

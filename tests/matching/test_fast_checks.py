@@ -1,4 +1,4 @@
-"""The displacement stage's per-state checks give exactly the numbers of the plain NumPy formulas.
+"""The displacement stage's per-state checks and operators give exactly the numbers of the plain NumPy formulas.
 
 References are the formulas the checks used before their one-pass versions (row norms, the
 normalised residual rows of the signed residual, residual quantiles from one partition);
@@ -64,3 +64,13 @@ def test_residual_ratios_from_one_partition(n):
     for qs in [(0.9, 0.5), (0.5, 0.9), (0.9, 0.91), (0.001, 0.999, 0.5)]:
         assert _residual_ratios(chi2, dof, qs) == [_ratio_reference(chi2, dof, q) for q in qs]
     assert all(np.isnan(_residual_ratios(chi2, np.full(n, -1), (0.9, 0.5))))
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_normal_matrices_equal_einsum(k):
+    from espi3d.displacement import _normal_matrices
+
+    rng = np.random.default_rng(10 + k)
+    E = rng.normal(0, 1, (100_000, k, 3)) * rng.choice([1.0, 1e-6, 1e6], (100_000, k, 1))
+    Ew = E * rng.uniform(0.01, 100.0, (100_000, k))[..., None]
+    assert np.array_equal(_normal_matrices(Ew, E), np.einsum("nki,nkj->nij", Ew, E))
