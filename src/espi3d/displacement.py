@@ -197,25 +197,31 @@ def _operators(E: np.ndarray, w: np.ndarray, max_condition: float):
             cond[cand] = np.where(s[:, 2] > 0, s[:, 0] / s[:, 2], np.inf)
     ok = cand & (cond <= max_condition)
     if ok.any():
-        Ew = E[ok] * w[ok][..., None]
-        P[ok] = np.einsum("nij,nkj->nik", np.linalg.inv(_normal_matrices(Ew, E[ok])), Ew)
+        Ew, normal = _weighted_normal(E, w, np.flatnonzero(ok))
+        P[ok] = np.einsum("nij,nkj->nik", np.linalg.inv(normal), Ew)
     return P, cond, ok
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _normal_matrices(Ew, E):  # pragma: no cover - numba
-    # np.einsum("nki,nkj->nij", Ew, E) in one pass: per vertex, the products added camera by camera
-    # from zero, the order of einsum's loop (the same numbers: tests/matching/test_fast_checks.py)
-    n, k, _ = E.shape
+def _weighted_normal(E, w, idx):  # pragma: no cover - numba
+    # Ew = E[idx] * w[idx][..., None] and the normal matrices np.einsum("nki,nkj->nij", Ew, E[idx])
+    # in one pass: per vertex, the products added camera by camera from zero, the order of einsum's
+    # loop (the same numbers: tests/matching/test_fast_checks.py)
+    n, k = len(idx), E.shape[1]
+    Ew = np.empty((n, k, 3))
     out = np.empty((n, 3, 3))
     for v in prange(n):
+        x = idx[v]
+        for q in range(k):
+            for i in range(3):
+                Ew[v, q, i] = E[x, q, i] * w[x, q]
         for i in range(3):
             for j in range(3):
                 acc = 0.0
                 for q in range(k):
-                    acc += Ew[v, q, i] * E[v, q, j]
+                    acc += Ew[v, q, i] * E[x, q, j]
                 out[v, i, j] = acc
-    return out
+    return Ew, out
 
 
 def prepare_solver(
