@@ -166,18 +166,22 @@ def check_geometry(points_mm: np.ndarray, cell_of: np.ndarray, *, radius_mm: flo
                          (cell_of[av] % _GROUPS) * n_bins + pb, pa * n_bins + pb)
 
 
-def signed_residual_nm(residuals_nm: np.ndarray, sel: np.ndarray) -> np.ndarray:
+def signed_residual_nm(residuals_nm: np.ndarray, sel: np.ndarray, column_scale: np.ndarray | None = None) -> np.ndarray:
     """(N,) signed residual (nm): each residual vector projected on the dominant residual direction.
 
     For a 4-tuple the residual lies along one direction of camera space that varies slowly over
     the surface; a systematic inconsistency keeps its sign over large areas, noise does not.
-    NaN outside ``sel``.
+    NaN outside ``sel``. ``column_scale`` (K,): the residuals are ``residuals_nm * column_scale``
+    (normalised residuals and each camera's noise in nm), multiplied only on the rows of ``sel``.
     """
     z = np.full(len(residuals_nm), np.nan)
     if not sel.any():
         return z
-    # r = residuals_nm[sel] and rh = r / |r| (1 for a zero row) in one pass, as NumPy computes them
-    r, rh = _gather_unit_rows(np.asarray(residuals_nm, dtype=np.float64), np.flatnonzero(sel))
+    k = np.shape(residuals_nm)[1]
+    scale = np.ones(k) if column_scale is None else np.asarray(column_scale, dtype=np.float64).reshape(k)
+    # r = (residuals_nm * scale)[sel] and rh = r / |r| (1 for a zero row) in one pass, as NumPy computes them
+    r, rh = _gather_unit_rows(np.asarray(residuals_nm, dtype=np.float64), np.flatnonzero(sel), scale,
+                              column_scale is not None)
     _, v = np.linalg.eigh(rh.T @ rh)
     z[sel] = r @ v[:, -1]
     return z
@@ -201,14 +205,14 @@ def row_norms(a):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _gather_unit_rows(a, idx):  # pragma: no cover - numba
+def _gather_unit_rows(a, idx, scale, scaled):  # pragma: no cover - numba
     n, k = len(idx), a.shape[1]
     r = np.empty((n, k))
     rh = np.empty((n, k))
     for i in range(n):
         acc = 0.0
         for j in range(k):
-            x = a[idx[i], j]
+            x = a[idx[i], j] * scale[j] if scaled else a[idx[i], j]
             r[i, j] = x
             acc = x * x if j == 0 else acc + x * x
         norm = np.sqrt(acc)

@@ -838,7 +838,7 @@ def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_ce
     z = None
     if sigma_d_nm is not None and sel.sum() >= 40:
         sd = np.asarray(sigma_d_nm, dtype=np.float64)
-        z = cons.signed_residual_nm(rn * np.where(np.isfinite(sd) & (sd > 0), sd, 0.0)[None, :], sel)
+        z = cons.signed_residual_nm(rn, sel, column_scale=np.where(np.isfinite(sd) & (sd > 0), sd, 0.0))
     checks.coherence[s] = residual_coherence(verts, rn, dof, grid=coh_grid, signed=z)
     if z is not None and s > 0:
         _residual_tests(s, u, z, sel, sigma_d_nm, verts, coh_grid, config, checks)

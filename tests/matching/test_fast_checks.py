@@ -46,6 +46,9 @@ def test_signed_residual_equals_the_plain_formula(n):
     r[rng.random(n) < 0.01] = 0.0
     sel = rng.random(n) < 0.7
     assert np.array_equal(signed_residual_nm(r, sel), _signed_reference(r, sel), equal_nan=True)
+    scale = np.array([4.2, 0.0, 3.1, 5.0])  # each camera's noise in nm; 0 where unknown
+    assert np.array_equal(signed_residual_nm(r, sel, column_scale=scale), _signed_reference(r * scale, sel),
+                          equal_nan=True)
 
 
 def _ratio_reference(chi2, dof, q):
