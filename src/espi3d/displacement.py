@@ -510,11 +510,28 @@ def _local_inflation(cell_of: np.ndarray, n_cells: int, chi2: np.ndarray, dof: n
     optic nerve head rim or the limbus, grazing views) make the cameras disagree there; sigma is
     raised where they do, never lowered (a cell with few 4-tuples says little).
     """
-    sel = (dof > 0) & np.isfinite(chi2)
-    num = np.bincount(cell_of[sel], weights=chi2[sel] / dof[sel], minlength=n_cells)
-    cnt = np.bincount(cell_of[sel], minlength=n_cells)
-    loc = np.where(cnt >= min_count, num / np.maximum(cnt, 1), 1.0)
-    return np.sqrt(np.maximum(loc, 1.0))[cell_of]
+    return _inflation_kernel(np.ascontiguousarray(cell_of, dtype=np.int64), int(n_cells), np.ascontiguousarray(chi2),
+                             np.ascontiguousarray(dof), int(min_count))
+
+
+@njit(cache=True, nogil=True)
+def _inflation_kernel(cell_of, n_cells, chi2, dof, min_count):  # pragma: no cover - numba
+    # The NumPy formula's numbers in two passes: np.bincount adds its weights in vertex order, so
+    # does this loop; then sqrt(max(mean, 1)) per cell (tests/matching/test_fast_checks.py)
+    num = np.zeros(n_cells)
+    cnt = np.zeros(n_cells, dtype=np.int64)
+    for i in range(len(chi2)):
+        if dof[i] > 0 and np.isfinite(chi2[i]):
+            num[cell_of[i]] += chi2[i] / dof[i]
+            cnt[cell_of[i]] += 1
+    fac = np.empty(n_cells)
+    for c in range(n_cells):
+        loc = num[c] / max(cnt[c], 1) if cnt[c] >= min_count else 1.0
+        fac[c] = np.sqrt(max(loc, 1.0))
+    out = np.empty(len(cell_of))
+    for i in range(len(cell_of)):
+        out[i] = fac[cell_of[i]]
+    return out
 
 
 def _unique_rows(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

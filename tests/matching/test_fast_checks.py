@@ -81,3 +81,24 @@ def test_weighted_normal_matrices_equal_numpy(k):
     ref = E[idx] * w[idx][..., None]
     assert np.array_equal(Ew, ref) and np.array_equal(np.signbit(Ew), np.signbit(ref))
     assert np.array_equal(normal, np.einsum("nki,nkj->nij", ref, E[idx]))
+
+
+def _inflation_reference(cell_of, n_cells, chi2, dof, min_count=10):
+    sel = (dof > 0) & np.isfinite(chi2)
+    num = np.bincount(cell_of[sel], weights=chi2[sel] / dof[sel], minlength=n_cells)
+    cnt = np.bincount(cell_of[sel], minlength=n_cells)
+    loc = np.where(cnt >= min_count, num / np.maximum(cnt, 1), 1.0)
+    return np.sqrt(np.maximum(loc, 1.0))[cell_of]
+
+
+def test_local_inflation_equals_bincount():
+    from espi3d.displacement import _local_inflation
+
+    rng = np.random.default_rng(7)
+    n, n_cells = 200_000, 3000
+    cell_of = rng.integers(0, n_cells, n)
+    cell_of[cell_of == 5] = 6  # an empty cell
+    chi2 = rng.chisquare(1, n) * rng.choice([0.5, 1.0, 30.0], n)
+    chi2[rng.random(n) < 0.02] = np.nan
+    dof = rng.choice([-1, 0, 1, 2], n)
+    assert np.array_equal(_local_inflation(cell_of, n_cells, chi2, dof), _inflation_reference(cell_of, n_cells, chi2, dof))
