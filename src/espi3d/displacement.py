@@ -873,11 +873,37 @@ def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_ce
         # one camera's phase is off by far more than the noise (a phase error at a sharp feature, a
         # vertex off the true surface seen at a grazing angle): with one redundant equation the
         # culprit cannot be told apart, so the vertex is left without a displacement in this state
-        with np.errstate(invalid="ignore", divide="ignore"):
-            bad = (dof > 0) & (chi2 / np.maximum(dof, 1) > config.max_chi2_per_dof)
-        u[bad] = np.nan
-        su[bad] = np.nan
-        checks.rejected[s] = int(bad.sum())
+        checks.rejected[s] = _reject(u, su, chi2, dof, float(config.max_chi2_per_dof))
+
+
+@njit(cache=True, nogil=True)
+def _reject(u, su, chi2, dof, limit):  # pragma: no cover - numba
+    # u, su = NaN where dof > 0 and chi2 / max(dof, 1) > limit (NaN chi2: kept); the count
+    n_bad = 0
+    for i in range(len(dof)):
+        if dof[i] > 0 and chi2[i] / max(dof[i], 1) > limit:
+            u[i, :] = np.nan
+            su[i, :] = np.nan
+            n_bad += 1
+    return n_bad
+
+
+@njit(cache=True, nogil=True)
+def _measured(u, first):  # pragma: no cover - numba
+    # np.isfinite(u[first:]).all(axis=2).any(axis=0) for u (B, N, 3)
+    nb, n, c = u.shape
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for b in range(first, nb):
+            ok = True
+            for j in range(c):
+                if not np.isfinite(u[b, i, j]):
+                    ok = False
+                    break
+            if ok:
+                out[i] = True
+                break
+    return out
 
 
 def _residual_tests(s, u, z, sel, sigma_d_nm, verts, coh_grid, config: DisplacementConfig, checks: StateChecks) -> None:
@@ -1063,7 +1089,7 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
         for b in range(s1 - s0):
             calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
                             config, checks, sigma_d_nm=np.abs(to_nm) * noise[:, s0 + b])
-        meas = np.isfinite(u[1 if s0 == 0 else 0:]).all(axis=2).any(axis=0)  # state 0 is the reference
+        meas = _measured(u, 1 if s0 == 0 else 0)  # state 0 is the reference
         mun = (np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
                if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
         t1 = time.perf_counter()

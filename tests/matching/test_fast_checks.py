@@ -102,3 +102,24 @@ def test_local_inflation_equals_bincount():
     chi2[rng.random(n) < 0.02] = np.nan
     dof = rng.choice([-1, 0, 1, 2], n)
     assert np.array_equal(_local_inflation(cell_of, n_cells, chi2, dof), _inflation_reference(cell_of, n_cells, chi2, dof))
+
+
+def test_rejection_and_measured_equal_numpy():
+    from espi3d.displacement import _measured, _reject
+
+    rng = np.random.default_rng(8)
+    n = 50_000
+    u = rng.normal(0, 100, (3, n, 3))
+    u[rng.random((3, n, 3)) < 0.05] = np.nan
+    for first in (0, 1):
+        assert np.array_equal(_measured(u, first), np.isfinite(u[first:]).all(axis=2).any(axis=0))
+    chi2 = rng.chisquare(1, n) * rng.choice([1.0, 100.0], n)
+    chi2[rng.random(n) < 0.02] = np.nan
+    dof = rng.choice([-1, 0, 1, 2], n)
+    u1, su1 = u[0].copy(), u[1].copy()
+    bad = (dof > 0) & (chi2 / np.maximum(dof, 1) > 25.0)
+    assert _reject(u1, su1, chi2, dof, 25.0) == bad.sum() > 0
+    ref_u, ref_su = u[0].copy(), u[1].copy()
+    ref_u[bad] = np.nan
+    ref_su[bad] = np.nan
+    assert np.array_equal(u1, ref_u, equal_nan=True) and np.array_equal(su1, ref_su, equal_nan=True)
