@@ -192,7 +192,7 @@ def _operators(E: np.ndarray, w: np.ndarray, max_condition: float):
     cond = np.full(n, np.inf)
     cand = count >= 3
     if cand.any():
-        s = _singular_values(E[cand] * used[cand][..., None])
+        s = _singular_values(_masked_rows(E, used, np.flatnonzero(cand)))
         with np.errstate(divide="ignore", invalid="ignore"):
             cond[cand] = np.where(s[:, 2] > 0, s[:, 0] / s[:, 2], np.inf)
     ok = cand & (cond <= max_condition)
@@ -200,6 +200,20 @@ def _operators(E: np.ndarray, w: np.ndarray, max_condition: float):
         Ew, normal = _weighted_normal(E, w, np.flatnonzero(ok))
         P[ok] = np.einsum("nij,nkj->nik", np.linalg.inv(normal), Ew)
     return P, cond, ok
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _masked_rows(E, used, idx):  # pragma: no cover - numba
+    # E[idx] * used[idx][..., None] in one pass (a camera not used: its row times 0.0, signs kept)
+    n, k = len(idx), E.shape[1]
+    out = np.empty((n, k, 3))
+    for v in prange(n):
+        x = idx[v]
+        for q in range(k):
+            f = 1.0 if used[x, q] else 0.0
+            for i in range(3):
+                out[v, q, i] = E[x, q, i] * f
+    return out
 
 
 @njit(cache=True, nogil=True, parallel=True)

@@ -71,13 +71,16 @@ def test_residual_ratios_from_one_partition(n):
 
 @pytest.mark.parametrize("k", [3, 4])
 def test_weighted_normal_matrices_equal_numpy(k):
-    from espi3d.displacement import _weighted_normal
+    from espi3d.displacement import _masked_rows, _weighted_normal
 
     rng = np.random.default_rng(10 + k)
     E = rng.normal(0, 1, (100_000, k, 3)) * rng.choice([1.0, 1e-6, 1e6], (100_000, k, 1))
     w = rng.uniform(0.01, 100.0, (100_000, k)) * (rng.random((100_000, k)) < 0.9)
     idx = np.flatnonzero(rng.random(100_000) < 0.8)
     Ew, normal = _weighted_normal(E, w, idx)
+    used = w > 0
+    masked, ref_masked = _masked_rows(E, used, idx), E[idx] * used[idx][..., None]
+    assert np.array_equal(masked, ref_masked) and np.array_equal(np.signbit(masked), np.signbit(ref_masked))
     ref = E[idx] * w[idx][..., None]
     assert np.array_equal(Ew, ref) and np.array_equal(np.signbit(Ew), np.signbit(ref))
     assert np.array_equal(normal, np.einsum("nki,nkj->nij", ref, E[idx]))
