@@ -854,17 +854,25 @@ class StateChecks:
         return getattr(self, "_alpha", float("nan"))
 
 
+def _state_ratios(chi2: np.ndarray, dof: np.ndarray) -> tuple[float, float]:
+    """The 0.9 and 0.5 quantile :func:`residual_ratio` of a state (the first is tested, the second
+    calibrates the noise), from one partition of its chi2."""
+    r90, r50 = _residual_ratios(chi2, dof, (0.9, 0.5))
+    return r90, r50
+
+
 def calibrate_state(s: int, u, su, chi2, dof, rn, verts, coh_grid, cell_of, n_cells, config: DisplacementConfig,
-                    checks: StateChecks, *, sigma_d_nm: np.ndarray | None = None) -> None:
+                    checks: StateChecks, *, sigma_d_nm: np.ndarray | None = None,
+                    ratios: tuple[float, float] | None = None) -> None:
     """Residual checks of one state; noise calibration and outlier rejection, in place on u, su, chi2.
 
     ``sigma_d_nm`` (K,): the phase stage's per-camera noise of this state in nm (``rn * sigma_d_nm``
     is the residual in nm); without it the residual tests of :mod:`espi3d.consistency` are skipped.
+    ``ratios``: :func:`_state_ratios` of this state's chi2 and dof when already computed.
     """
     from . import consistency as cons
 
-    # the 0.5 quantile calibrates the noise below; both from one partition of this state's chi2
-    checks.ratios[s], ratio_median = _residual_ratios(chi2, dof, (0.9, 0.5))
+    checks.ratios[s], ratio_median = _state_ratios(chi2, dof) if ratios is None else ratios
     sel = _redundant_rows(np.ascontiguousarray(rn), np.ascontiguousarray(dof))
     z = None
     if sigma_d_nm is not None and sel.sum() >= 40:
@@ -1079,7 +1087,8 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
     displacement in at least one deformed state (all those with a tuple when there is none).
 
     ``timings``, when given, gets the seconds spent in ``read`` (phase maps), ``sample``, ``solve``,
-    ``checks`` and ``write`` (on the second thread) and ``wait`` (waiting for it).
+    ``ratios`` (the residual quantiles), ``checks`` and ``write`` (on the second thread) and
+    ``wait`` (waiting for it).
     """
     clock = _Clock(timings)
     verts, normals, match = mm.vertices, mm.normals, mm.matching
@@ -1097,12 +1106,12 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
     mean_un = []
     measured = np.zeros(len(verts), bool)
 
-    def finish(s0, s1, u, su, chi2, dof, rn):
+    def finish(s0, s1, u, su, chi2, dof, rn, ratios):
         """Checks of a solved block (in place on u, su, chi2), then its writing; (measured, mean u_n, seconds)."""
         t0 = time.perf_counter()
         for b in range(s1 - s0):
             calibrate_state(s0 + b, u[b], su[b], chi2[b], dof[b], rn[b], verts, coh_grid, cell_of, n_cells,
-                            config, checks, sigma_d_nm=np.abs(to_nm) * noise[:, s0 + b])
+                            config, checks, sigma_d_nm=np.abs(to_nm) * noise[:, s0 + b], ratios=ratios[b])
         meas = _measured(u, 1 if s0 == 0 else 0)  # state 0 is the reference
         mun = (np.nanmean(np.einsum("sni,ni->sn", u, normals), axis=1)
                if np.isfinite(u).any() else np.full(s1 - s0, np.nan))
@@ -1149,13 +1158,16 @@ def _solve_all_states(heads, mm: MeshMatching, solver: Solver, sig_phase, white,
                                  out=bufs[i % len(bufs)])
             del d, sig
             clock.lap("solve")
+            # the residual quantiles here: the second thread has the rest of the checks
+            ratios = [_state_ratios(block[2][b], block[3][b]) for b in range(s1 - s0)]
+            clock.lap("ratios")
             if pending is not None:
                 collect(pending.result())
                 clock.lap("wait")
             if _concurrent_numba():
-                pending = second.submit(finish, s0, s1, *block)
+                pending = second.submit(finish, s0, s1, *block, ratios)
             else:
-                collect(finish(s0, s1, *block))
+                collect(finish(s0, s1, *block, ratios))
                 clock.lap("wait")
             del block
             if i + 1 < len(starts):
