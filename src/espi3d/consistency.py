@@ -166,7 +166,8 @@ def check_geometry(points_mm: np.ndarray, cell_of: np.ndarray, *, radius_mm: flo
                          (cell_of[av] % _GROUPS) * n_bins + pb, pa * n_bins + pb)
 
 
-def signed_residual_nm(residuals_nm: np.ndarray, sel: np.ndarray, column_scale: np.ndarray | None = None) -> np.ndarray:
+def signed_residual_nm(residuals_nm: np.ndarray, sel: np.ndarray,
+                       column_scale: np.ndarray | None = None) -> np.ndarray:
     """(N,) signed residual (nm): each residual vector projected on the dominant residual direction.
 
     For a 4-tuple the residual lies along one direction of camera space that varies slowly over

@@ -13,7 +13,8 @@ chunks as if HDF5 had written them:
 * with ``codec="zlib"`` the stored bytes are HDF5's own (its deflate filter calls zlib's
   ``compress2`` at the dataset's level, with the defaults that :func:`zlib.compress` uses);
   ``codec="isal"`` (the ``isal`` package, Intel's ISA-L) writes another valid zlib stream of the
-  same data at about a sixth of zlib's CPU time and 1 % more bytes, decoded to the same values.
+  same data at a sixth to an eighth of zlib's CPU time for about 1 % more bytes, decoded to the
+  same values.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ _DEFLATE = 1  # H5Z_FILTER_DEFLATE
 
 
 def available_codec(codec: str = "auto") -> str:
-    """The deflate encoder :class:`ChunkWriter` uses: ``"isal"`` when asked (or ``"auto"``) and installed, else ``"zlib"``."""
+    """The deflate encoder :class:`ChunkWriter` uses: ``"isal"`` when asked (or ``"auto"``) and installed,
+    else ``"zlib"``."""
     if codec not in ("auto", "isal", "zlib"):
         raise ValueError(f"codec must be 'auto', 'isal' or 'zlib', got {codec!r}")
     if codec == "zlib":
@@ -123,7 +125,8 @@ class ChunkWriter:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def write(self, ds, start: int, values: np.ndarray, convert: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+    def write(self, ds, start: int, values: np.ndarray,
+              convert: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """``ds[start:start + len(values)] = convert(values)`` for a block that covers whole chunks.
 
         Parameters

@@ -104,7 +104,8 @@ def test_local_inflation_equals_bincount():
     chi2 = rng.chisquare(1, n) * rng.choice([0.5, 1.0, 30.0], n)
     chi2[rng.random(n) < 0.02] = np.nan
     dof = rng.choice([-1, 0, 1, 2], n)
-    assert np.array_equal(_local_inflation(cell_of, n_cells, chi2, dof), _inflation_reference(cell_of, n_cells, chi2, dof))
+    assert np.array_equal(_local_inflation(cell_of, n_cells, chi2, dof),
+                          _inflation_reference(cell_of, n_cells, chi2, dof))
 
 
 def test_rejection_and_measured_equal_numpy():
