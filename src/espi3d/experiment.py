@@ -299,14 +299,6 @@ class Experiment:
         e = self._espi[camera]
         return FrameStack(camera, e["kind"], e["shape"], e["dtype"], files=e.get("files"), path=e.get("path"))
 
-    def toml_before_region(self):
-        """``experiment.toml`` as an input of the stages before the displacement (phase, shape,
-        matching): without ``[shell]``, which only the displacement stage on reads, so that stating
-        or correcting the specimen region does not redo the shape (:class:`espi3d.records.TomlView`)."""
-        from .records import TomlView
-
-        return TomlView(self.root / "experiment.toml", without=("shell",))
-
     def espi_files(self, camera: str) -> list[Path]:
         """The files (or folder) holding the speckle frames of ``camera``: its stack or its frames."""
         e = self._espi[camera]
@@ -996,6 +988,15 @@ def _table_angles(path: Path, mv: dict, n_positions: int) -> np.ndarray | None:
             path,
         )
     return angles
+
+
+def toml_before_region(exp):
+    """``experiment.toml`` as an input of the stages before the displacement (phase, shape,
+    matching): without ``[shell]``, which only the displacement stage on reads, so that stating or
+    correcting the specimen region does not redo the shape (:class:`espi3d.records.TomlView`)."""
+    from .records import TomlView
+
+    return TomlView(Path(exp.root) / "experiment.toml", without=("shell",))
 
 
 def load_experiment(path: str | Path, *, results_dir: str | Path | None = None) -> Experiment:

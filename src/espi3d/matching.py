@@ -27,6 +27,7 @@ from numba import njit, prange
 from . import __version__
 from .camera import Camera, load_cameras
 from .errors import StageError
+from .experiment import toml_before_region
 from .faults import require_space
 from .io import atomic_path, read_ply
 from .records import recorded
@@ -484,7 +485,7 @@ def shape_source(exp, shape_from: str = "results") -> dict[str, Path]:
 def matching_inputs(exp, results_dir: Path, *, cameras_json=None, mesh_ply=None, phase_dir=None) -> list[Path]:
     """experiment.toml (less [shell]), the cameras, the mesh and the phase files (their modulation maps)."""
     cams, mesh, phase = shape_files(results_dir, cameras_json, mesh_ply, phase_dir)
-    return [exp.toml_before_region(), cams, mesh] + [phase / f"{c}.h5" for c in exp.camera_names]
+    return [toml_before_region(exp), cams, mesh] + [phase / f"{c}.h5" for c in exp.camera_names]
 
 
 def matching_outputs(exp, results_dir: Path, **_files) -> list[Path]:

@@ -53,6 +53,7 @@ import numpy as np
 
 from ..errors import StageError
 from ..faults import require_space
+from ..experiment import toml_before_region
 from ..io import ensure_results_dir
 from ..records import recorded
 from . import kernels, mapstore
@@ -899,7 +900,7 @@ def _camera_job(args):
 
 def phase_inputs(exp, results_dir: Path) -> list[Path]:
     """The raw data the phase stage reads: experiment.toml (less [shell]), pressure.csv and every camera's frames."""
-    paths = [exp.toml_before_region(), exp.root / "pressure.csv"]
+    paths = [toml_before_region(exp), exp.root / "pressure.csv"]
     for c in exp.camera_names:
         paths += exp.espi_files(c)
     return paths

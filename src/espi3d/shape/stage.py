@@ -25,7 +25,7 @@ import pycolmap
 from ..camera import Camera, save_cameras
 from ..errors import StageError
 from ..faults import require_space
-from ..experiment import Experiment, read_image
+from ..experiment import Experiment, read_image, toml_before_region
 from ..io import atomic_write_text, ensure_results_dir, write_ply
 from ..options import to_mapping
 from ..records import check, recorded
@@ -267,7 +267,7 @@ def _closed_ring(angles: np.ndarray | None) -> bool:
 
 def shape_inputs(exp: Experiment, results_dir: Path) -> list[Path]:
     """The raw data the shape stage reads: experiment.toml (less [shell]) and every multi-view image."""
-    return [exp.toml_before_region()] + [p for c in exp.camera_names for p in exp.multiview_images(c)]
+    return [toml_before_region(exp)] + [p for c in exp.camera_names for p in exp.multiview_images(c)]
 
 
 def shape_outputs(exp: Experiment, results_dir: Path) -> list[Path]:
