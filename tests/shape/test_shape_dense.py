@@ -10,6 +10,7 @@ from espi3d.shape.dense import (
     discontinuity_mask,
     estimate_normals,
     rectify_pair,
+    remove_statistical_outliers,
     stereo_pair_points,
 )
 
@@ -147,3 +148,41 @@ def test_edge_erosion_drops_the_silhouette_mismatches(ball_views):
         frac_off.append(np.mean(d > 0.3))  # mm: > 0.4 px of disparity off the ball
     assert DenseOptions().edge_erode_px > 0
     assert frac_off[1] < 0.5 * frac_off[0], frac_off  # measured 0.098 -> 0.030
+
+
+def test_voxel_fusion_sums_do_not_depend_on_the_batching():
+    # One bincount over every point in arrival order is the definition; merging batch by batch
+    # must give the same sums bit for bit (same additions, same order).
+    rng = np.random.default_rng(5)
+    batches = [(rng.normal(0, 1, (n, 3)), rng.uniform(0, 255, n), rng.normal(0, 1, (n, 3)))
+               for n in (3000, 1, 5000, 2500)]
+    every = VoxelFusion(0.2)
+    once = VoxelFusion(0.2)
+    for p, g, v in batches:
+        every.add(p, g, v)
+        every._merge()
+        once.add(p, g, v)
+    once._merge()
+    P = np.concatenate([b[0] for b in batches])
+    G = np.concatenate([b[1] for b in batches])
+    V = np.concatenate([b[2] for b in batches])
+    keys = every._encode(np.floor((P - every._origin) / 0.2).astype(np.int64))
+    uniq, inv = np.unique(keys, return_inverse=True)
+    for f in (every, once):
+        np.testing.assert_array_equal(f._keys, uniq)
+        for k in range(3):
+            np.testing.assert_array_equal(f._sum[:, k], np.bincount(inv, P[:, k], len(uniq)))
+            np.testing.assert_array_equal(f._view[:, k], np.bincount(inv, V[:, k], len(uniq)))
+        np.testing.assert_array_equal(f._grey, np.bincount(inv, G, len(uniq)))
+        np.testing.assert_array_equal(f._count, np.bincount(inv, minlength=len(uniq)))
+    for a, b in zip(every.result(2), once.result(2)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_outlier_removal_drops_the_far_points_whatever_the_chunk():
+    rng = np.random.default_rng(6)
+    p = np.c_[rng.uniform(0, 1, (3000, 2)), rng.normal(0, 1e-3, 3000)]
+    p[:5, 2] = 0.5  # five points far off the plane
+    whole = remove_statistical_outliers(p, 12, 2.5, chunk=len(p))
+    assert not whole[:5].any() and whole[5:].mean() > 0.97
+    np.testing.assert_array_equal(remove_statistical_outliers(p, 12, 2.5, chunk=7), whole)

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import cv2
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -428,6 +429,18 @@ def _sgbm_disparity(im1, im2, valid1, min_disp: int, num: int, options: DenseOpt
     return disp, ok
 
 
+@numba.njit(cache=True)
+def _accumulate(at, pts, grey, view, s, g, v, count):  # pragma: no cover - numba
+    """Add point i onto voxel at[i]'s sums, in order (a sequential chain, as np.bincount's)."""
+    for i in range(at.shape[0]):
+        j = at[i]
+        for k in range(3):
+            s[j, k] += pts[i, k]
+            v[j, k] += view[i, k]
+        g[j] += grey[i]
+        count[j] += 1
+
+
 class VoxelFusion:
     """Running voxel-grid average of point clouds (sum and count per voxel).
 
@@ -474,25 +487,28 @@ class VoxelFusion:
             self._merge()
 
     def _merge(self) -> None:
+        # The grid's keys stay sorted; each batch's points are added onto their voxels' running sums
+        # in arrival order, which is the same chain of additions as one
+        # bincount over [old sums, new points]: the sums do not depend on the batching, and the old
+        # sums are never copied next to the new points (the peak is the grid twice, not three to
+        # four times).
         if not self._pending:
             return
         pts = np.concatenate([p for p, _, _ in self._pending])
         g = np.concatenate([q for _, q, _ in self._pending])
         v = np.concatenate([q for _, _, q in self._pending])
         self._pending, self._n_pending = [], 0
-        ijk = np.floor((pts - self._origin) / self.voxel_mm).astype(np.int64)
-        keys = np.concatenate([self._keys, self._encode(ijk)])
-        uniq, inv = np.unique(keys, return_inverse=True)
-        n = len(uniq)
-        s = np.concatenate([self._sum, pts])
-        g = np.concatenate([self._grey, g])
-        v = np.concatenate([self._view, v])
-        c = np.concatenate([self._count, np.ones(len(pts), np.int64)])
-        self._sum = np.stack([np.bincount(inv, s[:, k], n) for k in range(3)], axis=1)
-        self._view = np.stack([np.bincount(inv, v[:, k], n) for k in range(3)], axis=1)
-        self._grey = np.bincount(inv, g, n)
-        self._count = np.bincount(inv, c, n).astype(np.int64)
-        self._keys = uniq
+        new_keys = self._encode(np.floor((pts - self._origin) / self.voxel_mm).astype(np.int64))
+        keys, inv = np.unique(np.concatenate([self._keys, new_keys]), return_inverse=True)
+        n, old, at = len(keys), inv[:len(self._keys)], inv[len(self._keys):]
+        del new_keys
+        s, vv = np.zeros((n, 3)), np.zeros((n, 3))
+        s[old], vv[old] = self._sum, self._view
+        grey, count = np.zeros(n), np.zeros(n, np.int64)
+        grey[old], count[old] = self._grey, self._count
+        self._sum = self._view = self._grey = self._count = None
+        _accumulate(at, pts, g, v, s, grey, vv, count)
+        self._keys, self._sum, self._view, self._grey, self._count = keys, s, vv, grey, count
 
     def result(self, min_support: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Voxel means whose 3x3x3 neighbourhood holds at least ``min_support`` observations.
@@ -523,13 +539,19 @@ class VoxelFusion:
         return pts, grey, view, support[keep]
 
 
-def remove_statistical_outliers(points: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
-    """(N,) bool mask of points whose mean distance to their k neighbours is not an outlier."""
+def remove_statistical_outliers(points: np.ndarray, k: int, std_ratio: float, *, chunk: int = 200_000) -> np.ndarray:
+    """(N,) bool mask of points whose mean distance to their k neighbours is not an outlier.
+
+    The neighbours are queried ``chunk`` points at a time (the distances and indices of all
+    points at once are 16 (k + 1) bytes per point: 1.2 GB for a full-size cloud).
+    """
     if len(points) <= k:
         return np.ones(len(points), bool)
     tree = cKDTree(points)
-    dist, _ = tree.query(points, k=k + 1, workers=-1)
-    md = dist[:, 1:].mean(axis=1)
+    md = np.empty(len(points))
+    for a in range(0, len(points), chunk):
+        dist, _ = tree.query(points[a:a + chunk], k=k + 1, workers=-1)
+        md[a:a + chunk] = dist[:, 1:].mean(axis=1)
     return md <= md.mean() + std_ratio * md.std()
 
 
