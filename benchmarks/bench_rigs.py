@@ -8,7 +8,9 @@ which ``evaluate`` does not give:
 
 * ``worst_state_of_limit``: the worst state's RMS |u| error over ``max(2 % of mean |u|, 3 nm)``
   (1.0 = at the limit; from evaluate's per-state figures);
-* ``coverage_pct`` (evaluate: area share of the reconstructed specimen surface with a tuple);
+* ``coverage_pct`` (evaluate: area share of the true specimen's reconstructed surface with a
+  displacement) and ``run_coverage_pct`` (the shell's coverage that ``espi3d run`` prints, from
+  ``displacement.h5``'s ``coverage_json``: no truth used); issue 19 asks them within 1 point;
 * ``sigma1_pct`` / ``sigma2_pct``: share of error components (x, y, z) within 1 / 2 reported
   sigma, over all deformed states, area-weighted (evaluate's definition), overall and per region;
 * per region: ``rms_vector_nm`` (RMS length of the error vector), ``covered_area_mm2`` (mesh area
@@ -165,6 +167,10 @@ def bench_rig(name: str, workdir: Path, *, seed: int, timeout_s: float, reuse: b
     if rc != 0:
         return {**res, "failed": "evaluate", "error": _last_error(log)}
     ev = json.loads(out)
+    import h5py
+
+    with h5py.File(exp / "results" / "displacement.h5", "r") as f:
+        run_cov = json.loads(f.attrs["coverage_json"]).get("shell", {}).get("coverage_pct")
     deformed = [st for st in ev["states"] if not st.get("reference")]
     region = ev.get("region") or {}
     res.update({
@@ -172,6 +178,7 @@ def bench_rig(name: str, workdir: Path, *, seed: int, timeout_s: float, reuse: b
                                      if np.isfinite(st["rms_abs_nm"]) and st["limit_nm"] > 0), default=None),
         "all_states_within_limit": ev["all_states_within_limit"],
         "coverage_pct": ev["coverage_pct"],
+        "run_coverage_pct": run_cov,
         "coverage_3_pct": ev["coverage_3_pct"],
         "rms_abs_nm": ev["rms_abs_nm"],
         "sigma1_pct_evaluate": ev["sigma_coverage_pct"],
@@ -192,7 +199,7 @@ def _fmt(x, spec=".1f") -> str:
 
 def table(rows: list[dict]) -> str:
     """A Markdown table of the main figures of each rig."""
-    head = ("| rig | cams | worst state / limit | coverage % | 1 sigma % (rim, stump) | 2 sigma % (rim, stump) "
+    head = ("| rig | cams | worst state / limit | coverage % (run / evaluate) | 1 sigma % (rim, stump) | 2 sigma % (rim, stump) "
             "| RMS err nm rest / rim / stump | rim covered / true mm2 | consistency | shell P / R % |")
     lines = [head, "|" + " --- |" * (head.count("|") - 1)]
     for r in rows:
@@ -207,7 +214,7 @@ def table(rows: list[dict]) -> str:
         rim = f"{g['rim']['covered_area_mm2']:.1f} / {g['rim']['true_area_mm2']:.1f}"
         cons = "ok" if r["consistency_ok"] else "FLAG: " + "; ".join(str(x)[:80] for x in r["consistency_flags"])
         lines.append(f"| {r['rig']} | {r['cameras']} | {_fmt(r['worst_state_of_limit'], '.2f')} | "
-                     f"{_fmt(r['coverage_pct'])} | {s1} | {s2} | {rms} | {rim} | {cons} | "
+                     f"{_fmt(r['run_coverage_pct'])} / {_fmt(r['coverage_pct'])} | {s1} | {s2} | {rms} | {rim} | {cons} | "
                      f"{_fmt(r['shell_precision_pct'])} / {_fmt(r['shell_recall_pct'])} |")
     return "\n".join(lines)
 

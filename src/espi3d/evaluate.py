@@ -15,7 +15,8 @@ where a mesh happens to be denser (a truth mesh sampled finer at the pole made a
 
 * ``coverage_pct`` / ``coverage_4_pct`` / ``coverage_3_pct``: *area-weighted* share of the
   reconstructed specimen surface (the mesh's vertices within ``max_dist_mm`` of the truth
-  surface *and* not beyond its edge, see below; vertex areas, a third of each adjacent triangle) whose vertices have a tuple of
+  surface *and* not beyond its edge, see below, *and*, where the rig wrote its material labels
+  (``truth/scene.ply``), labelled specimen; vertex areas, a third of each adjacent triangle) whose vertices have a tuple of
   >= 3 / >= 4 / exactly 3 cameras and a displacement in at least one state (a tuple whose phase is
   invalid in every state is no measurement) (``*_vertex_pct``: the same as vertex shares;
   ``coverage_all_pct``: over the whole mesh, plate included; ``off_truth_area_pct``: the mesh
@@ -407,6 +408,12 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         truth = _Truth(exp, pts, n_s, edge_tol, max_dist_mm)
         near = (truth.dist <= max_dist_mm) & truth.over
         beyond = (truth.dist <= max_dist_mm) & ~truth.over
+        if exp.truth_dir is not None and (Path(exp.truth_dir) / "scene.ply").is_file():
+            # the rig's material labels: the clamp where it meets the rim lies on the truth surface's
+            # edge, within max_dist_mm, but is no specimen
+            from .shape.segment_eval import true_specimen
+
+            near &= true_specimen(exp.truth_dir, pts)[0]
         # every figure is a surface integral: vertices weigh by their area, so that a mesh denser in
         # one region (Poisson's octree, a truth mesh sampled finer at the pole) does not tilt the means
         area_weighted = areas is not None and bool(np.all(np.isfinite(areas))) and areas.sum() > 0
