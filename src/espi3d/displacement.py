@@ -315,8 +315,6 @@ def solve_states(
     if out is None:
         out = SolveBuffers(nb, k, n)
     u, sd, rn, chi2, dof, changed = out.views(nb)
-    rn[...] = 0.0
-    changed[...] = False
     _apply_operators(solver.P, solver.E, solver.matched, solver.solvable, d, sg, u, sd, rn, chi2, dof, changed)
     # vertices that lost a camera in a state (a masked pixel): their own operator for that state
     for s in np.flatnonzero(changed.any(axis=1)):
@@ -402,9 +400,13 @@ class OperatorCache:
 def _apply_operators(P, E, matched, solvable, d, sg, u, sd, rn, chi2, dof, changed):  # pragma: no cover - numba
     # One pass per vertex and state: u = P d, var = P^2 sigma^2, residual r = d - E u. Vertices are
     # independent (no sums across them), so the parallel loop gives the serial loop's numbers.
+    # Every rn and changed of the block is written here (0 and False where not solved).
     nb, nk, nn = d.shape
     for b in range(nb):
         for n in prange(nn):
+            changed[b, n] = False
+            for k in range(nk):
+                rn[b, n, k] = 0.0
             if not solvable[n]:
                 for i in range(3):
                     u[b, n, i] = np.nan
