@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 from . import records
 from .faults import results_lock
+from .memory import release_memory
 from .options import ConfigError, from_mapping, to_mapping
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -345,24 +346,6 @@ def _run_stage(spec, exp, results, config, defaults, explicit, overwrite, progre
     if progress:
         progress(spec.name, 1.0, "done")
     return StageOutcome(spec.name, "ran", reason, time.perf_counter() - t0, outs)
-
-
-def release_memory() -> None:
-    """Give the memory a finished stage freed back to the system (glibc's ``malloc_trim``).
-
-    The stages run one after another in one process; the heap keeps what a stage freed (SfM's
-    and the dense stereo's gigabyte, in pieces too small to be unmapped), so without this every
-    later stage's peak sits on top of the largest earlier one. Nothing happens where the C
-    library is not glibc.
-    """
-    import ctypes
-    import gc
-
-    gc.collect()
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 def demo(out: str | Path, *, specimen: str = "sclera", small: bool = False, seed: int = 0,

@@ -27,6 +27,7 @@ from ..errors import StageError
 from ..faults import require_space
 from ..experiment import Experiment, read_image, toml_before_region
 from ..io import atomic_write_text, ensure_results_dir, write_ply
+from ..memory import release_memory
 from ..options import to_mapping
 from ..records import check, recorded
 from .dense import DenseOptions, DenseView, dense_cloud, select_pairs
@@ -601,6 +602,7 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> tup
     rec, sfm_info = run_sfm(image_root, images, work / "sfm", config.sfm, closed_ring=_closed_ring(exp.table_angles_deg),
                             log_path=work / "colmap.log", progress=lambda f, m: prog(0.45 * f, m))
     timings["sfm"] = time.perf_counter() - t0
+    release_memory()  # COLMAP's mapping leaves its freed bundle adjustments on the heap
     for cam in exp.camera_names:
         if not any(im.camera == cam and rec.find_image_with_name(im.name) is not None for im in images):
             raise StageError(f"no image of camera {cam} was registered", image_root / cam)
@@ -619,6 +621,7 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> tup
     cloud, pairs = _dense(exp, rec, images, wcams, grey_images, config, prog, image_root)
     timings["dense"] = time.perf_counter() - t0
     write_ply(work / "points.ply", cloud["points"], normals=cloud["normals"], grey=cloud["grey"])
+    release_memory()
 
     t0 = time.perf_counter()
     prog(0.85, "Poisson surface")
