@@ -75,6 +75,7 @@ __all__ = [
     "residual_coherence",
     "cell_grid",
     "noise_model",
+    "apply_sigma_model",
     "calibrate_state",
     "consistency_flags",
     "run_displacement",
@@ -122,6 +123,23 @@ class DisplacementConfig:
     """Raise instead of warning when a consistency check fails."""
     chunk_bytes: int = 1 << 19
     """Target HDF5 chunk size of u_nm / sigma_nm (balances per-state and per-point reads)."""
+    sigma_model: str = "physical"
+    """"physical": sigma also carries each camera's phase-filter bias and the mesh error (:mod:`espi3d.uncertainty`),
+    and the drop rule applies; "noise": the phase noise only."""
+    filter_bias_factor: float = 1.0
+    """Factor on the measured filter bias (re-filtering the unwrapped map; 1 = as measured)."""
+    mesh_error_factor: float = 0.0
+    """Standard uncertainty of a vertex's position along its normal over the dense cloud's RMS scatter about the
+    mesh's tangent plane (0: no mesh-error term; the scatter is a poor proxy of the mesh error on the rig family,
+    docs/measurements.md)."""
+    mesh_error_radius_mm: float = 0.15
+    """Radius of the dense-cloud neighbourhood of a vertex for that scatter, mm."""
+    drop_sigma_ratio: float = 2.5
+    """With sigma_model "physical": a vertex-state whose sigma length exceeds this x the state's median over the
+    shell, and whose filter-bias and mesh-error terms alone reach drop_bias_ratio x that median, gets no
+    displacement (counted as not measured; 0: keep all)."""
+    drop_bias_ratio: float = 0.5
+    """See drop_sigma_ratio: a vertex whose large sigma is noise alone (no bias term) is kept."""
 
     def __post_init__(self):
         if self.noise_model not in ("uniform", "modulation"):
@@ -130,6 +148,10 @@ class DisplacementConfig:
             raise ValueError(f"interp_noise must be 'correlated' or 'white', got {self.interp_noise!r}")
         if self.noise_source not in ("auto", "phase"):
             raise ValueError(f"noise_source must be 'auto' or 'phase', got {self.noise_source!r}")
+        if self.sigma_model not in ("physical", "noise"):
+            raise ValueError(f"sigma_model must be 'physical' or 'noise', got {self.sigma_model!r}")
+        if self.filter_bias_factor < 0 or self.mesh_error_factor < 0 or self.drop_sigma_ratio < 0:
+            raise ValueError("filter_bias_factor, mesh_error_factor and drop_sigma_ratio must be >= 0")
         if not 0.0 < self.false_alarm_per_run < 1.0:
             raise ValueError(f"false_alarm_per_run must be in (0, 1), got {self.false_alarm_per_run!r}")
 
@@ -1191,6 +1213,12 @@ def run_displacement(
                 ds = _create_outputs(out, mm, solver, exp, config, shell)
                 checks, mean_un, measured = _solve_all_states(heads, mm, solver, (noise, scale), white, ds, exp,
                                                               config, report, timings)
+                if config.sigma_model == "physical" and exp.n_states > 1:
+                    t0 = time.perf_counter()
+                    measured, mean_un, dropped = apply_sigma_model(heads, mm, solver, ds, exp, config, mesh_path,
+                                                                   shell, noise * checks.noise_scale[None, :])
+                    out["dropped_uncertain"] = dropped.astype(np.int32)
+                    timings["sigma_model"] = time.perf_counter() - t0
                 # covered: a tuple and a displacement in some state (a tuple whose phase is invalid in
                 # every state is not a measurement); the figures with a tuple alone are kept beside
                 measured_ts = np.where(measured, mm.matching.tuple_size, 0)
@@ -1219,6 +1247,65 @@ def run_displacement(
              "%.0f mm2 = %.1f%% of the mesh)", len(mm.vertices), shell_cov["coverage_pct"], shell_cov["coverage_4_pct"],
              shell_cov["with_tuple"]["coverage_pct"], shell_cov["shell_area_mm2"], shell_cov["shell_area_pct"])
     return out_path
+
+
+def apply_sigma_model(heads, mm: MeshMatching, solver: Solver, ds: dict, exp, config: DisplacementConfig, mesh_path,
+                      shell: np.ndarray, noise_rad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Add the filter-bias and mesh-error terms to the written sigma_nm and apply the drop rule, state by state.
+
+    Reads back each deformed state's ``u_nm`` and ``sigma_nm`` from ``ds`` (:func:`_create_outputs`),
+    adds ``sum_k P_ik^2 (t_filter,k^2 + t_mesh,k^2)`` (:func:`espi3d.uncertainty.state_terms`; the
+    mesh term needs the shape stage's dense cloud ``points.ply`` beside ``mesh_path``, none for a
+    mesh without one, e.g. a truth mesh) and drops the vertices above ``drop_sigma_ratio`` x the
+    state's median sigma (:func:`espi3d.uncertainty.drop_mask`). State 0 (the reference) is kept.
+    ``noise_rad`` (K, S): the phase noise the stage used (calibrated), whose share in the filter-bias
+    estimate is removed.
+
+    Returns ``measured`` (N,) bool, the mean u_n (S,) over what is kept, and the number of vertices
+    dropped per state (S,).
+    """
+    from . import uncertainty as unc
+
+    m, verts, normals = mm.matching, mm.vertices, mm.normals
+    n_s, n = exp.n_states, len(verts)
+    to_nm = exp.wavelength_nm / (2 * np.pi * exp.phase_sign)
+    cloud_path = Path(mesh_path).parent / "points.ply" if mesh_path is not None else None
+    if config.mesh_error_factor > 0 and cloud_path is not None and cloud_path.is_file():
+        from .io import read_ply
+
+        cloud = np.asarray(read_ply(cloud_path)["vertices"], dtype=np.float64)
+        sigma_h = config.mesh_error_factor * unc.cloud_scatter_mm(verts, normals, cloud, config.mesh_error_radius_mm)
+    else:
+        sigma_h = np.zeros(n)
+    shift = unc.normal_pixel_shift(mm.cameras, verts, normals)
+    windows = [unc.filter_window_px(f) for _, f in heads]
+    measured = np.zeros(n, bool)
+    mean_un = np.full(n_s, np.nan)
+    dropped = np.zeros(n_s, dtype=np.int64)
+    for s in range(n_s):
+        u = ds["u"][s].astype(np.float64)
+        if s > 0:
+            su = ds["sigma"][s].astype(np.float64)
+            maps = [(p[0], k[0] > 0) for p, k in read_phase_maps(heads, s, s + 1)]
+            noise_nm = None if noise_rad is None else np.abs(to_nm) * np.asarray(noise_rad)[:, s]
+            filt, mesh = unc.state_terms(maps, m.plans, solver.matched.T, windows, shift, sigma_h, to_nm,
+                                         noise_nm=noise_nm, filter_factor=config.filter_bias_factor)
+            extra = unc.model_variance(solver.P, filt) + unc.model_variance(solver.P, mesh)
+            su = np.sqrt(su**2 + extra)
+            drop = unc.drop_mask(su, config.drop_sigma_ratio, within=shell, model_var=extra,
+                                 bias_ratio=config.drop_bias_ratio)
+            u[drop] = np.nan
+            su[drop] = np.nan
+            dropped[s] = int(drop.sum())
+            ds["u"][s] = ds["round"](u, "u_nm")
+            ds["sigma"][s] = ds["round"](su, "sigma_nm")
+            measured |= np.isfinite(u).all(axis=1)
+        if np.isfinite(u).any():
+            mean_un[s] = np.nanmean(np.einsum("ni,ni->n", u, normals))
+    if dropped.any():
+        log.info("%d vertex-states left without displacement: sigma above %g x the state's median (at most %d "
+                 "vertices in one state)", dropped.sum(), config.drop_sigma_ratio, dropped.max())
+    return measured, mean_un, dropped
 
 
 def _shell(exp, out_dir: Path, mm: MeshMatching, mesh_path) -> np.ndarray:
