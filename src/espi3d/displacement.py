@@ -22,6 +22,13 @@ the noise after filtering, and speckle decorrelation makes it grow with the disp
 sigma is raised in 2 mm cells where the cameras disagree more than that (filtering across a
 sharp feature). The scale is stored as ``noise_scale`` (S,).
 
+With ``sigma_model="physical"`` (default) sigma also carries what the noise does not: each
+camera's phase-filter bias where the phase bends within the filter window (a steep stump's
+flanks), measured by re-filtering the unwrapped map, and optionally the mesh error
+(:mod:`espi3d.uncertainty`); a vertex-state whose sigma is more than ``drop_sigma_ratio`` x the
+state's median, with a bias term of its own, is left without displacement (``dropped_uncertain``
+(S,) counts them) and is not counted as measured.
+
 Consistency: a 4-tuple has one more equation than unknowns; its residual ``r = d - E u``
 normalised by the noise gives ``chi2 = sum_k r_k^2 / sigma_d,k^2`` with ``m - 3`` degrees of
 freedom (``W`` is proportional to the inverse noise covariance). A swapped camera, a
@@ -126,8 +133,9 @@ class DisplacementConfig:
     sigma_model: str = "physical"
     """"physical": sigma also carries each camera's phase-filter bias and the mesh error (:mod:`espi3d.uncertainty`),
     and the drop rule applies; "noise": the phase noise only."""
-    filter_bias_factor: float = 1.0
-    """Factor on the measured filter bias (re-filtering the unwrapped map; 1 = as measured)."""
+    filter_bias_factor: float = 1.5
+    """Factor on the filter bias measured by re-filtering the unwrapped map (which sees the curvature the first
+    filter left, less than the true one; calibrated on the default and six_cam_steep_stump rigs)."""
     mesh_error_factor: float = 0.0
     """Standard uncertainty of a vertex's position along its normal over the dense cloud's RMS scatter about the
     mesh's tangent plane (0: no mesh-error term; the scatter is a poor proxy of the mesh error on the rig family,

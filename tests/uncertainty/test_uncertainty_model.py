@@ -118,3 +118,17 @@ def test_drop_mask_keeps_points_whose_sigma_is_noise_alone():
     model = np.array([[0.0, 0, 0], [0.0, 0, 0], [0.0, 0, 0], [4.0, 0, 0], [1.0, 0, 0]])
     # median 3, limit 2 x 3 = 6: 7 nm with a 2 nm bias term (>= 0.5 x 3 nm) goes, 8 nm with 1 nm stays
     assert unc.drop_mask(s, 2.0, model_var=model, bias_ratio=0.5).tolist() == [False, False, False, True, False]
+
+
+def test_refilter_noise_gain_is_the_noise_share_of_the_bias_estimate():
+    # box-filtered white noise (the phase stage's residual noise) has no bias, yet re-filtering it
+    # changes it: the mean square of the estimate over the map's variance is refilter_noise_gain
+    import cv2
+
+    rng = np.random.default_rng(3)
+    white = rng.normal(0.0, 1.0, (400, 400))
+    nf = cv2.blur(white, (7, 7), borderType=cv2.BORDER_REFLECT)
+    b = unc.filter_bias_rad(nf, np.ones(nf.shape, bool), 7)[20:-20, 20:-20]
+    gain = np.mean(b**2) / np.var(nf)
+    # 360^2 px with a ~7 px correlation: a few thousand independent samples, a few % scatter
+    assert gain == pytest.approx(unc.refilter_noise_gain(7), rel=0.1)
