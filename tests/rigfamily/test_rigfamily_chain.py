@@ -9,7 +9,10 @@ benchmarks/bench_rigs.py; here the worst state is only held below twice its limi
 
 from __future__ import annotations
 
+import json
+
 import cv2  # noqa: F401  (before anything that may import pycolmap)
+import h5py
 import pytest
 
 from espi3d.evaluate import evaluate
@@ -27,7 +30,13 @@ def _run_and_evaluate(tmp_path, name: str) -> dict:
     exp = tmp_path / name
     simulate(exp, rig_preset(name, small=True, seed=0))
     run(exp, stages=("phase", "shape", "matching", "displacement"))
-    return evaluate(load_experiment(exp))
+    ev = evaluate(load_experiment(exp))
+    # the shell's coverage as run prints it (no truth) against evaluate's over the true specimen
+    # (issue 19: within 1 point; 0.09 / 0.20 points apart on these two rigs)
+    with h5py.File(exp / "results" / "displacement.h5", "r") as f:
+        printed = json.loads(f.attrs["coverage_json"])["shell"]["coverage_pct"]
+    assert abs(printed - ev["coverage_pct"]) < 1.0, (printed, ev["coverage_pct"])
+    return ev
 
 
 @pytest.mark.slow
