@@ -349,11 +349,13 @@ def _median_of_positive(values, n_states: int, n_comp: int = 3) -> list[float]:
     return out
 
 
-def _region(exp, results_dir: Path, tsize) -> dict | None:
+def _region(exp, results_dir: Path, tsize, specimen=None) -> dict | None:
     """The specimen region's precision/recall by area against the rig's material labels
     (:func:`espi3d.shape.segment_eval.evaluate_region`), and the coverage over the true specimen
     and over the region; None where the results are not on the shape stage's mesh. Without the
-    labels (``truth/scene.ply``: another simulator) the specimen is what lies on ``truth/shape.ply``."""
+    labels (``truth/scene.ply``: another simulator) the specimen is what lies on ``truth/shape.ply``.
+    ``specimen`` is :func:`~espi3d.shape.segment_eval.true_specimen` of the results' vertices when
+    already computed; the results' vertices are the mesh's when their counts agree."""
     mesh_ply = results_dir / "shape" / "mesh.ply"
     truth = Path(exp.truth_dir) if exp.truth_dir is not None else None
     if truth is None or not mesh_ply.is_file() or not any((truth / n).is_file() for n in ("scene.ply", "shape.ply")):
@@ -364,7 +366,7 @@ def _region(exp, results_dir: Path, tsize) -> dict | None:
     mesh = read_ply(mesh_ply)  # read once, for the check and the scores
     if len(mesh["vertices"]) != len(tsize):  # matched against another mesh (--shape-from truth)
         return None
-    return evaluate_region(exp, results_dir, tuple_size=tsize, mesh=mesh)
+    return evaluate_region(exp, results_dir, tuple_size=tsize, mesh=mesh, specimen=specimen)
 
 
 def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, edge_tol: float = 0.5,
@@ -408,12 +410,14 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
         truth = _Truth(exp, pts, n_s, edge_tol, max_dist_mm)
         near = (truth.dist <= max_dist_mm) & truth.over
         beyond = (truth.dist <= max_dist_mm) & ~truth.over
+        specimen = None
         if exp.truth_dir is not None and (Path(exp.truth_dir) / "scene.ply").is_file():
             # the rig's material labels: the clamp where it meets the rim lies on the truth surface's
             # edge, within max_dist_mm, but is no specimen
             from .shape.segment_eval import true_specimen
 
-            near &= true_specimen(exp.truth_dir, pts)[0]
+            specimen = true_specimen(exp.truth_dir, pts)
+            near &= specimen[0]
         # every figure is a surface integral: vertices weigh by their area, so that a mesh denser in
         # one region (Poisson's octree, a truth mesh sampled finer at the pole) does not tilt the means
         area_weighted = areas is not None and bool(np.all(np.isfinite(areas))) and areas.sum() > 0
@@ -450,7 +454,7 @@ def evaluate(exp, results_dir: Path | None = None, *, max_dist_mm: float = 0.5, 
                    consistency)
     if regions:
         res["hard_regions"] = _region_figures(regions, pooled, tsize, wv)
-    region = _region(exp, results_dir, tsize)
+    region = _region(exp, results_dir, tsize, specimen)
     if region is not None:
         res["region"] = region
     if (results_dir / "strain.h5").is_file():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from espi3d.errors import ExperimentError
+from espi3d.errors import ExperimentError, StageError
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +65,16 @@ def test_evaluate_region_against_the_labels(with_mesh):
     assert out["precision_pct"] >= 98.0 and out["recall_pct"] >= 98.0, out
     assert "scene.ply" in out["labels"]
     assert out["coverage_region_pct"] == pytest.approx(100.0)
+    # labels computed once by the caller (evaluate) give the same scores; labels of another mesh are refused
+    from espi3d.io import read_ply
+    from espi3d.shape.segment_eval import true_specimen
+
+    exp = load_experiment(root)
+    V = read_ply(exp.results_dir / "shape" / "mesh.ply")["vertices"]
+    again = evaluate_region(exp, tuple_size=np.where(region.vertex, 4, 0), specimen=true_specimen(exp.truth_dir, V))
+    assert again == out
+    with pytest.raises(StageError, match="labels have"):
+        evaluate_region(exp, specimen=true_specimen(exp.truth_dir, V[:-1]))
 
 
 def _set_shell(root, text: str) -> None:

@@ -62,7 +62,7 @@ def region_scores(region, truth, areas) -> dict:
     }
 
 
-def evaluate_region(exp, results_dir=None, *, tuple_size=None, mesh=None) -> dict:
+def evaluate_region(exp, results_dir=None, *, tuple_size=None, mesh=None, specimen=None) -> dict:
     """The shell region's precision/recall (and coverage, given tuple sizes) on the shape stage's mesh.
 
     Parameters
@@ -75,6 +75,9 @@ def evaluate_region(exp, results_dir=None, *, tuple_size=None, mesh=None) -> dic
         Cameras per vertex (``displacement.h5``'s ``tuple_size``, same vertices as ``mesh.ply``).
     mesh : dict, optional
         ``results/shape/mesh.ply`` as :func:`espi3d.io.read_ply` returns it, when already read.
+    specimen : tuple of ((N,) bool ndarray, str), optional
+        :func:`true_specimen` of the mesh's vertices, when already computed (it reads the truth
+        scene and queries a tree over every vertex).
 
     Returns
     -------
@@ -94,7 +97,9 @@ def evaluate_region(exp, results_dir=None, *, tuple_size=None, mesh=None) -> dic
     V, F = mesh["vertices"], mesh["faces"]
     areas = vertex_areas(V, F)
     region = shell_mask(exp, results_dir, mesh=mesh)
-    truth, source = true_specimen(exp.truth_dir, V)
+    truth, source = true_specimen(exp.truth_dir, V) if specimen is None else specimen
+    if len(truth) != len(V):
+        raise StageError(f"the specimen labels have {len(truth)} vertices, the mesh {len(V)}", results_dir / "shape" / "mesh.ply")
     out = region_scores(region, truth, areas)
     out["labels"] = source
     if tuple_size is not None:
