@@ -57,6 +57,7 @@ __all__ = [
     "gauge_support",
     "gauge_gradient",
     "gauge_strain",
+    "gauge_strain_states",
     "select_gauge",
     "correlation_factor",
     "residual_correlation_length",
@@ -337,14 +338,96 @@ def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _gram(X: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(B, m, m) weighted Gram matrices ``sum_k w X_ki X_kj`` of (B, k, m) rows."""
-    m = X.shape[-1]
-    wX = X * w[..., None]
-    G = np.empty(X.shape[:1] + (m, m))
-    for i in range(m):
-        for j in range(i, m):
-            G[:, i, j] = G[:, j, i] = np.sum(wX[..., i] * X[..., j], axis=1)
+    """(B, m, m) weighted Gram matrices ``sum_k w X_ki X_kj`` of (B, k, m) rows.
+
+    The sums are NumPy's pairwise sums of ``(X_ki w_k) X_kj`` over ``k`` (``np.sum(..., axis=1)``),
+    bit for bit, without the (B, k) temporaries.
+    """
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    w = np.ascontiguousarray(np.broadcast_to(w, X.shape[:2]), dtype=np.float64)
+    G = np.empty(X.shape[:1] + (X.shape[-1],) * 2)
+    if X.shape[1] == 0:
+        G[...] = 0.0
+        return G
+    _gram_rows(X, w, G, np.empty((max(len(X), 1), X.shape[1])))
     return G
+
+
+def _pairwise_block(a, lo, n):  # pragma: no cover - numba
+    """NumPy's pairwise sum of ``a[lo:lo + n]`` for ``n <= 128`` (8 accumulators from 8 values on)."""
+    if n < 8:
+        res = -0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+def _pairwise(a, lo, n):  # pragma: no cover - numba
+    """NumPy's pairwise sum of ``a[lo:lo + n]``: blocks of at most 128 values, halves (rounded to 8)
+    above, added as NumPy's recursion adds them (evaluated with a stack: no recursion, which
+    Numba's cache does not keep)."""
+    if n <= 128:
+        return _pairwise_block(a, lo, n)
+    todo_lo = np.empty(128, np.int64)
+    todo_n = np.empty(128, np.int64)  # -1: add the last two sums
+    vals = np.empty(128)
+    top = 0
+    nv = 0
+    todo_lo[0] = lo
+    todo_n[0] = n
+    top = 1
+    while top > 0:
+        top -= 1
+        t_lo = todo_lo[top]
+        t_n = todo_n[top]
+        if t_n < 0:
+            vals[nv - 2] = vals[nv - 2] + vals[nv - 1]
+            nv -= 1
+        elif t_n <= 128:
+            vals[nv] = _pairwise_block(a, t_lo, t_n)
+            nv += 1
+        else:
+            n2 = t_n // 2
+            n2 -= n2 % 8
+            todo_n[top] = -1
+            todo_lo[top + 1] = t_lo + n2
+            todo_n[top + 1] = t_n - n2
+            todo_lo[top + 2] = t_lo
+            todo_n[top + 2] = n2
+            top += 3
+    return vals[0]
+
+
+def _gram_rows_py(X, w, G, buf):  # pragma: no cover - numba
+    """The body of :func:`_gram`: each row's products into ``buf`` (one per row), then summed."""
+    nb, k, m = X.shape
+    for b in prange(nb):
+        a = buf[b]
+        for i in range(m):
+            for j in range(i, m):
+                for q in range(k):
+                    a[q] = X[b, q, i] * w[b, q] * X[b, q, j]
+                v = _pairwise(a, 0, k)
+                G[b, i, j] = v
+                G[b, j, i] = v
 
 
 def _subsample(points: np.ndarray, idx: np.ndarray, spacing: float) -> np.ndarray:
@@ -872,9 +955,13 @@ try:
     from numba import njit, prange
 
     _correlated_quadratic = njit(cache=True, nogil=True, parallel=True)(_correlated_quadratic_py)
+    _pairwise_block = njit(cache=True, nogil=True)(_pairwise_block)
+    _pairwise = njit(cache=True, nogil=True)(_pairwise)
+    _gram_rows = njit(cache=True, nogil=True, parallel=True)(_gram_rows_py)
 except ImportError:  # pragma: no cover - numba is a dependency; kept importable without it
     prange = range
     _correlated_quadratic = _correlated_quadratic_py
+    _gram_rows = _gram_rows_py
 
 
 def residual_correlation_length(points_mm: np.ndarray, chi2: np.ndarray, *, max_lag_mm: float,
@@ -1116,3 +1203,288 @@ def remove_rigid_body(points_mm: np.ndarray, u_nm: np.ndarray, weights: np.ndarr
     out = u @ Rt.T + ((x - xbar) @ (Rt - np.eye(3)).T) * NM_PER_MM - Rt @ um
     out[~np.isfinite(u).all(axis=1)] = np.nan
     return out, R, t_nm
+
+
+def gauge_strain_states(op: GaugeOperator, u_sup: np.ndarray, sigma_sup: np.ndarray,
+                        op_half: GaugeOperator | None = None, *, z: float = 2.0) -> dict:
+    """The stored strain fields of a batch of states in one fused pass (the strain stage's path).
+
+    The same numbers, bit for bit, as :func:`gauge_strain` state by state (and, with
+    ``op_half``, :func:`add_smoothing_bias` with the half-gauge's :func:`gauge_strain`): every
+    sum is taken in the order NumPy and SciPy take it there. One pass over the operator's rows
+    serves all the states (their values lie side by side in memory), and no per-vertex
+    temporaries are made, so the cost is the multiply-adds of the fits.
+
+    Parameters
+    ----------
+    op : GaugeOperator
+        Its columns index the rows of ``u_sup`` (``op.support`` is not read); ``variance_factor``
+        applied where set.
+    u_sup, sigma_sup : (P, 3, S) ndarray (float32 or float64)
+        Displacement of the support points and its standard uncertainty per component, nm,
+        states on the last axis.
+    op_half : GaugeOperator, optional
+        The fit over half the gauge's area on the same columns (:func:`half_gauge_support`):
+        its smoothing bias is added to the uncertainty (:func:`add_smoothing_bias`).
+    z : float, optional
+        Threshold of that comparison, in sigmas of the difference.
+
+    Returns
+    -------
+    dict
+        ``E``, ``E_sigma`` (S, N, 3) and ``principal``, ``principal_sigma`` (S, N, 2) float64;
+        NaN where the vertex has no fit.
+    """
+    u = np.asarray(u_sup)
+    sg = np.asarray(sigma_sup)
+    if u.ndim != 3 or u.shape[1] != 3 or sg.shape != u.shape:
+        raise ValueError(f"u_sup and sigma_sup must be (P, 3, S) of the same shape, got {u.shape} and {sg.shape}")
+    if u.dtype not in (np.float32, np.float64) or sg.dtype != u.dtype:
+        u, sg = u.astype(np.float64), sg.astype(np.float64)
+    n = op.L1.shape[0]
+    n_s = u.shape[2]
+    main = _fused_arrays(op, n)
+    half = _fused_arrays(op_half, n) if op_half is not None else main
+    E = np.empty((n_s, n, 3))
+    Es = np.empty((n_s, n, 3))
+    Pr = np.empty((n_s, n, 2))
+    Ps = np.empty((n_s, n, 2))
+    if n and n_s:
+        _fused_strain(*main, *half, op_half is not None, float(z) * float(z), np.ascontiguousarray(u),
+                      np.ascontiguousarray(sg), E, Es, Pr, Ps)
+    return {"E": E, "E_sigma": Es, "principal": Pr, "principal_sigma": Ps}
+
+
+def _fused_arrays(op: GaugeOperator, n: int):
+    """The CSR arrays, basis, validity and variance factor of an operator, as the fused kernel reads them."""
+    L1, L2 = op.L1.tocsr(), op.L2.tocsr()
+    if L1.shape[0] != n or L2.shape != L1.shape or not np.array_equal(L1.indptr, L2.indptr):
+        raise ValueError("the operators' rows do not match")
+    vf = np.full(n, np.nan) if op.variance_factor is None else np.asarray(op.variance_factor, np.float64)
+    return (L1.indptr.astype(np.int64), L1.indices.astype(np.int64), np.asarray(L1.data, np.float64),
+            np.asarray(L2.data, np.float64), np.ascontiguousarray(op.basis, dtype=np.float64),
+            np.asarray(op.valid, bool), vf, op.variance_factor is not None)
+
+
+def _nanmax0(x, floor):  # np.maximum(x, floor): NaN propagates
+    return x if (x >= floor or x != x) else floor
+
+
+def _fit_sums(indptr, cols, l1, l2, u, sg, i, g1, g2, s11, s22, s12):
+    """Row ``i``'s sparse products for every state: ``L1 @ u``, ``L2 @ u`` and ``P @ sigma^2`` (SciPy's order)."""
+    n_s = u.shape[2]
+    for c in range(3):
+        for s in range(n_s):
+            g1[c, s] = 0.0
+            g2[c, s] = 0.0
+            s11[c, s] = 0.0
+            s22[c, s] = 0.0
+            s12[c, s] = 0.0
+    for p in range(indptr[i], indptr[i + 1]):
+        j = cols[p]
+        a1 = l1[p]
+        a2 = l2[p]
+        p11 = a1 * a1
+        p22 = a2 * a2
+        p12 = a1 * a2
+        for c in range(3):
+            for s in range(n_s):
+                x = np.float64(u[j, c, s])
+                v = np.float64(sg[j, c, s])
+                v = v * v
+                g1[c, s] += a1 * x
+                g2[c, s] += a2 * x
+                s11[c, s] += p11 * v
+                s22[c, s] += p22 * v
+                s12[c, s] += p12 * v
+
+
+def _fit_strain(b, g1, g2, s11, s22, s12, s, factor, use_factor, out):
+    """E11, E22, E12 and the covariance (c00, c11, c22, c01, c02, c12) of one vertex and state.
+
+    The operations of :func:`gauge_gradient`, :func:`strain_from_gradient` and
+    :func:`_strain_covariance` in their order.
+    """
+    G00 = g1[0, s] / 1e6
+    G10 = g1[1, s] / 1e6
+    G20 = g1[2, s] / 1e6
+    G01 = g2[0, s] / 1e6
+    G11 = g2[1, s] / 1e6
+    G21 = g2[2, s] / 1e6
+    # B^T G and G^T G, sums over the world component in order
+    btg00 = b[0, 0] * G00 + b[0, 1] * G10 + b[0, 2] * G20
+    btg01 = b[0, 0] * G01 + b[0, 1] * G11 + b[0, 2] * G21
+    btg10 = b[1, 0] * G00 + b[1, 1] * G10 + b[1, 2] * G20
+    btg11 = b[1, 0] * G01 + b[1, 1] * G11 + b[1, 2] * G21
+    gtg00 = G00 * G00 + G10 * G10 + G20 * G20
+    gtg01 = G00 * G01 + G10 * G11 + G20 * G21
+    gtg11 = G01 * G01 + G11 * G11 + G21 * G21
+    out[0] = 0.5 * ((btg00 + btg00) + gtg00)
+    out[1] = 0.5 * ((btg11 + btg11) + gtg11)
+    out[2] = 0.5 * ((btg01 + btg10) + gtg01)
+    c00 = 0.0
+    c11 = 0.0
+    c01 = 0.0
+    c22 = 0.0
+    c02 = 0.0
+    c12 = 0.0
+    for c in range(3):
+        e1 = b[0, c]
+        e2 = b[1, c]
+        S11 = s11[c, s]
+        S22 = s22[c, s]
+        S12 = s12[c, s]
+        if c == 0:
+            c00 = e1 * e1 * S11
+            c11 = e2 * e2 * S22
+            c01 = e1 * e2 * S12
+            c22 = e1 * e1 * S22 + 2.0 * e1 * e2 * S12 + e2 * e2 * S11
+            c02 = e1 * (e1 * S12 + e2 * S11)
+            c12 = e2 * (e1 * S22 + e2 * S12)
+        else:
+            c00 += e1 * e1 * S11
+            c11 += e2 * e2 * S22
+            c01 += e1 * e2 * S12
+            c22 += e1 * e1 * S22 + 2.0 * e1 * e2 * S12 + e2 * e2 * S11
+            c02 += e1 * (e1 * S12 + e2 * S11)
+            c12 += e2 * (e1 * S22 + e2 * S12)
+    c22 = 0.25 * c22
+    c02 = 0.5 * c02
+    c12 = 0.5 * c12
+    out[3] = c00 / 1e12
+    out[4] = c11 / 1e12
+    out[5] = c22 / 1e12
+    out[6] = c01 / 1e12
+    out[7] = c02 / 1e12
+    out[8] = c12 / 1e12
+    if use_factor:
+        for k in range(3, 9):
+            out[k] = out[k] * factor
+
+
+def _principal_sigma_one(E11, E22, E12, cov, out):
+    """:func:`_principal_sigma`'s ``principal_sigma`` of one vertex (cov: c00, c11, c22, c01, c02, c12)."""
+    d = 0.5 * (E11 - E22)
+    R = _nanmax0(np.hypot(d, E12), 1e-300)
+    c2 = d / R
+    s2 = E12 / R
+    C = ((cov[0], cov[3], cov[4]), (cov[3], cov[1], cov[5]), (cov[4], cov[5], cov[2]))
+    for m in range(2):
+        if m == 0:
+            g = (0.5 + 0.5 * c2, 0.5 - 0.5 * c2, s2)
+        else:
+            g = (0.5 - 0.5 * c2, 0.5 + 0.5 * c2, -s2)
+        q = 0.0
+        first = True
+        for a in range(3):
+            for k in range(3):
+                t = g[a] * C[a][k] * g[k]
+                if first:
+                    q = t
+                    first = False
+                else:
+                    q += t
+        out[m] = np.sqrt(_nanmax0(q, 0.0))
+
+
+def _fused_strain_py(indptr, cols, l1, l2, basis, valid, vf, use_vf,
+                     indptr_h, cols_h, l1_h, l2_h, basis_h, valid_h, vf_h, use_vf_h,
+                     with_half, zz, u, sg, E, Es, Pr, Ps):  # pragma: no cover - numba
+    """The body of :func:`gauge_strain_states` (rows in parallel; each row's states side by side)."""
+    n = len(indptr) - 1
+    for i in prange(n):
+        _strain_row(i, indptr, cols, l1, l2, basis, valid, vf, use_vf, indptr_h, cols_h, l1_h, l2_h, basis_h,
+                    valid_h, vf_h, use_vf_h, with_half, zz, u, sg, E, Es, Pr, Ps)
+
+
+def _strain_row(i, indptr, cols, l1, l2, basis, valid, vf, use_vf, indptr_h, cols_h, l1_h, l2_h, basis_h,
+                valid_h, vf_h, use_vf_h, with_half, zz, u, sg, E, Es, Pr, Ps):  # pragma: no cover - numba
+    """Row ``i`` of :func:`_fused_strain_py`, every state."""
+    n_s = u.shape[2]
+    nan = np.nan
+    if not valid[i]:
+        for s in range(n_s):
+            for k in range(3):
+                E[s, i, k] = nan
+                Es[s, i, k] = nan
+            for k in range(2):
+                Pr[s, i, k] = nan
+                Ps[s, i, k] = nan
+        return
+    if True:
+        acc = np.empty((10, 3, n_s))
+        g1, g2, s11, s22, s12 = acc[0], acc[1], acc[2], acc[3], acc[4]
+        h1, h2, t11, t22, t12 = acc[5], acc[6], acc[7], acc[8], acc[9]
+        res = np.empty(9)
+        res_h = np.empty(9)
+        T = np.empty((3, 3))
+        Mo = np.empty((2, 2))
+        ps = np.empty(2)
+        _fit_sums(indptr, cols, l1, l2, u, sg, i, g1, g2, s11, s22, s12)
+        b = basis[i]
+        if with_half:
+            _fit_sums(indptr_h, cols_h, l1_h, l2_h, u, sg, i, h1, h2, t11, t22, t12)
+            bh = basis_h[i]
+        for s in range(n_s):
+            _fit_strain(b, g1, g2, s11, s22, s12, s, vf[i], use_vf, res)
+            E11, E22, E12 = res[0], res[1], res[2]
+            E[s, i, 0] = E11
+            E[s, i, 1] = E22
+            E[s, i, 2] = E12
+            m = 0.5 * (E11 + E22)
+            d = 0.5 * (E11 - E22)
+            R = np.hypot(d, E12)
+            Pr[s, i, 0] = m + R
+            Pr[s, i, 1] = m - R
+            if with_half:
+                if valid_h[i]:
+                    _fit_strain(bh, h1, h2, t11, t22, t12, s, vf_h[i], use_vf_h, res_h)
+                    # the half gauge's strain in this gauge's basis: B_h^T M B_h, then B (.) B^T
+                    M = ((res_h[0], res_h[2]), (res_h[2], res_h[1]))
+                    for a in range(3):
+                        for c in range(3):
+                            t = bh[0, a] * M[0][0] * bh[0, c]
+                            t += bh[0, a] * M[0][1] * bh[1, c]
+                            t += bh[1, a] * M[1][0] * bh[0, c]
+                            t += bh[1, a] * M[1][1] * bh[1, c]
+                            T[a, c] = t
+                    for k in range(2):
+                        for q in range(2):
+                            t = 0.0
+                            for a in range(3):
+                                for c in range(3):
+                                    if a == 0 and c == 0:
+                                        t = b[k, a] * T[a, c] * b[q, c]
+                                    else:
+                                        t += b[k, a] * T[a, c] * b[q, c]
+                            Mo[k, q] = t
+                    Eh = (Mo[0, 0], Mo[1, 1], 0.5 * (Mo[0, 1] + Mo[1, 0]))
+                    var_h = (res_h[3], res_h[4], res_h[5])
+                else:
+                    Eh = (nan, nan, nan)
+                    var_h = (nan, nan, nan)
+                for k in range(3):
+                    dk = res[k] - Eh[k]
+                    var_d = _nanmax0(var_h[k] - res[3 + k], 0.0)
+                    if dk * dk > zz * var_d and np.isfinite(dk):
+                        res[3 + k] = res[3 + k] + 4.0 * _nanmax0(dk * dk - var_d, 0.0)
+                    else:
+                        res[3 + k] = res[3 + k] + 0.0
+            for k in range(3):
+                Es[s, i, k] = np.sqrt(_nanmax0(res[3 + k], 0.0))
+            _principal_sigma_one(E11, E22, E12, res[3:], ps)
+            Ps[s, i, 0] = ps[0]
+            Ps[s, i, 1] = ps[1]
+
+
+try:
+    from numba import njit as _njit
+
+    _nanmax0 = _njit(cache=True, inline="always")(_nanmax0)
+    _fit_sums = _njit(cache=True, nogil=True)(_fit_sums)
+    _fit_strain = _njit(cache=True, nogil=True)(_fit_strain)
+    _principal_sigma_one = _njit(cache=True, nogil=True)(_principal_sigma_one)
+    _strain_row = _njit(cache=True, nogil=True)(_strain_row)
+    _fused_strain = _njit(cache=True, nogil=True, parallel=True)(_fused_strain_py)
+except ImportError:  # pragma: no cover - numba is a dependency
+    _fused_strain = _fused_strain_py

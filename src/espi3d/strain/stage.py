@@ -44,8 +44,8 @@ from ..errors import StageError
 from ..io import atomic_path
 from ..records import recorded
 from ..results import GZIP_LEVEL, STORED_STRAIN_FIELDS, create_compact, round_for_storage
-from .core import (add_smoothing_bias, build_gauge_operator, correlation_factor, gauge_strain, gauge_support,
-                   half_gauge_support, remove_rigid_body, residual_correlation_length, select_gauge)
+from .core import (build_gauge_operator, correlation_factor, gauge_strain_states, gauge_support, half_gauge_support,
+                   remove_rigid_body, residual_correlation_length, select_gauge)
 
 __all__ = ["StrainConfig", "run_strain", "strain_inputs", "strain_outputs", "STRAIN_UNITS"]
 
@@ -252,7 +252,7 @@ def run_strain(
         with atomic_path(out_path, suffix=".h5") as tmp:
             with h5py.File(tmp, "w") as out:
                 _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config, cs, report,
-                              correlation)
+                              correlation, folder=results_dir)
                 if adaptive:
                     out.attrs["gauge_selection_state"] = int(peak)
                 out.attrs["source"] = str(src)
@@ -342,16 +342,16 @@ def _adaptive_radius(pts, normals, u, sg, finite_all, finite_any, config: Strain
 
 
 def _support_states(du, dsg, support, pts, weights, config: StrainConfig, cs: int, s0: int, s1: int,
-                    rigid: list | None):
-    """(S', P, 3) float64 displacement and sigma of the support points in states ``s0:s1``.
+                    rigid: list | None, dtype=np.float64):
+    """(S', P, 3) displacement and sigma of the support points in states ``s0:s1``.
 
     Read by chunks of ``cs`` states; each state's rigid-body motion is removed over *all* its
     vertices first where asked (and recorded in ``rigid`` when it is a list), as the unblocked
     fit would.
     """
     n = s1 - s0
-    u_sup = np.empty((n, len(support), 3))
-    sg_sup = np.empty((n, len(support), 3))
+    u_sup = np.empty((n, len(support), 3), dtype)
+    sg_sup = np.empty((n, len(support), 3), dtype)
     for c0 in range(s0, s1, cs):
         c1 = min(c0 + cs, s1)
         u = du[c0:c1]
@@ -363,19 +363,123 @@ def _support_states(du, dsg, support, pts, weights, config: StrainConfig, cs: in
                 if rigid is not None:
                     rigid.append({"state": c0 + b, "rotation": R.tolist(), "translation_nm": t.tolist()})
             u_sup[c0 - s0 + b] = ub[support]
-            sg_sup[c0 - s0 + b] = sg[b].astype(np.float64)[support]
+            sg_sup[c0 - s0 + b] = sg[b][support]
     return u_sup, sg_sup
 
 
+def _mb_bytes(mb: float) -> int:
+    return int(mb * 1e6)
+
+
+def _state_batches(n_s: int, n_support: int, block: int, chunk_mb: float) -> list[tuple[int, int]]:
+    """Batches of states that one fused pass of a block of rows serves: each batch's support
+    displacement and sigma (float64, P x 3 x 2) and its four outputs (float64, 10 values per row)
+    within ``chunk_mb``, at most 64 states, and about equal so that no batch is a sliver."""
+    per_state = n_support * 3 * 8 * 2 + block * 10 * 8
+    most = int(max(1, min(n_s, 64, _mb_bytes(chunk_mb) // per_state)))
+    n_b = -(-n_s // most)
+    size = -(-n_s // n_b)
+    return [(s0, min(s0 + size, n_s)) for s0 in range(0, n_s, size)]
+
+
+class _SupportStore:
+    """The support points' displacement and sigma of every state, by batch, (P, 3, S') each.
+
+    Read from ``displacement.h5`` once for all the blocks of rows (the file is compressed: a
+    read per block would decompress it once per block). Held in memory when it fits in
+    ``chunk_mb``, else in an unnamed temporary file beside the output (mapped, deleted on
+    close). float32 as stored in ``displacement.h5`` (exact), float64 once a rigid-body motion
+    is removed.
+    """
+
+    def __init__(self, du, dsg, support, pts, weights, config: StrainConfig, cs: int, batches, folder: Path,
+                 rigid: list):
+        import tempfile
+
+        dtype = np.float64 if config.remove_rigid_body else np.float32
+        size = max(b - a for a, b in batches)
+        shape = (len(batches), 2, len(support), 3, size)
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        self._file = None
+        if nbytes <= _mb_bytes(config.chunk_mb):
+            self.data = np.zeros(shape, dtype)
+        else:
+            self._file = tempfile.TemporaryFile(dir=folder, prefix=".strain-support-")
+            self._file.truncate(nbytes)
+            self.data = np.memmap(self._file, dtype=dtype, mode="r+", shape=shape)
+        self.batches = batches
+        for k, (s0, s1) in enumerate(batches):
+            u, sg = _support_states(du, dsg, support, pts, weights, config, cs, s0, s1, rigid, dtype)
+            self.data[k, 0, :, :, :s1 - s0] = u.transpose(1, 2, 0)
+            self.data[k, 1, :, :, :s1 - s0] = sg.transpose(1, 2, 0)
+            del u, sg
+
+    def batch(self, k: int):
+        """(u, sigma) of batch ``k``, (P, 3, S') each (padded to the largest batch with zeros)."""
+        return self.data[k, 0], self.data[k, 1]
+
+    def close(self) -> None:
+        self.data = None
+        if self._file is not None:
+            self._file.close()
+
+
+class _ChunkStates:
+    """Writes a block of rows of every state to the (1, C, ...) chunks of the stored strain datasets.
+
+    Blocks that cover whole chunks are rounded, shuffled and deflated on a thread pool
+    (:func:`espi3d.h5chunks.encode_chunk`) and stored with ``write_direct_chunk``, as HDF5 itself
+    would store them (the values read back are the same); other blocks go through h5py.
+    """
+
+    def __init__(self, dsets: dict, threads: int = 2):
+        from concurrent.futures import ThreadPoolExecutor
+
+        from ..h5chunks import available_codec, shuffle_deflate_level
+
+        self.dsets = dsets
+        self.codec = available_codec("auto")
+        self.levels = {name: shuffle_deflate_level(ds) for name, ds in dsets.items()}
+        self.pool = ThreadPoolExecutor(max(int(threads), 1), thread_name_prefix="strain-chunks")
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True)
+
+    def write(self, name: str, s0: int, r0: int, values: np.ndarray) -> None:
+        """``ds[s0:s0 + S', r0:r0 + B] = round_for_storage(values)`` for values (S', B, ...) float64."""
+        from ..h5chunks import encode_chunk
+
+        ds = self.dsets[name]
+        n_c = ds.chunks[1]
+        r1 = r0 + values.shape[1]
+        if r0 % n_c or (r1 % n_c and r1 != ds.shape[1]):
+            ds[s0:s0 + len(values), r0:r1] = round_for_storage(values, name)
+            return
+        level, fill = self.levels[name], ds.fillvalue
+
+        def encode(key):
+            b, c0 = key
+            block = round_for_storage(values[b, c0:c0 + n_c], name)
+            if len(block) < n_c:  # at the dataset's edge: HDF5 pads with the fill value
+                full = np.full((n_c,) + block.shape[1:], fill, dtype=block.dtype)
+                full[:len(block)] = block
+                block = full
+            return encode_chunk(block[None], level, self.codec)
+
+        keys = [(b, c0) for b in range(len(values)) for c0 in range(0, values.shape[1], n_c)]
+        for (b, c0), data in zip(keys, self.pool.map(encode, keys)):
+            ds.id.write_direct_chunk((s0 + b, r0 + c0, 0), data)
+
+
 def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config: StrainConfig,
-                  cs: int, report, correlation_mm: float = 0.0) -> None:
+                  cs: int, report, correlation_mm: float = 0.0, folder: Path | None = None) -> None:
     """Every state's gauge strain into the open ``strain.h5``, by blocks of vertices.
 
     The gauge operator is built for one block of ``config.block_vertices`` rows at a time and
     applied to every state before the next block (each row is the same as in the whole
-    operator, so the results do not depend on the block). The fits read only the support
-    points' displacement: read once for all states when it fits in ``chunk_mb``, else once per
-    block.
+    operator, so the results do not depend on the block), a batch of states at a time in one
+    fused pass (:func:`espi3d.strain.core.gauge_strain_states`). The fits read only the support
+    points' displacement, gathered once for all the blocks (:class:`_SupportStore`).
     """
     du, dsg = fin["u_nm"], fin["sigma_nm"]
     n_s, n_p = du.shape[:2]
@@ -395,47 +499,46 @@ def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, 
     support = plan.support
     cols = np.arange(len(support))
     rigid = []
-    cached = None
-    if n_s * len(support) * 48 <= config.chunk_mb * 1e6:
-        cached = _support_states(du, dsg, support, pts, weights, config, cs, 0, n_s, rigid)
+    batches = _state_batches(n_s, len(support), min(block, n_p), config.chunk_mb)
+    report(0.07, "strain: the support points of every state")
+    store = _SupportStore(du, dsg, support, pts, weights, config, cs, batches,
+                          Path(folder) if folder is not None else Path("."), rigid)
+    writer = _ChunkStates(dsets)
     opts = _operator_options(finite_all, finite_any, config)
     # the smoothing-bias check: the same support fitted over half the gauge's area
     half = half_gauge_support(plan) if config.bias_check and np.ndim(radius) == 0 else None
     n_valid = n_gauge_sum = truncated = 0
-    for r0 in range(0, n_p, block):
-        rows = slice(r0, min(r0 + block, n_p))
-        op = build_gauge_operator(pts, normals, radius, rows=rows, plan=plan, **opts)
-        op = dataclasses.replace(op, variance_factor=correlation_factor(op, pts, correlation_mm))
-        local_half = None
-        if half is not None:
-            op_half = build_gauge_operator(pts, normals, float(radius) / math.sqrt(2.0), rows=rows, plan=half, **opts)
-            local_half = dataclasses.replace(op_half, support=cols,
-                                             variance_factor=correlation_factor(op_half, pts, correlation_mm))
-            del op_half
-        basis_ds[rows] = op.basis.astype(np.float32)
-        n_gauge_ds[rows] = op.n_gauge.astype(np.int32)
-        radius_ds[rows] = op.radius_mm.astype(np.float32)
-        n_valid += int(op.valid.sum())
-        n_gauge_sum += int(op.n_gauge[op.valid].sum())
-        truncated += op.truncated
-        # the operator's columns index the support points' own arrays
-        local = dataclasses.replace(op, support=cols)
-        for s0 in range(0, n_s, cs):
-            s1 = min(s0 + cs, n_s)
-            if cached is not None:
-                u_sup, sg_sup = cached[0][s0:s1], cached[1][s0:s1]
-            else:
-                u_sup, sg_sup = _support_states(du, dsg, support, pts, weights, config, cs, s0, s1,
-                                                rigid if r0 == 0 else None)
-            for b in range(s1 - s0):
-                res = gauge_strain(local, u_sup[b], sg_sup[b])
-                if local_half is not None:
-                    res = add_smoothing_bias(res, gauge_strain(local_half, u_sup[b], sg_sup[b]), local.basis,
-                                             local_half.basis, z=config.bias_z)
-                for name, ds in dsets.items():
-                    ds[s0 + b, rows] = round_for_storage(res[name], name)
-        del op, local, local_half
-        report(0.1 + 0.9 * rows.stop / n_p, f"strain: {rows.stop}/{n_p} vertices, {n_s} states")
+    try:
+        for r0 in range(0, n_p, block):
+            rows = slice(r0, min(r0 + block, n_p))
+            op = build_gauge_operator(pts, normals, radius, rows=rows, plan=plan, **opts)
+            op = dataclasses.replace(op, variance_factor=correlation_factor(op, pts, correlation_mm))
+            local_half = None
+            if half is not None:
+                op_half = build_gauge_operator(pts, normals, float(radius) / math.sqrt(2.0), rows=rows, plan=half,
+                                               **opts)
+                local_half = dataclasses.replace(op_half, support=cols,
+                                                 variance_factor=correlation_factor(op_half, pts, correlation_mm))
+                del op_half
+            basis_ds[rows] = op.basis.astype(np.float32)
+            n_gauge_ds[rows] = op.n_gauge.astype(np.int32)
+            radius_ds[rows] = op.radius_mm.astype(np.float32)
+            n_valid += int(op.valid.sum())
+            n_gauge_sum += int(op.n_gauge[op.valid].sum())
+            truncated += op.truncated
+            # the operator's columns index the support points' own arrays
+            local = dataclasses.replace(op, support=cols)
+            for k, (s0, s1) in enumerate(batches):
+                u_sup, sg_sup = store.batch(k)
+                res = gauge_strain_states(local, u_sup, sg_sup, local_half, z=config.bias_z)
+                for name in dsets:
+                    writer.write(name, s0, r0, res[name][:s1 - s0])
+                del res
+            del op, local, local_half
+            report(0.1 + 0.9 * rows.stop / n_p, f"strain: {rows.stop}/{n_p} vertices, {n_s} states")
+    finally:
+        writer.close()
+        store.close()
     if truncated:
         log.info("%d gauges held more than the queried support points (their nearest ones were used)", truncated)
     log.info("strain: %d of %d vertices with a gauge fit (gauge %.3g mm, %d support points, %.1f per gauge)",
