@@ -73,6 +73,14 @@ def test_fused_states_equal_the_per_state_fit_bit_for_bit(operators, with_half, 
         assert n_bias > 0  # the bias branch was taken somewhere
 
 
+def test_fused_states_in_float32_are_the_float64_rounded(operators):
+    op, half, u, sg = operators
+    args = (op, u.transpose(1, 2, 0), sg.transpose(1, 2, 0), half)
+    a, b = gauge_strain_states(*args), gauge_strain_states(*args, dtype=np.float32)
+    for name in STORED_STRAIN_FIELDS:
+        assert b[name].dtype == np.float32 and _same(a[name].astype(np.float32), b[name]), name
+
+
 def test_fused_states_without_variance_factor(operators):
     op, half, u, sg = operators
     plain = dataclasses.replace(op, variance_factor=None)

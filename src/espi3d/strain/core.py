@@ -614,7 +614,10 @@ def build_gauge_operator(
             valid[centres - r0] = True
             truncated += trunc
     support = plan.support
-    parts = [(rw, np.searchsorted(support, cl), v1, v2) for rw, cl, v1, v2 in parts]
+    # vertex -> column (``support`` is sorted and unique: what ``searchsorted`` gives, by lookup)
+    column = np.zeros(N, dtype=np.int64)
+    column[support] = np.arange(len(support))
+    parts = [(rw, column[cl], v1, v2) for rw, cl, v1, v2 in parts]
     cols_a, indptr, d1, d2 = _csr_arrays(parts, n_rows)
     # the five matrices share one sparsity pattern (same index arrays, no copies)
     shape = (n_rows, max(len(support), 1))
@@ -675,11 +678,7 @@ def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r, kq, cos_max, min_point
         # the tangent plane at the gauge's scale: the weighted least-squares plane of the
         # neighbours (a mesh's vertex normal is off by degrees, which would tilt the
         # tangent coordinates and correlate the height term with them)
-        d2 = np.sum(off * off, axis=2) / (r * r * plane_fraction * plane_fraction)
-        w0 = np.where(side & (d2 < 1.0), (1.0 - d2) ** 2 * wp, 0.0)
-        sw0 = np.maximum(w0.sum(axis=1), 1e-300)
-        c0 = np.stack([np.sum(w0 * off[..., c], axis=1) for c in range(3)], axis=1) / sw0[:, None]
-        oc = off - c0[:, None, :]
+        w0, oc = _plane_weights(off, side, wp, r * r * plane_fraction * plane_fraction)
         cov3 = _gram(oc, w0)
         _, vec = np.linalg.eigh(cov3)
         n0 = vec[:, :, 0]
@@ -691,11 +690,8 @@ def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r, kq, cos_max, min_point
     else:
         e1, e2, n0 = basis[ci, 0], basis[ci, 1], n_mesh
     # tangent coordinates and height, in gauge radii
-    a1, a2, hh = (_dot3(off, v[:, None, :]) / r for v in (e1, e2, n0))
-    rho2 = a1 * a1 + a2 * a2
-    ok = side & (rho2 < 1.0) & (np.abs(hh) < 1.0) & (wp > 0)
-    w = np.where(ok, (1.0 - rho2) ** 2 * wp, 0.0)
-    X = np.stack([np.ones_like(a1), a1, a2, hh if height_term else np.zeros_like(a1)], axis=2)
+    X, w, ok = _gauge_design(off, np.ascontiguousarray(e1), np.ascontiguousarray(e2), np.ascontiguousarray(n0),
+                             side, wp, float(r), bool(height_term))
     M = _gram(X, w)
     cnt = ok.sum(axis=1)
     # tangent second moments about the weighted centroid: a strip gauge is rejected
@@ -710,11 +706,92 @@ def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r, kq, cos_max, min_point
     M[~good] = np.eye(4)
     Minv = np.linalg.inv(M)
     # d/da_k rows of (X^T W X)^-1 X^T W, back to 1/mm (the columns were scaled by 1/r)
-    Lk = np.stack([sum(Minv[:, i, j, None] * X[..., j] for j in range(4)) * w for i in (1, 2)], axis=1) / r
+    Lk = _derivative_rows(Minv, X, w, float(r))
     good_rows = np.flatnonzero(good)
     rr, kk = np.nonzero(ok[good_rows])
     return (ci[good_rows][rr], nb[good_rows][rr, kk], Lk[good_rows, 0][rr, kk], Lk[good_rows, 1][rr, kk],
             ci[good_rows], cnt[good_rows], truncated)
+
+
+def _plane_weights(off, side, wp, r2):
+    """The plane fit's weights ``w0`` (B, k) and the offsets from their weighted centroid (B, k, 3)
+    (NumPy's expressions of :func:`_fit_block`, bit for bit: the sums over ``k`` pairwise)."""
+    off = np.ascontiguousarray(off, dtype=np.float64)
+    w0 = np.empty(off.shape[:2])
+    oc = np.empty_like(off)
+    if off.size:
+        _plane_weights_rows(off, np.ascontiguousarray(side), np.ascontiguousarray(wp, dtype=np.float64), float(r2),
+                            w0, oc, np.empty((len(off), off.shape[1])))
+    return w0, oc
+
+
+def _plane_weights_rows_py(off, side, wp, r2, w0, oc, buf):  # pragma: no cover - numba
+    nb, k = w0.shape
+    for b in prange(nb):
+        a = buf[b]
+        for q in range(k):
+            d2 = (off[b, q, 0] * off[b, q, 0] + off[b, q, 1] * off[b, q, 1] + off[b, q, 2] * off[b, q, 2]) / r2
+            t = 1.0 - d2
+            w0[b, q] = t * t * wp[b, q] if (side[b, q] and d2 < 1.0) else 0.0
+        sw0 = _pairwise(w0[b], 0, k)
+        sw0 = sw0 if (sw0 >= 1e-300 or sw0 != sw0) else 1e-300
+        for c in range(3):
+            for q in range(k):
+                a[q] = w0[b, q] * off[b, q, c]
+            c0 = _pairwise(a, 0, k) / sw0
+            for q in range(k):
+                oc[b, q, c] = off[b, q, c] - c0
+
+
+def _gauge_design(off, e1, e2, n0, side, wp, r, height_term):
+    """The fit's design rows ``[1, a1, a2, h]`` (B, k, 4) in gauge radii, weights (B, k) and the
+    points kept (B, k) (NumPy's expressions of :func:`_fit_block`, bit for bit)."""
+    off = np.ascontiguousarray(off, dtype=np.float64)
+    X = np.empty(off.shape[:2] + (4,))
+    w = np.empty(off.shape[:2])
+    ok = np.empty(off.shape[:2], dtype=bool)
+    if off.size:
+        _gauge_design_rows(off, e1, e2, n0, np.ascontiguousarray(side), np.ascontiguousarray(wp, dtype=np.float64),
+                           r, height_term, X, w, ok)
+    return X, w, ok
+
+
+def _gauge_design_rows_py(off, e1, e2, n0, side, wp, r, height_term, X, w, ok):  # pragma: no cover - numba
+    nb, k = w.shape
+    for b in prange(nb):
+        for q in range(k):
+            o0, o1, o2 = off[b, q, 0], off[b, q, 1], off[b, q, 2]
+            a1 = (o0 * e1[b, 0] + o1 * e1[b, 1] + o2 * e1[b, 2]) / r
+            a2 = (o0 * e2[b, 0] + o1 * e2[b, 1] + o2 * e2[b, 2]) / r
+            hh = (o0 * n0[b, 0] + o1 * n0[b, 1] + o2 * n0[b, 2]) / r
+            rho2 = a1 * a1 + a2 * a2
+            keep = side[b, q] and rho2 < 1.0 and abs(hh) < 1.0 and wp[b, q] > 0
+            t = 1.0 - rho2
+            ok[b, q] = keep
+            w[b, q] = t * t * wp[b, q] if keep else 0.0
+            X[b, q, 0] = 1.0
+            X[b, q, 1] = a1
+            X[b, q, 2] = a2
+            X[b, q, 3] = hh if height_term else 0.0
+
+
+def _derivative_rows(Minv, X, w, r):
+    """(B, 2, k) rows ``d/da1``, ``d/da2`` of ``(X^T W X)^-1 X^T W`` in 1/mm (bit for bit the
+    NumPy sum over the four columns, times the weight, over ``r``)."""
+    out = np.empty((len(X), 2, X.shape[1]))
+    if X.size:
+        _derivative_rows_py_jit(np.ascontiguousarray(Minv), X, w, r, out)
+    return out
+
+
+def _derivative_rows_py(Minv, X, w, r, out):  # pragma: no cover - numba
+    nb, k = w.shape
+    for b in prange(nb):
+        for i in range(2):
+            m0, m1, m2, m3 = Minv[b, i + 1, 0], Minv[b, i + 1, 1], Minv[b, i + 1, 2], Minv[b, i + 1, 3]
+            for q in range(k):
+                t = m0 * X[b, q, 0] + m1 * X[b, q, 1] + m2 * X[b, q, 2] + m3 * X[b, q, 3]
+                out[b, i, q] = t * w[b, q] / r
 
 
 def _csr_arrays(parts, N: int):
@@ -723,13 +800,14 @@ def _csr_arrays(parts, N: int):
         return np.zeros(0, np.int32), np.zeros(N + 1, np.int64), np.zeros(0), np.zeros(0)
     rows_a = np.concatenate([p[0] for p in parts])
     cols_a = np.concatenate([p[1] for p in parts]).astype(np.int32)
-    order = np.argsort(rows_a, kind="stable")
-    rows_a, cols_a = rows_a[order], cols_a[order]
+    d1 = np.concatenate([p[2] for p in parts])
+    d2 = np.concatenate([p[3] for p in parts])
+    # one gauge radius gives the rows in order already (the stable sort would not move them)
+    if len(rows_a) > 1 and not np.all(rows_a[1:] >= rows_a[:-1]):
+        order = np.argsort(rows_a, kind="stable")
+        rows_a, cols_a, d1, d2 = rows_a[order], cols_a[order], d1[order], d2[order]
     indptr = np.zeros(N + 1, dtype=np.int64)
-    np.add.at(indptr, rows_a + 1, 1)
-    indptr = np.cumsum(indptr)
-    d1 = np.concatenate([p[2] for p in parts])[order]
-    d2 = np.concatenate([p[3] for p in parts])[order]
+    indptr[1:] = np.cumsum(np.bincount(rows_a, minlength=N)[:N])
     return cols_a, indptr, d1, d2
 
 
@@ -958,10 +1036,16 @@ try:
     _pairwise_block = njit(cache=True, nogil=True)(_pairwise_block)
     _pairwise = njit(cache=True, nogil=True)(_pairwise)
     _gram_rows = njit(cache=True, nogil=True, parallel=True)(_gram_rows_py)
+    _plane_weights_rows = njit(cache=True, nogil=True, parallel=True)(_plane_weights_rows_py)
+    _gauge_design_rows = njit(cache=True, nogil=True, parallel=True)(_gauge_design_rows_py)
+    _derivative_rows_py_jit = njit(cache=True, nogil=True, parallel=True)(_derivative_rows_py)
 except ImportError:  # pragma: no cover - numba is a dependency; kept importable without it
     prange = range
     _correlated_quadratic = _correlated_quadratic_py
     _gram_rows = _gram_rows_py
+    _plane_weights_rows = _plane_weights_rows_py
+    _gauge_design_rows = _gauge_design_rows_py
+    _derivative_rows_py_jit = _derivative_rows_py
 
 
 def residual_correlation_length(points_mm: np.ndarray, chi2: np.ndarray, *, max_lag_mm: float,
@@ -1206,7 +1290,7 @@ def remove_rigid_body(points_mm: np.ndarray, u_nm: np.ndarray, weights: np.ndarr
 
 
 def gauge_strain_states(op: GaugeOperator, u_sup: np.ndarray, sigma_sup: np.ndarray,
-                        op_half: GaugeOperator | None = None, *, z: float = 2.0) -> dict:
+                        op_half: GaugeOperator | None = None, *, z: float = 2.0, dtype=np.float64) -> dict:
     """The stored strain fields of a batch of states in one fused pass (the strain stage's path).
 
     The same numbers, bit for bit, as :func:`gauge_strain` state by state (and, with
@@ -1228,11 +1312,14 @@ def gauge_strain_states(op: GaugeOperator, u_sup: np.ndarray, sigma_sup: np.ndar
         its smoothing bias is added to the uncertainty (:func:`add_smoothing_bias`).
     z : float, optional
         Threshold of that comparison, in sigmas of the difference.
+    dtype : {float64, float32}, optional
+        Of the results: float32 is the float64 result rounded to nearest (as ``astype``), half the
+        memory for a result that is stored as float32.
 
     Returns
     -------
     dict
-        ``E``, ``E_sigma`` (S, N, 3) and ``principal``, ``principal_sigma`` (S, N, 2) float64;
+        ``E``, ``E_sigma`` (S, N, 3) and ``principal``, ``principal_sigma`` (S, N, 2) of ``dtype``;
         NaN where the vertex has no fit.
     """
     u = np.asarray(u_sup)
@@ -1245,10 +1332,13 @@ def gauge_strain_states(op: GaugeOperator, u_sup: np.ndarray, sigma_sup: np.ndar
     n_s = u.shape[2]
     main = _fused_arrays(op, n)
     half = _fused_arrays(op_half, n) if op_half is not None else main
-    E = np.empty((n_s, n, 3))
-    Es = np.empty((n_s, n, 3))
-    Pr = np.empty((n_s, n, 2))
-    Ps = np.empty((n_s, n, 2))
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float32, np.float64):
+        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+    E = np.empty((n_s, n, 3), dtype)
+    Es = np.empty((n_s, n, 3), dtype)
+    Pr = np.empty((n_s, n, 2), dtype)
+    Ps = np.empty((n_s, n, 2), dtype)
     if n and n_s:
         _fused_strain(*main, *half, op_half is not None, float(z) * float(z), np.ascontiguousarray(u),
                       np.ascontiguousarray(sg), E, Es, Pr, Ps)

@@ -371,12 +371,11 @@ def _mb_bytes(mb: float) -> int:
     return int(mb * 1e6)
 
 
-def _state_batches(n_s: int, n_support: int, block: int, chunk_mb: float) -> list[tuple[int, int]]:
-    """Batches of states that one fused pass of a block of rows serves: each batch's support
-    displacement and sigma (float64, P x 3 x 2) and its four outputs (float64, 10 values per row)
-    within ``chunk_mb``, at most 64 states, and about equal so that no batch is a sliver."""
-    per_state = n_support * 3 * 8 * 2 + block * 10 * 8
-    most = int(max(1, min(n_s, 64, _mb_bytes(chunk_mb) // per_state)))
+def _state_batches(n_s: int, block: int, chunk_mb: float) -> list[tuple[int, int]]:
+    """Batches of states that one fused pass of a block of rows serves: the batch's four results
+    (float32, 10 values per row) within a quarter of ``chunk_mb``, at most 32 states, and about
+    equal so that no batch is a sliver."""
+    most = int(max(1, min(n_s, 32, _mb_bytes(chunk_mb) // 4 // (block * 10 * 4))))
     n_b = -(-n_s // most)
     size = -(-n_s // n_b)
     return [(s0, min(s0 + size, n_s)) for s0 in range(0, n_s, size)]
@@ -446,7 +445,7 @@ class _ChunkStates:
         self.pool.shutdown(wait=True)
 
     def write(self, name: str, s0: int, r0: int, values: np.ndarray) -> None:
-        """``ds[s0:s0 + S', r0:r0 + B] = round_for_storage(values)`` for values (S', B, ...) float64."""
+        """``ds[s0:s0 + S', r0:r0 + B] = round_for_storage(values)`` for values (S', B, ...)."""
         from ..h5chunks import encode_chunk
 
         ds = self.dsets[name]
@@ -467,8 +466,10 @@ class _ChunkStates:
             return encode_chunk(block[None], level, self.codec)
 
         keys = [(b, c0) for b in range(len(values)) for c0 in range(0, values.shape[1], n_c)]
-        for (b, c0), data in zip(keys, self.pool.map(encode, keys)):
-            ds.id.write_direct_chunk((s0 + b, r0 + c0, 0), data)
+        for w0 in range(0, len(keys), 8):  # a few chunks in flight: their bytes are not all held
+            window = keys[w0:w0 + 8]
+            for (b, c0), data in zip(window, self.pool.map(encode, window)):
+                ds.id.write_direct_chunk((s0 + b, r0 + c0, 0), data)
 
 
 def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, weights, config: StrainConfig,
@@ -499,7 +500,7 @@ def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, 
     support = plan.support
     cols = np.arange(len(support))
     rigid = []
-    batches = _state_batches(n_s, len(support), min(block, n_p), config.chunk_mb)
+    batches = _state_batches(n_s, min(block, n_p), config.chunk_mb)
     report(0.07, "strain: the support points of every state")
     store = _SupportStore(du, dsg, support, pts, weights, config, cs, batches,
                           Path(folder) if folder is not None else Path("."), rigid)
@@ -530,7 +531,7 @@ def _write_strain(out, fin, plan, pts, normals, radius, finite_all, finite_any, 
             local = dataclasses.replace(op, support=cols)
             for k, (s0, s1) in enumerate(batches):
                 u_sup, sg_sup = store.batch(k)
-                res = gauge_strain_states(local, u_sup, sg_sup, local_half, z=config.bias_z)
+                res = gauge_strain_states(local, u_sup, sg_sup, local_half, z=config.bias_z, dtype=np.float32)
                 for name in dsets:
                     writer.write(name, s0, r0, res[name][:s1 - s0])
                 del res
