@@ -156,8 +156,19 @@ def _worker_init():
     sim = SpeckleSimulator((48, 64), seed=0)
     frames = sim.stack(np.zeros((3, 48, 64), np.float32))
     with tempfile.TemporaryDirectory() as d:
+        # From an HDF5 stack as the timed runs read theirs: the stage maps such frames read-only,
+        # a type of its own for the kernels, which would otherwise be compiled inside the timed
+        # run wherever the JIT cache is cold (always for --against's fresh worktree).
+        src = Path(d) / "warm_frames.h5"
+        with h5py.File(src, "w") as f:
+            f.create_dataset("frames", data=np.asarray(frames))  # contiguous, uncompressed
         for mode in ("classic", "sliding"):
             phase_camera(frames, Path(d) / f"{mode}.h5", _config(mode), camera="warm", phase_step_rad=STEP)
+            st = _stack(src)
+            try:
+                phase_camera(st, Path(d) / f"{mode}_h5.h5", _config(mode), camera="warm", phase_step_rad=STEP)
+            finally:
+                st.close()
 
 
 def _warm(_):

@@ -25,6 +25,8 @@ import math
 import numba as nb
 import numpy as np
 
+from .mapstore import KEY_EMPTY, key_range_row
+
 __all__ = [
     "atan2_poly",
     "atan2_map",
@@ -158,7 +160,7 @@ def _weight(t, wmode):
     return sc
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _signature_row(srow, sr, sm, sig):
     """Speckle-correlation sums of one row: adjacent-column differences of the frame sum
     against the reference's (``sig`` += dot, current norm^2, reference norm^2)."""
@@ -333,7 +335,7 @@ def phasor_difference(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_lev
     return _difference(*args)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _unwrap_row(fre, fim, fw, cr, bd, al, pv, ac, op, om, thr, cmin):
     """One row of :func:`unwrap_accumulate`; returns its valid count (``cr``: the row of
     ``corr``).
@@ -342,7 +344,9 @@ def _unwrap_row(fre, fim, fw, cr, bd, al, pv, ac, op, om, thr, cmin):
     vectorise this loop (5x slower).
     """
     nan = np.float32(np.nan)
-    cnt = np.int32(0)
+    # a float32 count (exact below 2**24): Numba's integer sum is int64, which made LLVM
+    # vectorise the whole loop 4 lanes wide instead of 8 (1.4x slower)
+    cnt = np.float32(0.0)
     for j in range(fre.shape[0]):
         re = fre[j]
         im = fim[j]
@@ -362,8 +366,8 @@ def _unwrap_row(fre, fim, fw, cr, bd, al, pv, ac, op, om, thr, cmin):
         pv[j] = d if ok else p
         op[j] = u + cr[j] if ok else nan
         om[j] = np.uint8(1) if ok else np.uint8(0)
-        cnt += np.int32(1) if ok else np.int32(0)
-    return cnt
+        cnt += np.float32(1.0) if ok else np.float32(0.0)
+    return int(cnt)
 
 
 def unwrap_accumulate(Fre, Fim, bad, alive, prev, accum, out_phase, out_mask, min_amp2, Fw, min_coherence,
@@ -554,7 +558,7 @@ def mask_bounds(mask):
     return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _ratio_row(fre, fim, are, aim, bre, bim, d1r, d1i, d2r, d2i):
     """Unit phasors of ``F conj(A)`` and ``A conj(B)`` of one row (0 where a sum is 0)."""
     for j in range(fre.shape[0]):
@@ -578,7 +582,7 @@ def _ratio_row(fre, fim, are, aim, bre, bim, d1r, d1i, d2r, d2i):
         d2i[j] = yi * sy
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _select_row(fre, fim, are, aim, bre, bim, s1r, s1i, s2r, s2i, ca, cb, fa, fb, corr, vs):
     """One row of :func:`select_window` (a function of its own so that LLVM vectorises it)."""
     for j in range(fre.shape[0]):
@@ -707,7 +711,7 @@ def _hsum_row(v, f, o, win):
             f[j] += a[j]
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _box_row(ring, t0, win, v, f, o):
     """Unnormalised ``win`` x ``win`` box sum of one row from a ring of zero-padded rows.
 
@@ -752,7 +756,7 @@ def _box_row(ring, t0, win, v, f, o):
     _hsum_row(v, f, o, win)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _running_add(ring, t_in, t_out, v):
     """Running vertical sum ``v`` (kept between rows): gains ring row ``t_in``, loses ``t_out``.
     For the window choice's unit phasors (|value| <= 1) the float32 drift over a map is ~1e-5,
@@ -768,7 +772,7 @@ def _running_add(ring, t_in, t_out, v):
 RUNNING_RESTART = 16
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _box_row_running(ring, t0, win, v, f, o, restart):
     """:func:`_box_row` for consecutive rows with ``v`` kept between calls: the vertical sum
     gains row ``t0 + win - 1`` and loses row ``t0 - 1`` (2 operations per pixel instead of
@@ -782,7 +786,7 @@ def _box_row_running(ring, t0, win, v, f, o, restart):
     _hsum_row(v, f, o, win)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _hsum9(v, f):
     """``f[j]`` = sum of ``v[j .. j + 8]``."""
     b0 = v[0:]
@@ -798,11 +802,9 @@ def _hsum9(v, f):
         f[j] = (((b0[j] + b1[j]) + (b2[j] + b3[j])) + ((b4[j] + b5[j]) + (b6[j] + b7[j]))) + b8[j]
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
-               alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
-               sr0, sr1, sc0, sc1):
-    n, h, w = frames.shape
+@nb.njit(inline="always")
+def _fused_layout(h, w, win, cos_a, cos_b, sr0, sr1, sc0, sc1, stride):
+    """Geometry of :func:`_fused_box`'s rings and row buffers."""
     r = win // 2
     R = r + 1  # half side of the noise estimate's box (win + 2)
     ca = np.float32(cos_a)
@@ -825,6 +827,22 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     nring = 2 * R + 1 + hs
     pad = R
     wp = w + 2 * pad
+    nd = hs + 1
+    # ring of the statistic's unit phasors: one slot more than the box (the running vertical
+    # sums drop the row that leaves), zero-padded by hs columns
+    ns = 2 * hs + 2
+    wq = w + 2 * hs
+    n_cols = max((w - 2 * R + stride - 1) // stride, 1)
+    return r, R, ca, cb, use_a, use_b, hs, qr0, qr1, qc0, qc1, nring, pad, wp, nd, ns, wq, n_cols
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
+               alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
+               sr0, sr1, sc0, sc1, out_bits, key_row0, key_range):
+    n, h, w = frames.shape
+    r, R, ca, cb, use_a, use_b, hs, qr0, qr1, qc0, qc1, nring, pad, wp, nd, ns, wq, n_cols = _fused_layout(
+        h, w, win, cos_a, cos_b, sr0, sr1, sc0, sc1, stride)
     # Ring of the difference rows t - 2R - hs .. t, zero-padded by R columns on both sides
     # (BORDER_CONSTANT: no data outside the image).
     ring_re = np.zeros((nring, wp), np.float32)
@@ -839,13 +857,11 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     nre = np.empty(wp, np.float32)
     nim = np.empty(wp, np.float32)
     # the noise samples of one row, gathered so that their arctangents vectorise
-    n_cols = max((w - 2 * R + stride - 1) // stride, 1)
     g_y = np.empty(n_cols, np.float32)
     g_x = np.empty(n_cols, np.float32)
     g_m = np.empty(n_cols, np.float32)
     g_v = np.empty(n_cols, np.float32)
     # box sums of the rows i2 .. i1 (F: the window; A, B: the two smaller boxes)
-    nd = hs + 1
     kf_re = np.zeros((nd, w), np.float32)
     kf_im = np.zeros((nd, w), np.float32)
     kf_w = np.zeros((nd, w), np.float32)
@@ -855,10 +871,6 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     nb_ = nd if use_b else 1
     kb_re = np.zeros((nb_, w), np.float32)
     kb_im = np.zeros((nb_, w), np.float32)
-    # ring of the statistic's unit phasors, zero-padded by hs columns (one slot more than the
-    # box: the running vertical sums drop the row that leaves)
-    ns = 2 * hs + 2
-    wq = w + 2 * hs
     q1r = np.zeros((ns, wq), np.float32)
     q1i = np.zeros((ns, wq), np.float32)
     q2r = np.zeros((ns, wq), np.float32)
@@ -873,18 +885,39 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     s2i = np.zeros(w, np.float32)
     corr = np.zeros(w, np.float32)
     vs = np.ones(w, np.float32)
-    fa, fb = choice_variance_factors(win)
     srow = np.empty(w, np.float32)
     xs = np.empty(w, np.float32)
     ys = np.empty(w, np.float32)
     mxs = np.empty(w, np.float32)
     bdrow = np.empty(w, np.uint8)  # unused: filtered maps are valid by their window
     nobad = np.zeros(w, np.uint8)
+    sig = np.zeros(3)
+    ws = (ring_re, ring_im, ring_w, vsc, vf_re, vf_im, vf_w, nre, nim, g_y, g_x, g_m, g_v, kf_re, kf_im, kf_w,
+          ka_re, ka_im, kb_re, kb_im, q1r, q1i, q2r, q2i, v1r, v1i, v2r, v2i, s1r, s1i, s2r, s2i, corr, vs, srow,
+          xs, ys, mxs, bdrow, nobad, sig)
+    return _fused_rows(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
+                       alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
+                       sr0, sr1, sc0, sc1, out_bits, key_row0, key_range, ws)
+
+
+# Without reference counting (``_nrt=False``): the row loop takes some thirty row views per
+# row, each an atomic increment and decrement of its array's count through a call (13 % of
+# the map's time); the arrays are allocated, and kept alive, by :func:`_fused_box`.
+@nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
+def _fused_rows(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
+               alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
+               sr0, sr1, sc0, sc1, out_bits, key_row0, key_range, ws):
+    n, h, w = frames.shape
+    r, R, ca, cb, use_a, use_b, hs, qr0, qr1, qc0, qc1, nring, pad, wp, nd, ns, wq, n_cols = _fused_layout(
+        h, w, win, cos_a, cos_b, sr0, sr1, sc0, sc1, stride)
+    (ring_re, ring_im, ring_w, vsc, vf_re, vf_im, vf_w, nre, nim, g_y, g_x, g_m, g_v, kf_re, kf_im, kf_w,
+     ka_re, ka_im, kb_re, kb_im, q1r, q1i, q2r, q2i, v1r, v1i, v2r, v2i, s1r, s1i, s2r, s2i, corr, vs, srow,
+     xs, ys, mxs, bdrow, nobad, sig) = ws
+    fa, fb = choice_variance_factors(win)
     sat = np.float32(sat_level)
     dark = np.float32(dark_level) * np.float32(n)
     thr = np.float32(min_amp2)
     cmin = np.float32(min_coherence)
-    sig = np.zeros(3)
     acc = 0.0
     n_valid = 0
     s2 = 0.0
@@ -892,6 +925,9 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
     n_kept = 0
     svs = 0.0
     s_all = 0.0
+    want_keys = key_range.shape[0] == 4
+    lo4, hi4 = np.int32(KEY_EMPTY[0]), np.int32(KEY_EMPTY[1])
+    lo1, hi1 = lo4, hi4
     # Rows before the first are the zero rows of the rings as allocated.
     for t in range(0, R + hs + h):
         # difference row t (zero past the last row) into its ring slot
@@ -975,6 +1011,14 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
         om = out_mask[i]
         cnt = _unwrap_row(fre, fim, kf_w[d], corr, nobad, alive[i], prev[i], accum[i], out_phase[i], om, thr, cmin)
         n_valid += cnt
+        if want_keys:
+            # the range of the stored code (mapstore.quantise_map) while the row is in cache
+            rlo, rhi = key_range_row(out_bits[i], np.int32(KEY_EMPTY[0]), np.int32(KEY_EMPTY[1]))
+            lo1 = min(lo1, rlo)
+            hi1 = max(hi1, rhi)
+            if i >= key_row0 and (i - key_row0) % 4 == 0:
+                lo4 = min(lo4, rlo)
+                hi4 = max(hi4, rhi)
         # noise_samples: (win + 2)^2 box of the unfiltered field against the filtered phasor
         if i >= R and i < h - R and (i - R) % stride == 0:
             # vertical sums of the rows i - R .. i + R (only on the sampled rows)
@@ -1035,12 +1079,17 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
             svs += r_svs
             s_all += r_all
             n_noise += int(r_n)
+    if want_keys:
+        key_range[0] = lo4
+        key_range[1] = hi4
+        key_range[2] = lo1
+        key_range[3] = hi1
     return acc, sig[0], sig[1], sig[2], n_valid, _scaled_sum(s2, n_kept, svs, s_all, n_noise), n_noise
 
 
 def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, weight_power, signature, window,
                   alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, noise_stride,
-                  window_cosines=(-2.0, -2.0)):
+                  window_cosines=(-2.0, -2.0), key_range=None, key_row0=0):
     """One classic box-filtered map in one pass: difference, box filter, window choice, temporal
     unwrapping, speckle correlation and noise sums.
 
@@ -1100,6 +1149,13 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
         amplitude and coherence tests and the noise samples stay those of ``window``. The
         choice is made over the bounding box of the ``alive`` pixels only (the rig's
         specimen covers an eighth of the frame), with the same result as over the whole map.
+    key_range : (4,) int32, out, optional
+        Receives the range of the finite values of ``out_phase`` as order keys
+        (:func:`espi3d.phase.mapstore.key_range_row`): ``lo, hi`` on the rows ``key_row0,
+        key_row0 + 4, ...`` and ``lo, hi`` on every row, for
+        :func:`espi3d.phase.mapstore.quantise_map` (which then reads the map only to code it).
+    key_row0 : int
+        First of those rows (the top of the coded block).
 
     Returns
     -------
@@ -1129,6 +1185,10 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
         raise ValueError(f"frames {frames.shape} do not match the reference's shape {(h, w)}")
     ca, cb = (float(c) for c in window_cosines)
     sr0, sr1, sc0, sc1 = mask_bounds(alive) if ca > -1.5 else (0, 0, 0, 0)
+    if key_range is None:
+        key_range = np.empty(0, np.int32)
+    elif key_range.shape != (4,) or key_range.dtype != np.int32:
+        raise ValueError(f"key_range must be a (4,) int32 array, got {key_range.shape} {key_range.dtype}")
     return _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, modes[wp], signature[0],
                       signature[1], window, alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride,
-                      ca, cb, sr0, sr1, sc0, sc1)
+                      ca, cb, sr0, sr1, sc0, sc1, out_phase.view(np.int32), int(key_row0), key_range)

@@ -281,20 +281,31 @@ _Q_MAX = 32766
 end points of a map's span never reaches :data:`INVALID_Q`)."""
 
 
+KEY_EMPTY = (2147483647, -2147483647)
+"""(lo, hi) of :func:`key_range_row` before any value: no finite value seen."""
+
+
+@nb.njit(cache=True, nogil=True, _nrt=False)
+def key_range_row(bits, lo, hi):
+    """Running min and max, as order keys (:func:`_key_value`), of the non-NaN float32 values
+    whose bits are the int32 row ``bits``; ``lo, hi`` (int32) are the values so far
+    (:data:`KEY_EMPTY` at first). On the integer keys the loop vectorises; a NaN-aware float
+    min/max does not (about ten times slower)."""
+    for j in range(bits.shape[0]):
+        b = bits[j]
+        k = b ^ ((b >> 31) & np.int32(0x7FFFFFFF))  # increasing with the float's value
+        nan = (b & np.int32(0x7FFFFFFF)) > np.int32(0x7F800000)
+        lo = min(lo, np.int32(2147483647) if nan else k)
+        hi = max(hi, np.int32(-2147483647) if nan else k)
+    return lo, hi
+
+
 @nb.njit(cache=True, nogil=True)
 def _finite_range(bits, r0, r1, c0, c1, stride):
-    """Min and max (as order keys, :func:`_key_value`) of the non-NaN float32 values whose bits
-    are ``bits``, over every ``stride``-th row. On the integer keys the loop vectorises; a
-    NaN-aware float min/max does not (about ten times slower)."""
-    lo, hi = np.int32(2147483647), np.int32(-2147483647)
+    """:func:`key_range_row` over every ``stride``-th row of a block."""
+    lo, hi = np.int32(KEY_EMPTY[0]), np.int32(KEY_EMPTY[1])
     for i in range(r0, r1, stride):
-        row = bits[i, c0:c1]  # a slice from 0: no negative-index test in the loop, which vectorises
-        for j in range(row.shape[0]):
-            b = row[j]
-            k = b ^ ((b >> 31) & np.int32(0x7FFFFFFF))  # increasing with the float's value
-            nan = (b & np.int32(0x7FFFFFFF)) > np.int32(0x7F800000)
-            lo = min(lo, np.int32(2147483647) if nan else k)
-            hi = max(hi, np.int32(-2147483647) if nan else k)
+        lo, hi = key_range_row(bits[i, c0:c1], lo, hi)  # a slice from 0: its loop vectorises
     return lo, hi
 
 
@@ -303,23 +314,38 @@ def _key_value(k) -> float:
     return float(np.array([b], np.int32).view(np.float32)[0])
 
 
-@nb.njit(cache=True, nogil=True)
-def _encode(phase, r0, r1, c0, c1, offset, inv_q, out):
-    """Code of the rows and columns given, in float32 arithmetic and without branches (so
-    that the loop vectorises); codes beyond the range saturate at +-(_Q_MAX + 1)."""
-    off = np.float32(offset)
-    iq = np.float32(inv_q)
+@nb.njit(inline="always")
+def _code(v, off, iq):
+    """The code of one float32 value (float32 arithmetic, no branches); beyond the range it
+    saturates at +-(_Q_MAX + 1), NaN gives :data:`INVALID_Q`."""
     lo = np.float32(-(_Q_MAX + 1))
     hi = np.float32(_Q_MAX + 1)
+    x = (v - off) * iq + np.float32(0.5)
+    x = x if x > lo else lo
+    x = x if x < hi else hi
+    x = x if v == v else np.float32(-32768.0)
+    return np.int16(np.int32(math.floor(x)))
+
+
+@nb.njit(cache=True, nogil=True)
+def _encode(phase, r0, r1, c0, c1, offset, inv_q, out):
+    """Code of the rows and columns given (:func:`_code`: the loop vectorises)."""
+    off = np.float32(offset)
+    iq = np.float32(inv_q)
     for i in range(r0, r1):
         row, orow = phase[i, c0:c1], out[i, c0:c1]
         for j in range(row.shape[0]):
-            v = row[j]
-            x = (v - off) * iq + np.float32(0.5)
-            x = x if x > lo else lo
-            x = x if x < hi else hi
-            x = x if v == v else np.float32(-32768.0)
-            orow[j] = np.int16(np.int32(math.floor(x)))
+            orow[j] = _code(row[j], off, iq)
+
+
+@nb.njit(cache=True, nogil=True)
+def _extremes_saturate(vmin, vmax, offset, inv_q):
+    """Whether the codes of a map whose finite values span ``vmin .. vmax`` saturate: the code
+    is non-decreasing in the value (each float32 step is), so its extremes are those of the
+    extreme values; the same answer as :func:`_saturated` over the whole code."""
+    off = np.float32(offset)
+    iq = np.float32(inv_q)
+    return _code(np.float32(vmax), off, iq) > _Q_MAX or _code(np.float32(vmin), off, iq) < -_Q_MAX
 
 
 @nb.njit(cache=True, nogil=True)
@@ -348,7 +374,7 @@ def _decode(q, offset, quantum, out, mask):
                 mrow[j] = np.uint8(k != -32768)
 
 
-def quantise_map(phase, quantum_rad: float, bounds, out) -> tuple[float, float]:
+def quantise_map(phase, quantum_rad: float, bounds, out, key_range=None) -> tuple[float, float]:
     """Fixed-point code of one unwrapped phase map, in place into ``out``.
 
     ``code = round((phase - offset) / quantum)``; the offset is the middle of the map's
@@ -369,6 +395,10 @@ def quantise_map(phase, quantum_rad: float, bounds, out) -> tuple[float, float]:
         once; its valid pixels never leave the reference's support).
     out : (H, W) int16
         Receives the code.
+    key_range : (4,) int32, optional
+        The order keys ``lo, hi`` of the finite values on every 4th row from ``r0`` and ``lo,
+        hi`` over every row (:func:`key_range_row`; the phase stage's fused kernel gathers them
+        as it writes the map): the map is then read once, to code it, with the same result.
 
     Returns
     -------
@@ -381,7 +411,11 @@ def quantise_map(phase, quantum_rad: float, bounds, out) -> tuple[float, float]:
     # The range from every 4th row first, with a margin; a map whose other rows reach beyond
     # it (a saturated code) is coded again with its whole range.
     for stride, margin in ((4, 1.125), (1, 1.0)):
-        klo, khi = _finite_range(bits, r0, r1, c0, c1, stride)
+        if key_range is None:
+            klo, khi = _finite_range(bits, r0, r1, c0, c1, stride)
+        else:
+            k0 = 0 if stride == 4 else 2
+            klo, khi = int(key_range[k0]), int(key_range[k0 + 1])
         if klo > khi:  # no valid pixel in these rows
             if stride == 1:
                 out[r0:r1, c0:c1] = INVALID_Q
@@ -390,6 +424,12 @@ def quantise_map(phase, quantum_rad: float, bounds, out) -> tuple[float, float]:
         lo, hi = _key_value(klo), _key_value(khi)
         offset = float(np.float32(0.5 * (lo + hi)))
         inv_q = float(np.float32(1.0 / max(float(quantum_rad), margin * (hi - lo) / (2 * _Q_MAX))))
+        if stride == 4 and key_range is not None:
+            # the whole map's extremes tell whether this code saturates, before coding it
+            if _extremes_saturate(_key_value(key_range[2]), _key_value(key_range[3]), offset, inv_q):
+                continue
+            _encode(phase, r0, r1, c0, c1, offset, inv_q, out)
+            return offset, 1.0 / inv_q
         _encode(phase, r0, r1, c0, c1, offset, inv_q, out)
         if stride == 1 or not _saturated(out, r0, r1, c0, c1):
             return offset, 1.0 / inv_q

@@ -556,10 +556,15 @@ class CameraRun:
         cosines = window_choice_cosines(cfg.window, self.last_sig, cfg.window_choice if self.fast_box else 0.0)
         if self.fused:
             ref = self.ref
+            # int16 maps: the kernel also gathers the range their code needs (one read less)
+            keys = self.key_ranges[k] if self.compact else None
             _, sdot, scc, srr, n_valid, s2, n_noise = kernels.fused_box_map(
                 frames, wr, wi, ref.X, ref.Y, ref.ok, self.sat, cfg.dark_level, cfg.weight_power,
                 (ref.sig, ref.sig_mask), cfg.window, self.alive, self.prev, self.accum, self.out_phase[k],
-                self.out_mask[k], self.min_amp2, cfg.min_coherence if self.use_coh else 0.0, cfg.noise_stride, cosines)
+                self.out_mask[k], self.min_amp2, cfg.min_coherence if self.use_coh else 0.0, cfg.noise_stride, cosines,
+                key_range=keys, key_row0=self.bounds[0] if self.compact else 0)
+            if keys is not None:
+                self.has_keys[k] = True
             sig = noise_from_sums(s2, n_noise, window=cfg.window, method=cfg.filter) if n_valid else float("nan")
         else:
             sdot, scc, srr, Fre, Fim, Fw, corr, vscale = self.filtered_difference(frames, wr, wi, cosines)
@@ -656,8 +661,12 @@ class CameraRun:
     def process_map(self, mm: int, frames, k: int) -> None:
         """Map mm into slot k of the current buffers, refreshing the reference when the speckle has decorrelated."""
         cfg = self.config
+        if self.compact:
+            self.has_keys[k] = False
         if mm == 0:
-            self.out_phase[k] = np.where(self.alive != 0, 0, np.nan)
+            # in place: a float64 np.where would be 10 MB of fresh memory, slow to first touch
+            self.out_phase[k].fill(np.nan)
+            np.copyto(self.out_phase[k], 0.0, where=self.alive != 0)
             self.out_mask[k] = self.alive
             g, sig, n_valid = 1.0, 0.0, int(self.alive.sum())
         else:
@@ -695,7 +704,8 @@ class CameraRun:
             noise = float(self.series["noise_rad"][m0 + i])
             target = min(self.config.map_quantum_rad, noise / 20) if math.isfinite(noise) and noise > 0 \
                 else self.config.map_quantum_rad
-            off, step = mapstore.quantise_map(self.out_phase[i], target, self.bounds, codes[i])
+            off, step = mapstore.quantise_map(self.out_phase[i], target, self.bounds, codes[i],
+                                              self.key_ranges[i] if self.has_keys[i] else None)
             self.series["map_offset_rad"][m0 + i] = off
             self.series["map_quantum_rad"][m0 + i] = step
         self.writer.submit((codes,), m0, k)
@@ -802,6 +812,9 @@ class CameraRun:
             # no valid pixel outside the reference's support, ever: only its bounding box is coded
             self.bounds = kernels.mask_bounds(self.alive)
             self.filled = set()
+            # the range of each map's finite values, where the fused kernel gathered it
+            self.key_ranges = np.empty((1, 4), np.int32)
+            self.has_keys = [False]
         else:
             self.out_phase, self.out_mask = self.writer.acquire()
         try:
