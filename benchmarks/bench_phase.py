@@ -36,7 +36,10 @@ Definitions (printed with ``--json``):
   the disk's cap for the format (1 = storage costs nothing beyond what the disk itself limits).
 - ``compute_speedup_against`` (per mode, with ``--against REV``): the computation's rate (maps
   dropped) over that of revision REV, checked out into a temporary worktree and timed in the
-  same run (``<mode>_dropped_against``).
+  same run (``<mode>_dropped_against``). With ``--repeat K`` both are timed K times,
+  alternating, and the runs of median rate are compared; ``compute_speedup_against_runs`` has
+  each pair's ratio and ``compute_speedup_against_cpu`` the ratio of maps per CPU-second (on a
+  machine shared with other users, the figure their load disturbs least).
 - ``classic_buffered``, ``direct_vs_buffered``: the classic run again with the maps written
   through the page cache (plain ``pwrite``), and the classic rate over it.
 - ``disk_direct_write_gb_per_s``, ``storage_cap_realtime_factor``: the sustained direct-I/O write
@@ -421,6 +424,9 @@ def main(argv=None) -> int:
     ap.add_argument("--against", metavar="REV",
                     help="also time the computation (maps dropped) of this git revision, checked out into a "
                          "temporary worktree, in the same run: compute_speedup_against per mode")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="with --against: time the computation of both revisions this many times each, alternating "
+                         "(their median runs are reported, compute_speedup_against_runs gives each pair's ratio)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.spin:
@@ -483,14 +489,20 @@ def main(argv=None) -> int:
     for m in modes:
         if not args.no_storage:
             runs.append((m, m, "direct", args.format, None))
-        runs.append((m + "_dropped" if not args.no_storage else m, m, "none", args.format, None))
+        dropped = (m + "_dropped" if not args.no_storage else m, m, "none", args.format, None)
+        if worktree is None:
+            runs.append(dropped)
         if not args.no_storage and args.format != "float32":
             runs.append((m + "_float32", m, "direct", "float32", None))
         if worktree is not None:
-            runs.append((m + "_dropped_against", m, "none", args.format, worktree / "src"))
+            # the two computations alternate, --repeat times each: what the machine's other
+            # users do meanwhile falls on both alike
+            for _ in range(max(args.repeat, 1)):
+                runs += [dropped, (m + "_dropped_against", m, "none", args.format, worktree / "src")]
     if not args.no_storage and "classic" in modes:
         # the same run through the page cache (plain writes), for the direct I/O's ratio
         runs.append(("classic_buffered", "classic", "buffered", "float32", None))
+    timed = {}
     for key, mode, run_io, fmt, src in runs:
         n_states = args.states if mode == "classic" else min(args.sliding_states, args.states)
         r = run_stage(stacks, args.tmp / f"out_{key}", mode, args.workers, states=n_states, io=run_io,
@@ -498,7 +510,7 @@ def main(argv=None) -> int:
         maps_per_s = r["maps"] / r["wall_s"]
         rig_rate = rig_maps_per_s(mode)
         frames = args.cameras * n_states * N
-        result[key] = {
+        timed.setdefault(key, []).append({
             "states": n_states,
             "maps": r["maps"],
             "wall_s": round(r["wall_s"], 3),
@@ -521,16 +533,32 @@ def main(argv=None) -> int:
             "write_wait_s": r["write_wait_s"],
             "direct_io": r["direct_io"],
             "map_format": fmt if run_io != "none" else None,
-        }
+        })
         shutil.rmtree(args.tmp / f"out_{key}", ignore_errors=True)
+    for key, entries in timed.items():
+        # a repeated run: the one of median rate, with every run's rate
+        entry = sorted(entries, key=lambda e: e["maps_per_s"])[(len(entries) - 1) // 2]
+        if len(entries) > 1:
+            entry = dict(entry, maps_per_s_runs=[e["maps_per_s"] for e in entries],
+                         maps_per_cpu_s_runs=[e["maps_per_cpu_s"] for e in entries])
+        result[key] = entry
     if worktree is not None:
         import subprocess
 
         subprocess.run(["git", "-C", str(worktree), "worktree", "remove", "--force", str(worktree)], check=False)
         shutil.rmtree(worktree.parent, ignore_errors=True)
+        ours = {m: timed[m + ("_dropped" if not args.no_storage else "")] for m in modes}
+        theirs = {m: timed[m + "_dropped_against"] for m in modes}
         result["compute_speedup_against"] = {
             m: round(result[m + ("_dropped" if not args.no_storage else "")]["maps_per_s"]
                      / result[m + "_dropped_against"]["maps_per_s"], 3) for m in modes}
+        # each alternating pair's ratio, and the ratio of the CPU time per map (medians): on a
+        # shared machine the latter does not count the time the others' processes took
+        result["compute_speedup_against_runs"] = {
+            m: [round(a["maps_per_s"] / b["maps_per_s"], 3) for a, b in zip(ours[m], theirs[m])] for m in modes}
+        result["compute_speedup_against_cpu"] = {
+            m: round(float(np.median([e["maps_per_cpu_s"] for e in ours[m]]))
+                     / float(np.median([e["maps_per_cpu_s"] for e in theirs[m]])), 3) for m in modes}
     os.environ["ESPI3D_BENCH_MAP_FORMAT"] = args.format
     os.environ.pop("ESPI3D_BENCH_SRC", None)
     # after the timed runs: writing 4 GB leaves a VM's host flushing for a while (a classic run

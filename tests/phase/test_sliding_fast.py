@@ -116,7 +116,7 @@ def test_quantise_with_a_key_range_codes_as_the_two_pass_coder(name):
         assert a.max() <= 32766 and a[bounds[0] + 1, 50] > 15000
 
 
-def test_fused_kernel_gathers_the_range_and_counts_exactly():
+def test_fused_kernel_gathers_the_range_keeps_alive_and_counts_exactly():
     from espi3d.phase.retrieval import step_weights
 
     frames = _frames(S=3, rate=2.0, seed=9)
@@ -135,8 +135,10 @@ def test_fused_kernel_gathers_the_range_and_counts_exactly():
     for s in (1, 2):
         plain = [a.copy() for a in (alive, prev, accum, op, om)]
         keys = np.empty(4, np.int32)
+        before = np.full((H, W), 7, np.uint8)
         res = kernels.fused_box_map(frames[s], w_re, w_im, X, Y, ok, sat, 2.0, 0.25, sig, 7, alive, prev, accum, op, om,
-                                    1e-12, 0.5, 4, key_range=keys, key_row0=r0)
+                                    1e-12, 0.5, 4, key_range=keys, key_row0=r0, alive_before=before)
+        np.testing.assert_array_equal(before, plain[0])  # alive as it was (every row), for a refresh to undo
         assert res[4] == int(om.sum()) > 0.5 * alive.sum()  # the float32 count is exact
         bits = op.view(np.int32)
         assert tuple(keys[:2]) == mapstore._finite_range(bits, r0, r1, c0, c1, 4)

@@ -345,7 +345,7 @@ def _unwrap_row(fre, fim, fw, cr, bd, al, pv, ac, op, om, thr, cmin):
     """
     nan = np.float32(np.nan)
     # a float32 count (exact below 2**24): Numba's integer sum is int64, which made LLVM
-    # vectorise the whole loop 4 lanes wide instead of 8 (1.4x slower)
+    # vectorise the whole loop 4 lanes wide instead of 8 (the fused map 8 % slower)
     cnt = np.float32(0.0)
     for j in range(fre.shape[0]):
         re = fre[j]
@@ -839,7 +839,7 @@ def _fused_layout(h, w, win, cos_a, cos_b, sr0, sr1, sc0, sc1, stride):
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
 def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
                alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
-               sr0, sr1, sc0, sc1, out_bits, key_row0, key_range):
+               sr0, sr1, sc0, sc1, out_bits, key_row0, key_range, alive_before):
     n, h, w = frames.shape
     r, R, ca, cb, use_a, use_b, hs, qr0, qr1, qc0, qc1, nring, pad, wp, nd, ns, wq, n_cols = _fused_layout(
         h, w, win, cos_a, cos_b, sr0, sr1, sc0, sc1, stride)
@@ -897,7 +897,7 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
           xs, ys, mxs, bdrow, nobad, sig)
     return _fused_rows(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
                        alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
-                       sr0, sr1, sc0, sc1, out_bits, key_row0, key_range, ws)
+                       sr0, sr1, sc0, sc1, out_bits, key_row0, key_range, alive_before, ws)
 
 
 # Without reference counting (``_nrt=False``): the row loop takes some thirty row views per
@@ -906,7 +906,7 @@ def _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmo
 @nb.njit(cache=True, nogil=True, fastmath=_FM, _nrt=False)
 def _fused_rows(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wmode, sig_ref, sig_mask, win,
                alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride, cos_a, cos_b,
-               sr0, sr1, sc0, sc1, out_bits, key_row0, key_range, ws):
+               sr0, sr1, sc0, sc1, out_bits, key_row0, key_range, alive_before, ws):
     n, h, w = frames.shape
     r, R, ca, cb, use_a, use_b, hs, qr0, qr1, qc0, qc1, nring, pad, wp, nd, ns, wq, n_cols = _fused_layout(
         h, w, win, cos_a, cos_b, sr0, sr1, sc0, sc1, stride)
@@ -926,6 +926,8 @@ def _fused_rows(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wm
     svs = 0.0
     s_all = 0.0
     want_keys = key_range.shape[0] == 4
+    keep_alive = alive_before.shape[0] == h
+    mask_plane = out_mask.shape[0] == h
     lo4, hi4 = np.int32(KEY_EMPTY[0]), np.int32(KEY_EMPTY[1])
     lo1, hi1 = lo4, hi4
     # Rows before the first are the zero rows of the rings as allocated.
@@ -1008,7 +1010,12 @@ def _fused_rows(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wm
                 corr[j] = np.float32(0.0)
                 vs[j] = np.float32(1.0)
         # unwrap_accumulate with no bad pixels (filtered maps are valid by their window)
-        om = out_mask[i]
+        om = out_mask[i if mask_plane else 0]
+        if keep_alive:
+            ab = alive_before[i]
+            al = alive[i]
+            for j in range(w):
+                ab[j] = al[j]
         cnt = _unwrap_row(fre, fim, kf_w[d], corr, nobad, alive[i], prev[i], accum[i], out_phase[i], om, thr, cmin)
         n_valid += cnt
         if want_keys:
@@ -1089,7 +1096,7 @@ def _fused_rows(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, wm
 
 def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, weight_power, signature, window,
                   alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, noise_stride,
-                  window_cosines=(-2.0, -2.0), key_range=None, key_row0=0):
+                  window_cosines=(-2.0, -2.0), key_range=None, key_row0=0, alive_before=None):
     """One classic box-filtered map in one pass: difference, box filter, window choice, temporal
     unwrapping, speckle correlation and noise sums.
 
@@ -1156,6 +1163,12 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
         :func:`espi3d.phase.mapstore.quantise_map` (which then reads the map only to code it).
     key_row0 : int
         First of those rows (the top of the coded block).
+    out_mask : (H, W) or (1, W) uint8, out
+        The mask, or one row that each row's mask passes through (a caller that stores no
+        mask, e.g. the int16 format: 1.3 MB less written per 1280x1024 map).
+    alive_before : (H, W) uint8, out, optional
+        Receives ``alive`` as it was before this map (to undo its drops), row by row as the
+        kernel reads it: no separate copy of the plane.
 
     Returns
     -------
@@ -1189,6 +1202,12 @@ def fused_box_map(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, 
         key_range = np.empty(0, np.int32)
     elif key_range.shape != (4,) or key_range.dtype != np.int32:
         raise ValueError(f"key_range must be a (4,) int32 array, got {key_range.shape} {key_range.dtype}")
+    if out_mask.shape not in ((h, w), (1, w)):
+        raise ValueError(f"out_mask {out_mask.shape} is neither {(h, w)} nor {(1, w)}")
+    if alive_before is None:
+        alive_before = np.empty((0, w), np.uint8)
+    elif alive_before.shape != (h, w):
+        raise ValueError(f"alive_before {alive_before.shape} does not match the reference's shape {(h, w)}")
     return _fused_box(frames, cos_d, msin_d, Xr, Yr, ref_ok, sat_level, dark_level, modes[wp], signature[0],
                       signature[1], window, alive, prev, accum, out_phase, out_mask, min_amp2, min_coherence, stride,
-                      ca, cb, sr0, sr1, sc0, sc1, out_phase.view(np.int32), int(key_row0), key_range)
+                      ca, cb, sr0, sr1, sc0, sc1, out_phase.view(np.int32), int(key_row0), key_range, alive_before)

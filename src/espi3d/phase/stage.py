@@ -562,7 +562,7 @@ class CameraRun:
                 frames, wr, wi, ref.X, ref.Y, ref.ok, self.sat, cfg.dark_level, cfg.weight_power,
                 (ref.sig, ref.sig_mask), cfg.window, self.alive, self.prev, self.accum, self.out_phase[k],
                 self.out_mask[k], self.min_amp2, cfg.min_coherence if self.use_coh else 0.0, cfg.noise_stride, cosines,
-                key_range=keys, key_row0=self.bounds[0] if self.compact else 0)
+                key_range=keys, key_row0=self.bounds[0] if self.compact else 0, alive_before=self.alive_before)
             if keys is not None:
                 self.has_keys[k] = True
             sig = noise_from_sums(s2, n_noise, window=cfg.window, method=cfg.filter) if n_valid else float("nan")
@@ -667,10 +667,12 @@ class CameraRun:
             # in place: a float64 np.where would be 10 MB of fresh memory, slow to first touch
             self.out_phase[k].fill(np.nan)
             np.copyto(self.out_phase[k], 0.0, where=self.alive != 0)
-            self.out_mask[k] = self.alive
+            if self.out_mask.shape[1] == self.H:
+                self.out_mask[k] = self.alive
             g, sig, n_valid = 1.0, 0.0, int(self.alive.sum())
         else:
-            np.copyto(self.alive_before, self.alive)
+            if not self.fused:  # the fused kernel copies the rows as it reads them
+                np.copyto(self.alive_before, self.alive)
             g, sig, n_valid = self.one_map(mm, frames, k)
             if self.ref_index == mm - 1:
                 self.g_first = g  # the correlation of a fresh reference's first map
@@ -808,7 +810,8 @@ class CameraRun:
         self.writer = mapstore.MapWriter(self.part, [self.f[n] for n in names], block=1, buffers=4)
         if self.compact:
             self.out_phase = np.empty((1, self.H, self.W), np.float32)
-            self.out_mask = np.empty((1, self.H, self.W), np.uint8)
+            # no mask is stored: the fused kernel's mask rows pass through one row
+            self.out_mask = np.empty((1, 1 if self.fused else self.H, self.W), np.uint8)
             # no valid pixel outside the reference's support, ever: only its bounding box is coded
             self.bounds = kernels.mask_bounds(self.alive)
             self.filled = set()
