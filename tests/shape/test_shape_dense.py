@@ -179,6 +179,27 @@ def test_voxel_fusion_sums_do_not_depend_on_the_batching():
         np.testing.assert_array_equal(a, b)
 
 
+def test_voxel_fusion_support_counts_the_27_neighbours():
+    # the neighbourhood support against a plain count over a dict of voxels; batches that land
+    # before, between and after the grid's voxels (the in-place merge's three cases)
+    rng = np.random.default_rng(8)
+    f = VoxelFusion(0.1)
+    seen = {}
+    for lo, hi, n in ((0.0, 1.0, 4000), (-1.0, -0.5, 500), (2.0, 2.5, 500), (0.2, 0.4, 3000), (-2, 3, 200)):
+        p = rng.uniform(lo, hi, (n, 3))
+        f.add(p, np.zeros(n), np.ones((n, 3)))
+        f._merge()
+        for ijk in map(tuple, np.floor((p - f._origin) / 0.1).astype(int)):
+            seen[ijk] = seen.get(ijk, 0) + 1
+    keys = f._keys.copy()
+    assert np.all(np.diff(keys) > 0) and len(keys) == len(seen)
+    pts, _, _, support = f.result(min_support=1)
+    offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+    ref = {k: sum(seen.get((k[0] + a, k[1] + b, k[2] + c), 0) for a, b, c in offsets) for k in seen}
+    got = {tuple(ijk): int(s) for ijk, s in zip(f._decode(keys), support)}
+    assert got == ref
+
+
 def test_outlier_removal_drops_the_far_points_whatever_the_chunk():
     rng = np.random.default_rng(6)
     p = np.c_[rng.uniform(0, 1, (3000, 2)), rng.normal(0, 1e-3, 3000)]
@@ -186,3 +207,15 @@ def test_outlier_removal_drops_the_far_points_whatever_the_chunk():
     whole = remove_statistical_outliers(p, 12, 2.5, chunk=len(p))
     assert not whole[:5].any() and whole[5:].mean() > 0.97
     np.testing.assert_array_equal(remove_statistical_outliers(p, 12, 2.5, chunk=7), whole)
+
+
+def test_normals_do_not_depend_on_the_chunk():
+    # each point's fit reads only its own neighbours: any chunk gives the same bits
+    rng = np.random.default_rng(7)
+    p = np.c_[rng.uniform(0, 1, (5000, 2)), rng.normal(0, 1e-3, 5000)]
+    p[:, 2] += 0.2 * p[:, 0] ** 2  # a curved sheet
+    view = np.tile([0, 0, 1.0], (5000, 1))
+    whole = estimate_normals(p, view, k=16, smooth=True, chunk=len(p))
+    for chunk in (333, 4999):
+        for a, b in zip(estimate_normals(p, view, k=16, smooth=True, chunk=chunk), whole):
+            np.testing.assert_array_equal(a, b)

@@ -429,6 +429,65 @@ def _sgbm_disparity(im1, im2, valid1, min_disp: int, num: int, options: DenseOpt
     return disp, ok
 
 
+def _grown(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` with ``n`` rows, grown in place where the allocator can (its first rows kept)."""
+    if not (a.flags.owndata and a.flags.c_contiguous):
+        a = a.copy()
+    a.resize((n,) + a.shape[1:], refcheck=False)  # no other reference to a exists
+    return a
+
+
+@numba.njit(cache=True)
+def _insert_sorted(keys, s, g, v, count, n_old, add):  # pragma: no cover - numba
+    """Merge the sorted keys ``add`` into the sorted ``keys[:n_old]`` in place, from the end.
+
+    The arrays hold ``n_old + len(add)`` rows; the old rows move up to their merged places with
+    their sums, the new keys get zero sums.
+    """
+    i = n_old - 1
+    k = n_old + add.shape[0] - 1
+    for j in range(add.shape[0] - 1, -1, -1):
+        while i >= 0 and keys[i] > add[j]:
+            keys[k] = keys[i]
+            for c in range(3):
+                s[k, c] = s[i, c]
+                v[k, c] = v[i, c]
+            g[k] = g[i]
+            count[k] = count[i]
+            i -= 1
+            k -= 1
+        keys[k] = add[j]
+        for c in range(3):
+            s[k, c] = 0.0
+            v[k, c] = 0.0
+        g[k] = 0.0
+        count[k] = 0
+        k -= 1
+
+
+@numba.njit(cache=True)
+def _neighbour_support(keys, count, bits):  # pragma: no cover - numba
+    """Observations in each voxel's 3x3x3 neighbourhood (``keys`` sorted, as VoxelFusion encodes them)."""
+    m = (1 << bits) - 1
+    n = keys.shape[0]
+    support = np.zeros(n, np.int64)
+    for q in range(n):
+        key = keys[q]
+        a, b, c = (key >> (2 * bits)) & m, (key >> bits) & m, key & m
+        total = 0
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    nk = ((a + dx) << (2 * bits)) | ((b + dy) << bits) | (c + dz)
+                    p = np.searchsorted(keys, nk)
+                    if p >= n:
+                        p = n - 1
+                    if keys[p] == nk:
+                        total += count[p]
+        support[q] = total
+    return support
+
+
 @numba.njit(cache=True)
 def _accumulate(at, pts, grey, view, s, g, v, count):  # pragma: no cover - numba
     """Add point i onto voxel at[i]'s sums, in order (a sequential chain, as np.bincount's)."""
@@ -488,30 +547,40 @@ class VoxelFusion:
 
     def _merge(self) -> None:
         # The grid's keys stay sorted; each batch's points are added onto their voxels' running sums
-        # in arrival order, which is the same chain of additions as one
-        # bincount over [old sums, new points]: the sums do not depend on the batching, and the old
-        # sums are never copied next to the new points (the peak is the grid twice, not three to
-        # four times).
+        # in arrival order, which is the same chain of additions as one bincount over [old sums, new
+        # points]: the sums do not depend on the batching. The grid grows in place (its arrays are
+        # reallocated, the new voxels merged in from the end), so the peak is the grid once plus
+        # the batch, not the grid twice; the batch's pieces are summed where they lie, never copied
+        # into one array.
         if not self._pending:
             return
-        pts = np.concatenate([p for p, _, _ in self._pending])
-        g = np.concatenate([q for _, q, _ in self._pending])
-        v = np.concatenate([q for _, _, q in self._pending])
-        self._pending, self._n_pending = [], 0
-        new_keys = self._encode(np.floor((pts - self._origin) / self.voxel_mm).astype(np.int64))
-        keys, inv = np.unique(np.concatenate([self._keys, new_keys]), return_inverse=True)
-        n, old, at = len(keys), inv[:len(self._keys)], inv[len(self._keys):]
+        pieces, self._pending, self._n_pending = self._pending, [], 0
+        new_keys = np.concatenate([self._encode(np.floor((p - self._origin) / self.voxel_mm).astype(np.int64))
+                                   for p, _, _ in pieces])
+        ukeys, inv = np.unique(new_keys, return_inverse=True)
         del new_keys
-        s, vv = np.zeros((n, 3)), np.zeros((n, 3))
-        s[old], vv[old] = self._sum, self._view
-        grey, count = np.zeros(n), np.zeros(n, np.int64)
-        grey[old], count[old] = self._grey, self._count
-        self._sum = self._view = self._grey = self._count = None
-        _accumulate(at, pts, g, v, s, grey, vv, count)
-        self._keys, self._sum, self._view, self._grey, self._count = keys, s, vv, grey, count
+        n_old = len(self._keys)
+        pos = np.searchsorted(self._keys, ukeys)
+        absent = np.ones(len(ukeys), bool)
+        inside = pos < n_old
+        absent[inside] = self._keys[pos[inside]] != ukeys[inside]
+        # a new key's index in the merged grid: the old keys below it plus the new ones before it
+        at = (pos + (np.cumsum(absent) - absent))[inv.reshape(-1)]
+        add = ukeys[absent]
+        del ukeys, inv, pos, inside, absent
+        n = n_old + len(add)
+        self._keys, self._sum, self._view, self._grey, self._count = (
+            _grown(a, n) for a in (self._keys, self._sum, self._view, self._grey, self._count))
+        _insert_sorted(self._keys, self._sum, self._grey, self._view, self._count, n_old, add)
+        a = 0
+        for p, g, v in pieces:
+            _accumulate(at[a:a + len(p)], p, g, v, self._sum, self._grey, self._view, self._count)
+            a += len(p)
 
     def result(self, min_support: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Voxel means whose 3x3x3 neighbourhood holds at least ``min_support`` observations.
+
+        The fusion's last call: the grid is released as its means are taken.
 
         Returns
         -------
@@ -520,21 +589,18 @@ class VoxelFusion:
         self._merge()
         if len(self._keys) == 0:
             return np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int64)
-        ijk = self._decode(self._keys)
-        support = np.zeros(len(self._keys), np.int64)
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                for dz in (-1, 0, 1):
-                    nk = self._encode(ijk + [dx, dy, dz])
-                    pos = np.searchsorted(self._keys, nk)
-                    pos = np.clip(pos, 0, len(self._keys) - 1)
-                    hit = self._keys[pos] == nk
-                    support[hit] += self._count[pos[hit]]
+        support = _neighbour_support(self._keys, self._count, self._BITS)
         keep = support >= min_support
+        # the last call: each of the grid's arrays is released once its kept rows are out
+        self._keys = None
         c = self._count[keep][:, None]
+        self._count = None
         pts = self._sum[keep] / c
+        self._sum = None
         grey = self._grey[keep] / c[:, 0]
+        self._grey = None
         view = self._view[keep]
+        self._view = None
         view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
         return pts, grey, view, support[keep]
 
@@ -556,7 +622,7 @@ def remove_statistical_outliers(points: np.ndarray, k: int, std_ratio: float, *,
 
 
 def estimate_normals(
-    points: np.ndarray, view_dir: np.ndarray, k: int = 20, *, smooth: bool = False, chunk: int = 200_000
+    points: np.ndarray, view_dir: np.ndarray, k: int = 20, *, smooth: bool = False, chunk: int = 50_000
 ) -> tuple[np.ndarray, np.ndarray] | np.ndarray:
     """Unit normals by PCA of the k nearest neighbours, turned towards ``view_dir``.
 
@@ -671,6 +737,7 @@ def dense_cloud(
         used += 1
         raw += len(pts)
     pts, grey, view, support = fusion.result(options.min_support)
+    del fusion  # the grid's sums, before the neighbour trees are built
     if len(pts):
         m = remove_statistical_outliers(pts, options.outlier_k, options.outlier_std)
         pts, grey, view, support = pts[m], grey[m], view[m], support[m]
