@@ -134,7 +134,9 @@ def _measure(src: Path, displacement: Path, work: Path, config: dict) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     done = subprocess.run([sys.executable, "-c", _RUNNER, str(work), json.dumps(config)], env=env, check=True,
                           capture_output=True, text=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    res = json.loads(done.stdout.strip().splitlines()[-1])
+    print(f"{src}: {json.dumps(res)}", file=sys.stderr, flush=True)  # the figures so far, if a later run fails
+    return res
 
 
 def _compare(a: Path, b: Path) -> dict:

@@ -123,7 +123,13 @@ def _stored(path):
         return {k: f[k][...] for k in f}
 
 
-def test_stage_equals_the_per_state_reference_at_any_block_and_chunk(tmp_path):
+def test_stage_equals_the_per_state_reference_at_any_block_and_chunk(tmp_path, monkeypatch):
+    import espi3d.strain.stage as stage
+
+    in_file = []
+    close = stage._SupportStore.close
+    monkeypatch.setattr(stage._SupportStore, "close", lambda self: (in_file.append(self._file is not None),
+                                                                   close(self))[1])
     v, n, u, sg = _write_displacement(tmp_path / "displacement.h5")
     exp = SimpleNamespace(root=tmp_path, results_dir=tmp_path)
     base = dict(gauge_mm=0.8, noise_correlation_mm=0.3)
@@ -134,7 +140,8 @@ def test_stage_equals_the_per_state_reference_at_any_block_and_chunk(tmp_path):
     for extra in runs:
         run_strain(exp, tmp_path, StrainConfig(**base, **extra), overwrite=True)
         files.append(_stored(tmp_path / "strain.h5"))
-        assert not list(tmp_path.glob(".strain-support-*"))  # the temporary store is gone
+    assert in_file == [False, False, True]  # the last run's support states went through a file
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".strain")]  # nothing left behind
     for other in files[1:]:
         assert sorted(other) == sorted(files[0])
         for k in files[0]:
@@ -153,3 +160,17 @@ def test_stage_equals_the_per_state_reference_at_any_block_and_chunk(tmp_path):
         ref = add_smoothing_bias(gauge_strain(op, us, ss), gauge_strain(half, us, ss), op.basis, half.basis, z=2.0)
         for name in STORED_STRAIN_FIELDS:
             assert _same(files[0][name][s], round_for_storage(ref[name], name)), (name, s)
+
+
+@pytest.mark.parametrize("n_s, block, chunk_mb", [(2250, 65536, 256.0), (60, 65536, 256.0), (7, 500, 0.01),
+                                                  (120, 1000, 1e4)])
+def test_state_batches_are_bounded_by_chunk_mb_not_by_the_states(n_s, block, chunk_mb):
+    from espi3d.strain.stage import _state_batches
+
+    batches = _state_batches(n_s, block, chunk_mb)
+    assert batches[0][0] == 0 and batches[-1][1] == n_s
+    assert all(a[1] == b[0] for a, b in zip(batches, batches[1:]))  # every state once, in order
+    sizes = [b - a for a, b in batches]
+    # a batch's float32 results (10 values per row) within a quarter of chunk_mb, or one state
+    assert max(sizes) <= 32 and (max(sizes) == 1 or max(sizes) * block * 40 <= chunk_mb * 1e6 / 4)
+    assert max(sizes) - min(sizes) <= max(sizes) // 2 + 1  # no sliver at the end

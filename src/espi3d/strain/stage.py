@@ -7,7 +7,10 @@ each block to every state before the next, so memory is set by ``block_vertices`
 results do not depend on the block). The support of the fits is the set of vertices with a
 displacement in *every* state, so one operator serves all states; a vertex measured in some
 states only (a 4-tuple rejected in one state) still gets a strain from its neighbours but does
-not enter their fits.
+not enter their fits. The support points' displacement of every state is read once for all the
+blocks; each block serves a batch of states in one fused pass
+(:func:`espi3d.strain.core.gauge_strain_states`, bit for bit the per-state fit), and its chunks
+are rounded, shuffled and deflated on two threads.
 
 Stored: ``E``, ``E_sigma``, ``principal``, ``principal_sigma`` (rounded, shuffle + deflate:
 :data:`espi3d.results.ROUNDING`, docs/results-format.md); the principal direction, area change,
@@ -108,7 +111,9 @@ class StrainConfig:
     remove_rigid_body: bool = False
     """Remove each state's least-squares rigid-body motion before the fit (strain is invariant)."""
     chunk_mb: float = 256.0
-    """Displacement read per chunk of states, MB (float32 u and sigma)."""
+    """Displacement read per chunk of states, MB (float32 u and sigma); also the most that the
+    support points' displacement of every state is held in memory (else in a temporary file
+    beside the output) and four times the results of a batch of states."""
     block_vertices: int = 65536
     """Vertices per block of the gauge operator, built and applied to every state before the
     next (memory ~8 kB per vertex at 64 support points while a block is built: 0.5 GB per block
