@@ -46,6 +46,18 @@ merges what the other models held), exhaustive matching, more features (a lower 
 threshold, upsampled octave, twice the features). The largest model of all attempts is kept;
 the error names every step and what it gave.
 
+Rig (``rig='auto'``): the ESPI cameras are fixed to each other and only the table turns, so each
+table position is one frame of a rig of the camera folders (:func:`rig_problem` says when the
+images form one). COLMAP's rig model then poses a frame once (6 unknowns per table position and
+6 per camera, against 6 per image). The cameras' poses in the rig are not known beforehand:
+they come from a small model without rig of the reference camera's whole sequence and the
+images of the other cameras that share the most matches with it (:func:`rig_bootstrap_images`);
+those poses pose every image, the points are triangulated with them, and one global bundle
+adjustment of the rig refines everything before the final one. COLMAP's documented way, mapping
+again from scratch with the rig, was slower than mapping without it (at full size each frame
+added cost a local and a global rig adjustment). When no rig model holds every image, the
+database goes back to one rig per camera and the steps below run as without it.
+
 Lens model (measured on the default rig, ball, 80 images 1280x1024, whose true lenses are OPENCV
 with 11-14 px principal-point offsets; the same SfM model refined by a global bundle adjustment
 with the candidate model, cameras then put in the world by the GCPs):
@@ -102,6 +114,9 @@ __all__ = [
     "spatial_pairs",
     "views_within",
     "cross_camera_offsets",
+    "rig_problem",
+    "rig_bootstrap_images",
+    "table_angle_error_deg",
     "run_sfm",
     "colmap_log_to",
     "image_pose",
@@ -109,6 +124,7 @@ __all__ = [
 
 CAMERA_MODEL_CHOICES = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE", "FULL_OPENCV")
 MATCHING_CHOICES = ("auto", "ring", "similarity", "exhaustive")
+RIG_CHOICES = ("auto", "none")
 _RIG_AREA_PX = 1280 * 1024  # the image area the fixed thresholds were measured at
 
 
@@ -173,12 +189,18 @@ class SfmOptions:
     """COLMAP's random seed, for repeatable runs."""
     min_num_matches: int = 15
     """Verified matches for a pair to enter the mapper."""
+    rig: str = "none"
+    """'auto': map each table position as one frame of a rig of the camera folders (COLMAP's rig
+    model) when the images form one (several folders, the same positions and file names);
+    'none': every image posed on its own."""
 
     def __post_init__(self):
         if self.camera_model not in CAMERA_MODEL_CHOICES:
             raise ValueError(f"camera_model={self.camera_model!r}; allowed: {CAMERA_MODEL_CHOICES}")
         if self.matching not in MATCHING_CHOICES:
             raise ValueError(f"matching={self.matching!r}; allowed: {MATCHING_CHOICES}")
+        if self.rig not in RIG_CHOICES:
+            raise ValueError(f"rig={self.rig!r}; allowed: {RIG_CHOICES}")
         if self.overlap < 1 or self.similar_neighbours < 1:
             raise ValueError(f"overlap={self.overlap}, similar_neighbours={self.similar_neighbours}; must be >= 1")
 
@@ -437,6 +459,112 @@ def _probe_pairs(images: Sequence[SfmImage], step: int = 1) -> list[tuple[str, s
     return sorted(pairs)
 
 
+def rig_problem(images: Sequence[SfmImage]) -> str | None:
+    """Why the images are not the frames of one multi-camera rig (None: they are).
+
+    COLMAP groups a rig's images into frames by the name left after each camera's folder
+    prefix, so the rig model needs two or more cameras, every image named ``<camera>/<file>``,
+    every camera at the same table positions, and at each position one file name in all folders.
+    """
+    by_cam: dict[str, dict[int, str]] = {}
+    for im in images:
+        by_cam.setdefault(im.camera, {})[im.position] = im.name
+    if len(by_cam) < 2:
+        return "one camera"
+    if len({frozenset(pos) for pos in by_cam.values()}) > 1:
+        return "the cameras were not at the same table positions"
+    for cam, pos in by_cam.items():
+        for name in pos.values():
+            if not name.startswith(f"{cam}/") or "/" in name[len(cam) + 1 :]:
+                return f"image {name} is not a file of folder {cam}/"
+    for p in next(iter(by_cam.values())):
+        files = {pos[p][len(cam) + 1 :] for cam, pos in by_cam.items()}
+        if len(files) > 1:
+            return f"table position {p} has different file names in the camera folders ({', '.join(sorted(files))})"
+    return None
+
+
+def rig_bootstrap_images(
+    images: Sequence[SfmImage], inliers: dict[tuple[str, str], int], min_inliers: int, per_camera: int = 2
+) -> tuple[str, list[str]] | None:
+    """The reference camera and the images of the small model that gives the rig's sensor poses.
+
+    COLMAP's rig model needs each camera's pose in the rig (``sensor_from_rig``); unknown, it is
+    read from a model without rig in which every camera has an image in a frame of the
+    reference camera. That model holds the reference camera's whole table sequence (the camera
+    with the most verified cross-camera inliers) and, of every other camera, the ``per_camera``
+    images with the most inliers with one of the reference camera's images: a quarter of the
+    images on a four-camera rig.
+
+    Parameters
+    ----------
+    images : sequence of SfmImage
+    inliers : dict
+        ``(name_a, name_b) -> verified inliers`` (names sorted within the key).
+    min_inliers : int
+        Inliers that tie an image to the reference camera's sequence.
+    per_camera : int
+
+    Returns
+    -------
+    (str, list of str) or None
+        The reference camera and the image names; None when a camera has no image tied to it.
+    """
+    cam_of = {im.name: im.camera for im in images}
+    cams = sorted({im.camera for im in images})
+    cross: dict[str, int] = {c: 0 for c in cams}
+    for (a, b), n in inliers.items():
+        if a in cam_of and b in cam_of and cam_of[a] != cam_of[b]:
+            cross[cam_of[a]] += n
+            cross[cam_of[b]] += n
+    ref = max(cams, key=lambda c: (cross[c], -cams.index(c)))
+    best: dict[str, int] = {}
+    for (a, b), n in inliers.items():
+        if a in cam_of and b in cam_of and (cam_of[a] == ref) != (cam_of[b] == ref) and n >= min_inliers:
+            other = b if cam_of[a] == ref else a
+            best[other] = max(best.get(other, 0), n)
+    names = [im.name for im in images if im.camera == ref]
+    for cam in cams:
+        if cam == ref:
+            continue
+        tied = sorted((n for n in best if cam_of[n] == cam), key=lambda n: (-best[n], n))
+        if not tied:
+            return None
+        names += tied[:per_camera]
+    return ref, names
+
+
+def table_angle_error_deg(rec: pycolmap.Reconstruction, images: Sequence[SfmImage], angles_deg: Sequence[float]) -> float | None:
+    """Largest difference (deg) between an image's rotation from its camera's last position and the table's.
+
+    Only the table turns, so a camera's view at position ``p`` is its view at the last
+    (measuring) position turned by ``angles_deg[p] - angles_deg[-1]`` about the table axis: the
+    angle of the relative rotation of the two ``cam_from_world`` poses is that table angle (an
+    independent check of the poses when the angles are known). None when no pair is registered.
+    """
+    by_cam: dict[str, dict[int, str]] = {}
+    for im in images:
+        by_cam.setdefault(im.camera, {})[im.position] = im.name
+    worst = None
+    for pos in by_cam.values():
+        last = max(pos)
+        if last >= len(angles_deg):
+            continue
+        ref = rec.find_image_with_name(pos[last])
+        if ref is None or not ref.has_pose:
+            continue
+        R0 = np.asarray(ref.cam_from_world().rotation.matrix())
+        for p, name in pos.items():
+            im = rec.find_image_with_name(name)
+            if p == last or p >= len(angles_deg) or im is None or not im.has_pose:
+                continue
+            R = np.asarray(im.cam_from_world().rotation.matrix()) @ R0.T
+            got = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+            want = abs((angles_deg[p] - angles_deg[last] + 180.0) % 360.0 - 180.0)
+            worst = max(worst or 0.0, float(abs(got - want)))
+    return worst
+
+
 def similarity_pairs(
     database_path: Path, names: Sequence[str], k: int, *, per_image: int = 512, seed: int = 0
 ) -> list[tuple[str, str]]:
@@ -574,6 +702,9 @@ class _SfmRun:
         self.matched: set[str] = set()
         self.pairs_done: set[tuple[str, str]] = set()
         self.sec: dict[str, float] = {}
+        why = rig_problem(images) if opts.rig == "auto" else "rig='none'"
+        self.rig = why is None
+        self.rig_info: dict = {"used": False, "why_not": why}
 
     def _time(self, key, t0):
         self.sec[key] = self.sec.get(key, 0.0) + time.perf_counter() - t0
@@ -652,10 +783,11 @@ class _SfmRun:
         self._time("matching", t0)
         return len(pairs)
 
-    def map(self, relaxed: bool, tag: str, input_model: pycolmap.Reconstruction | None = None) -> dict:
-        """Incremental mapping into ``sparse_<tag>/`` (resumed from ``input_model`` when given)."""
+    def map(self, relaxed: bool, tag: str, input_model: pycolmap.Reconstruction | None = None,
+            image_names: Sequence[str] = ()) -> dict:
+        """Incremental mapping into ``sparse_<tag>/`` (resumed from ``input_model``; of ``image_names`` only, when given)."""
         t0 = time.perf_counter()
-        n_total, state = len(self.names), {"n": 0}
+        n_total, state = len(image_names) or len(self.names), {"n": 0}
 
         def _next():
             state["n"] += 1
@@ -670,7 +802,10 @@ class _SfmRun:
             inp.mkdir(exist_ok=True)
             input_model.write(str(inp))
         self.prog(0.4, f"incremental mapping ({tag})")
-        models = pycolmap.incremental_mapping(self.db, self.root, out, options=_mapper_options(self.opts, relaxed),
+        options = _mapper_options(self.opts, relaxed)
+        if image_names:
+            options.image_names = list(image_names)
+        models = pycolmap.incremental_mapping(self.db, self.root, out, options=options,
                                               input_path=str(inp), initial_image_pair_callback=_next,
                                               next_image_callback=_next)
         self._time("mapping", t0)
@@ -691,6 +826,101 @@ class _SfmRun:
         self.tried.append(note)
         log.info("SfM attempt %s", note)
         return rec if best is None or (rec is not None and rec.num_reg_images() > best.num_reg_images()) else best
+
+    def attempt_rig(self):
+        """Map the table positions as frames of one rig; the model, or None (the reason in ``tried``).
+
+        The sensor poses come from a small model without rig (:func:`rig_bootstrap_images`),
+        which holds the reference camera's whole sequence: its poses and the sensor poses pose
+        every image (:meth:`_posed_frames`), and COLMAP's mapper, resumed from that model,
+        registers any frame left unposed and refines frames, sensor poses and intrinsics together
+        (6 unknowns per table position and 6 per camera instead of 6 per image). Mapping COLMAP's
+        way from scratch with the rig was slower than without it: each frame added took a local
+        and a global rig bundle adjustment, about 45 s each at full size.
+        """
+        t0 = time.perf_counter()
+        boot = rig_bootstrap_images(self.images, _pair_inliers(self.db), self.opts.min_cross_inliers)
+        if boot is None:
+            self.tried.append(f"rig: a camera shares fewer than {self.opts.min_cross_inliers} verified matches "
+                              "with every image of the others")
+            return None
+        ref, names = boot
+        rec0 = _largest(self.map(False, "rig0", image_names=names))
+        cam_of = {im.name: im.camera for im in self.images}
+        held = {cam_of[rec0.image(i).name] for i in rec0.reg_image_ids()} if rec0 is not None else set()
+        missing = sorted({im.camera for im in self.images} - held)
+        if missing:
+            self.tried.append(f"rig: the model of {len(names)} images for the sensor poses left out cameras {missing}")
+            return None
+        self._set_rig(ref, rec0)
+        self.rig_info.update(reference=ref, bootstrap_images=len(names), bootstrap_s=time.perf_counter() - t0)
+        rec = self._posed_frames(rec0)
+        if rec.num_reg_images() < len(self.names):  # a frame without its reference image: the mapper registers it
+            models = self.map(False, "rig", input_model=rec)
+            rec = _largest(models)
+            sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+        else:
+            sizes = [rec.num_reg_images()]
+        self.tried.append(f"rig of {len(held)} cameras (reference {ref}, sensor poses from {rec0.num_reg_images()} "
+                          f"images): " + (f"models of {sizes} images" if sizes else "no model"))
+        log.info("SfM attempt %s", self.tried[-1])
+        return rec
+
+    def _posed_frames(self, rec0: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+        """Every image, each frame posed as ``rec0`` poses its reference image; triangulated and adjusted.
+
+        The reference camera's whole sequence is in ``rec0``, so its poses and the sensor poses
+        pose every image; the points are triangulated with those poses, then one global bundle
+        adjustment refines frames, sensor poses, intrinsics and points.
+        """
+        t0 = time.perf_counter()
+        db = pycolmap.Database.open(str(self.db))
+        try:
+            cache = pycolmap.DatabaseCacheOptions()
+            cache.min_num_matches = self.opts.min_num_matches
+            full = pycolmap.Reconstruction()
+            full.load(pycolmap.DatabaseCache.create(db, cache))
+        finally:
+            db.close()
+        for cid, cam in rec0.cameras.items():
+            full.camera(cid).params = cam.params
+        for rid, rig in rec0.rigs.items():
+            for sensor in rig.non_ref_sensors:
+                full.rig(rid).set_sensor_from_rig(sensor, rig.sensor_from_rig(sensor))
+        for fid, frame in rec0.frames.items():
+            if frame.has_pose:
+                full.frame(fid).rig_from_world = frame.rig_from_world
+                full.register_frame(fid)
+        out = self.work / "sparse_posed"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        self.prog(0.6, f"triangulating {full.num_reg_images()} posed images")
+        # One retriangulation and adjustment of the points (poses and intrinsics kept): the final
+        # robust bundle adjustment (:func:`_finish`) refines everything from there. COLMAP's
+        # default five refinements took longer than mapping without the rig.
+        options = _mapper_options(self.opts, False)
+        options.ba_global_max_refinements = 1
+        rec = pycolmap.triangulate_points(full, self.db, self.root, out, clear_points=True, options=options,
+                                          refine_intrinsics=False)
+        # Then frames, sensor poses, intrinsics and points together, as the mapper's global adjustment.
+        pycolmap.bundle_adjustment(rec, options.get_global_bundle_adjustment())
+        self._time("mapping", t0)
+        return rec
+
+    def _set_rig(self, ref: str | None, rec0: pycolmap.Reconstruction | None = None) -> None:
+        """Write the rig (``ref`` first, sensor poses from ``rec0``) into the database; None: one rig per camera."""
+        cams = sorted({im.camera for im in self.images})
+        if ref is None:
+            configs = [pycolmap.RigConfig(cameras=[pycolmap.RigConfigCamera(image_prefix=f"{c}/", ref_sensor=True)])
+                       for c in cams]
+        else:
+            configs = [pycolmap.RigConfig(cameras=[pycolmap.RigConfigCamera(image_prefix=f"{c}/", ref_sensor=c == ref)
+                                                   for c in [ref] + [c for c in cams if c != ref]])]
+        db = pycolmap.Database.open(str(self.db))
+        try:
+            pycolmap.apply_rig_config(configs, db, rec0)
+        finally:
+            db.close()
 
     def spatial(self, rec):
         """Match the nearby views ``rec`` reveals, then triangulate every match again with its poses.
@@ -727,7 +957,14 @@ class _SfmRun:
             median = self.extract(peak, octave, feats)
             self.tried.append(f"low texture: peak_threshold {peak:.2g} ({median:.0f} features per image)")
         self.match(o.matching)
-        best = self.attempt(f"{o.matching} matching", False, None)
+        best = None
+        if self.rig:
+            best = self.attempt_rig()
+            if self.complete(best):
+                self.rig_info["used"] = True
+                return best
+            self._set_rig(None)  # back to one pose per image
+        best = self.attempt(f"{o.matching} matching", False, best)
         if o.matching == "similarity" and o.spatial_max_angle_deg > 0 and best is not None and best.num_reg_images() > 2:
             best = self.spatial(best)
         if self.complete(best) or not o.recover:
@@ -766,14 +1003,18 @@ def _finish(rec: pycolmap.Reconstruction, opts: SfmOptions) -> bool:
     The mapper's bundle adjustments are plain least squares, so the few wrong matches that
     survive its filters (repeated structures of a real object) pull the poses; a final Cauchy
     loss of 0.5 px reduced the temple ring's mean centre error from 0.28-0.34 % to 0.12-0.14 %
-    of the ring radius (four mapped models; 1 px: 0.16-0.17 %, 2 px: 0.21-0.23 %). Returns
-    whether the principal point was refined.
+    of the ring radius (four mapped models; 1 px: 0.16-0.17 %, 2 px: 0.21-0.23 %). With the
+    rig model the frames are refined and the sensor poses kept. Returns whether the principal
+    point was refined.
     """
     refine = _principal_point_refined(rec, opts)
     if refine or opts.final_ba_loss_scale_px > 0:
         ba = pycolmap.BundleAdjustmentOptions()
         ba.refine_principal_point = refine
         ba.print_summary = False
+        # A rig's sensor poses stay as its global adjustment left them: refining them here too
+        # made this adjustment 2.4 times slower (small ball: 29 s against 12 s, 100 iterations).
+        ba.refine_sensor_from_rig = False
         if opts.final_ba_loss_scale_px > 0:
             ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
             ba.ceres.loss_function_scale = float(opts.final_ba_loss_scale_px)
@@ -789,6 +1030,7 @@ def run_sfm(
     *,
     closed_ring: bool = False,
     ordered: bool = True,
+    table_angles_deg: Sequence[float] | None = None,
     log_path: Path | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> tuple[pycolmap.Reconstruction, dict]:
@@ -809,6 +1051,9 @@ def run_sfm(
         The table sequence closes a full turn (used when ``options.closed_ring`` is None).
     ordered : bool
         The positions follow the ring order ('auto' matching may then use 'ring').
+    table_angles_deg : sequence of float, optional
+        Table angle of each position (deg), when known: the poses are checked against them
+        (:func:`table_angle_error_deg`).
     log_path : Path, optional
         COLMAP's log file.
     progress : callable(fraction, message), optional
@@ -820,7 +1065,9 @@ def run_sfm(
     info : dict
         ``pairs`` (matched pairs), ``cross_offsets``, ``registered_images``, ``total_images``,
         ``unregistered`` (names), ``attempts`` (what was tried), ``options`` (the resolved ones),
-        ``principal_point_refined``, ``mean_reprojection_error_px``, ``num_points3D``, ``seconds``.
+        ``principal_point_refined``, ``mean_reprojection_error_px``, ``num_points3D``, ``seconds``,
+        ``rig`` (``used``, ``why_not``, and with the rig ``reference``, ``bootstrap_images``,
+        ``bootstrap_s``), ``table_angle_error_deg`` (None without the angles).
 
     Raises
     ------
@@ -839,7 +1086,9 @@ def run_sfm(
     with colmap_log_to(log_path):
         rec = run.solve()
         _check_result(rec, run)
+        t0 = time.perf_counter()
         refined = _finish(rec, opts)
+        run.sec["final_ba"] = time.perf_counter() - t0
     registered = {rec.image(i).name for i in rec.reg_image_ids()}
     db = pycolmap.Database.open(str(run.db))
     try:
@@ -858,6 +1107,8 @@ def run_sfm(
         "num_points3D": int(rec.num_points3D()),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "seconds": run.sec,
+        "rig": {**run.rig_info, "used": any(r.num_sensors() > 1 for r in rec.rigs.values())},
+        "table_angle_error_deg": None if table_angles_deg is None else table_angle_error_deg(rec, run.images, table_angles_deg),
     }
     prog(1.0, f"registered {len(registered)} of {len(run.names)} images")
     return rec, info

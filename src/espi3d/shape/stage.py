@@ -600,7 +600,8 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> tup
     image_root = exp.root / "multiview"
     t0 = time.perf_counter()
     rec, sfm_info = run_sfm(image_root, images, work / "sfm", config.sfm, closed_ring=_closed_ring(exp.table_angles_deg),
-                            log_path=work / "colmap.log", progress=lambda f, m: prog(0.45 * f, m))
+                            table_angles_deg=exp.table_angles_deg, log_path=work / "colmap.log",
+                            progress=lambda f, m: prog(0.45 * f, m))
     timings["sfm"] = time.perf_counter() - t0
     release_memory()  # COLMAP's mapping leaves its freed bundle adjustments on the heap
     for cam in exp.camera_names:
