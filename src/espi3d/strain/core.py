@@ -580,7 +580,10 @@ def build_gauge_operator(
     n_rows = max(r1 - r0, 0)
     if rows is not None:
         cen = cen[(cen >= r0) & (cen < r1)]
-    basis = tangent_basis(normals)
+    # the basis and normal of the rows' vertices only (and of the support points below): each
+    # vertex's is its own, and a block of rows costs no pass over the whole mesh
+    normals = np.asarray(normals)
+    basis = tangent_basis(normals[r0:r1])
     nrm = np.cross(basis[:, 0], basis[:, 1])
     pw_all = None if point_weights is None else np.asarray(point_weights, np.float64)
     fit = dict(cos_max=math.cos(math.radians(max_normal_angle_deg)), min_points=min_points,
@@ -600,14 +603,17 @@ def build_gauge_operator(
         if len(support) < min_points:
             continue
         tree = cKDTree(P[support])
-        Ps, Ns = P[support], nrm[support]
+        Ps = P[support]
+        sup_basis = tangent_basis(normals[support])
+        Ns = np.cross(sup_basis[:, 0], sup_basis[:, 1])
+        del sup_basis
         pw = np.ones(len(support)) if pw_all is None else pw_all[support]
         if not np.all(np.isfinite(pw) & (pw >= 0)):
             raise ValueError("point_weights must be finite and >= 0")
         for b0 in range(0, len(cen_r), block):
             ci = cen_r[b0:b0 + block]
             rows_b, cols_b, v1_b, v2_b, centres, counts, trunc = _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis,
-                                                                            r=r, kq=kq, **fit)
+                                                                            r0=r0, r=r, kq=kq, **fit)
             # columns as vertex indices until every radius's support is known
             parts.append((rows_b - r0, support[cols_b], v1_b, v2_b))
             n_gauge[centres - r0] = counts
@@ -624,7 +630,7 @@ def build_gauge_operator(
     L1, L2, P11, P22, P12 = (csr_matrix((d, cols_a, indptr), shape=shape, copy=False)
                              for d in (d1, d2, d1 * d1, d2 * d2, d1 * d2))
     return GaugeOperator(L1=L1, L2=L2, P11=P11, P22=P22, P12=P12, support=support,
-                         basis=basis if rows is None else basis[r0:r1].copy(),
+                         basis=basis,
                          valid=valid, n_gauge=n_gauge, gauge_mm=float(levels.max()),
                          support_spacing_mm=float(min(plan.spacings)), truncated=truncated,
                          radius_mm=np.where(valid, radius[r0:r1], np.nan))
@@ -656,12 +662,13 @@ def _support_subsample(P, sup_all, cen, r: float, target_points: int, workers: i
     return spacing, support
 
 
-def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r, kq, cos_max, min_points, min_isotropy, height_term,
+def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r0, r, kq, cos_max, min_points, min_isotropy, height_term,
                fit_normal, plane_fraction, workers):
     """The gauge fits of the centres ``ci``: the operator's entries, the fitted centres and counts.
 
-    ``Ps``, ``Ns``: the support points and their normals. Writes each fitted gauge's tangent basis
-    into ``basis`` (when ``fit_normal``).
+    ``Ps``, ``Ns``: the support points and their normals; ``nrm``, ``basis``: the normals and
+    bases of the vertices from ``r0`` on (vertex ``i`` at ``i - r0``). Writes each fitted gauge's
+    tangent basis into ``basis`` (when ``fit_normal``).
     """
     dist, nb = tree.query(P[ci], k=kq, distance_upper_bound=r * 1.01, workers=workers)
     if kq == 1:
@@ -670,7 +677,7 @@ def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r, kq, cos_max, min_point
     truncated = int(np.sum(found[:, -1]))
     nbc = np.where(found, nb, 0)
     off = Ps[nbc] - P[ci][:, None, :]
-    n_mesh = nrm[ci]
+    n_mesh = nrm[ci - r0]
     # batched products of tiny matrices are slow in NumPy: the sums are written out
     side = found & (_dot3(Ns[nbc], n_mesh[:, None, :]) >= cos_max)
     wp = pw[nbc]
@@ -685,10 +692,10 @@ def _fit_block(P, ci, tree, Ps, Ns, nrm, pw, basis, *, r, kq, cos_max, min_point
         n0 *= np.where(np.sum(n0 * n_mesh, axis=1) < 0, -1.0, 1.0)[:, None]
         n0 = np.where((side.sum(axis=1) >= 3)[:, None], n0, n_mesh)
         bb = tangent_basis(n0)
-        basis[ci] = bb
+        basis[ci - r0] = bb
         e1, e2 = bb[:, 0], bb[:, 1]
     else:
-        e1, e2, n0 = basis[ci, 0], basis[ci, 1], n_mesh
+        e1, e2, n0 = basis[ci - r0, 0], basis[ci - r0, 1], n_mesh
     # tangent coordinates and height, in gauge radii
     X, w, ok = _gauge_design(off, np.ascontiguousarray(e1), np.ascontiguousarray(e2), np.ascontiguousarray(n0),
                              side, wp, float(r), bool(height_term))
