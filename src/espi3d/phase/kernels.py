@@ -345,7 +345,7 @@ def _unwrap_row(fre, fim, fw, cr, bd, al, pv, ac, op, om, thr, cmin):
     """
     nan = np.float32(np.nan)
     # a float32 count (exact below 2**24): Numba's integer sum is int64, which made LLVM
-    # vectorise the whole loop 4 lanes wide instead of 8 (the fused map 8 % slower)
+    # vectorise the whole loop 4 lanes wide instead of 8 (the fused map took 1.14x as long)
     cnt = np.float32(0.0)
     for j in range(fre.shape[0]):
         re = fre[j]
