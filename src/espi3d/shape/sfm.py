@@ -1012,6 +1012,11 @@ def _finish(rec: pycolmap.Reconstruction, opts: SfmOptions) -> bool:
         ba = pycolmap.BundleAdjustmentOptions()
         ba.refine_principal_point = refine
         ba.print_summary = False
+        # Ceres' threads sum the reduced system in the order they finish: with more than one the
+        # poses differ between runs in their last bits (1e-13 mm on the full-size sclera), and so
+        # does everything after them. One thread is as fast on a 2-core machine (13 s against 15 s
+        # for 5 iterations there).
+        ba.ceres.solver_options.num_threads = int(opts.num_threads)
         # A rig's sensor poses stay as its global adjustment left them: refining them here too
         # made this adjustment 2.4 times slower (small ball: 29 s against 12 s, 100 iterations).
         ba.refine_sensor_from_rig = False
