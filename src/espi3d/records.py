@@ -257,10 +257,10 @@ def recorded(stage: str, *, inputs, outputs):
         default_config = inspect.signature(fn).parameters["config"].default
 
         @functools.wraps(fn)
-        def wrapper(exp, out_dir=None, config=None, **kw):
+        def wrapper(exp, results_dir=None, config=None, **kw):
             from .faults import results_lock
 
-            results = Path(out_dir) if out_dir is not None else Path(exp.results_dir)
+            results = Path(results_dir) if results_dir is not None else Path(exp.results_dir)
             config = default_config if config is None else config
             t0 = time.perf_counter()
             with results_lock(results, f"espi3d {stage}"):

@@ -87,3 +87,32 @@ def test_a_toml_view_ignores_the_tables_the_stage_does_not_read(tmp_path):
     toml.write_text(toml.read_text().replace("532.0", "633.0"))
     changed = check(view)
     assert not changed and changed.inputs_changed and "experiment/experiment.toml" in changed.reason
+
+
+def test_recorded_runner_takes_results_dir_by_keyword(tmp_path):
+    # the runners' documented signature: run_<stage>(experiment, results_dir=None, config=None, ...)
+    from dataclasses import dataclass
+
+    from espi3d.records import recorded
+
+    @dataclass(frozen=True)
+    class ProbeConfig:
+        n: int = 1
+
+    calls = []
+
+    @recorded("probe", inputs=lambda exp, r, **f: [], outputs=lambda exp, r, **f: [])
+    def run_probe(experiment, results_dir=None, config=ProbeConfig(), *, overwrite=False, progress=None):
+        calls.append(results_dir)
+        return results_dir
+
+    class Exp:
+        root = tmp_path
+        results_dir = tmp_path / "default"
+
+    out = tmp_path / "elsewhere"
+    out.mkdir()
+    assert run_probe(Exp(), results_dir=out) == out
+    assert (out / ".stages" / "probe.json").is_file()
+    (tmp_path / "default").mkdir()
+    assert run_probe(Exp()) == tmp_path / "default"
