@@ -138,11 +138,13 @@ def poisson_mesh(
         m = read_ply(tmp / "mesh.ply")
     v = m["vertices"]
     f = m.get("faces", np.zeros((0, 3), np.int64))
+    del m  # the untrimmed mesh's colours and normals
     if len(f) == 0:
         raise StageError(f"Poisson meshing gave an empty mesh (depth {depth}, trim {opts.trim}; try a lower trim)")
     d, idx = tree.query(v, workers=-1)
     keep = d <= options.trim_distance_factor * max(spacing, 1e-9) + 1e-12
     v, f, _ = trim_mesh(v, f, keep)
+    del d, idx, keep
     for _ in range(options.subdivisions):
         v, f = subdivide(v, f)
     if len(f) == 0:

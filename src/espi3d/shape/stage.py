@@ -622,6 +622,7 @@ def _run(exp: Experiment, work: Path, config: ShapeConfig, prog, timings) -> tup
     cloud, pairs = _dense(exp, rec, images, wcams, grey_images, config, prog, image_root)
     timings["dense"] = time.perf_counter() - t0
     write_ply(work / "points.ply", cloud["points"], normals=cloud["normals"], grey=cloud["grey"])
+    del grey_images  # the multi-view images, before the mesh's octree
     release_memory()
 
     t0 = time.perf_counter()
