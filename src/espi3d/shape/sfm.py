@@ -459,6 +459,14 @@ def _probe_pairs(images: Sequence[SfmImage], step: int = 1) -> list[tuple[str, s
     return sorted(pairs)
 
 
+def _names_by_camera(images: Sequence[SfmImage]) -> dict[str, dict[int, str]]:
+    """camera -> table position -> image name."""
+    by_cam: dict[str, dict[int, str]] = {}
+    for im in images:
+        by_cam.setdefault(im.camera, {})[im.position] = im.name
+    return by_cam
+
+
 def rig_problem(images: Sequence[SfmImage]) -> str | None:
     """Why the images are not the frames of one multi-camera rig (None: they are).
 
@@ -466,9 +474,7 @@ def rig_problem(images: Sequence[SfmImage]) -> str | None:
     prefix, so the rig model needs two or more cameras, every image named ``<camera>/<file>``,
     every camera at the same table positions, and at each position one file name in all folders.
     """
-    by_cam: dict[str, dict[int, str]] = {}
-    for im in images:
-        by_cam.setdefault(im.camera, {})[im.position] = im.name
+    by_cam = _names_by_camera(images)
     if len(by_cam) < 2:
         return "one camera"
     if len({frozenset(pos) for pos in by_cam.values()}) > 1:
@@ -542,9 +548,7 @@ def table_angle_error_deg(rec: pycolmap.Reconstruction, images: Sequence[SfmImag
     angle of the relative rotation of the two ``cam_from_world`` poses is that table angle (an
     independent check of the poses when the angles are known). None when no pair is registered.
     """
-    by_cam: dict[str, dict[int, str]] = {}
-    for im in images:
-        by_cam.setdefault(im.camera, {})[im.position] = im.name
+    by_cam = _names_by_camera(images)
     worst = None
     for pos in by_cam.values():
         last = max(pos)
@@ -704,7 +708,7 @@ class _SfmRun:
         self.sec: dict[str, float] = {}
         why = rig_problem(images) if opts.rig == "auto" else "rig='none'"
         self.rig = why is None
-        self.rig_info: dict = {"used": False, "why_not": why}
+        self.rig_info: dict = {"why_not": why}  # "used" is read off the final model
 
     def _time(self, key, t0):
         self.sec[key] = self.sec.get(key, 0.0) + time.perf_counter() - t0
@@ -961,7 +965,6 @@ class _SfmRun:
         if self.rig:
             best = self.attempt_rig()
             if self.complete(best):
-                self.rig_info["used"] = True
                 return best
             self._set_rig(None)  # back to one pose per image
         best = self.attempt(f"{o.matching} matching", False, best)
